@@ -1,0 +1,74 @@
+"""Small validators shared by the package: every failure is a ValueError naming the field and value."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+
+def as_matrix(name: str, value, *, shape: tuple[int | None, int | None] | None = None) -> np.ndarray:
+    """Return ``value`` as a finite read-only float 2-D array (scalars become 1x1)."""
+    array = np.array(value, dtype=float)
+    if array.ndim == 0:
+        array = array.reshape(1, 1)
+    if array.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D matrix, got shape {array.shape}")
+    if shape is not None:
+        for axis, expected in enumerate(shape):
+            if expected is not None and array.shape[axis] != expected:
+                raise ValueError(f"{name} has shape {array.shape}, expected {_fmt_shape(shape)}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array.tolist()}")
+    array.setflags(write=False)
+    return array
+
+
+def _fmt_shape(shape) -> str:
+    return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+
+
+def finite_float(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
+def positive_float(name: str, value) -> float:
+    value = finite_float(name, value)
+    if value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value}")
+    return value
+
+
+def probability(name: str, value, *, low_open: bool = False, high_open: bool = False) -> float:
+    """A float in [0, 1]; ``low_open``/``high_open`` exclude the end points."""
+    value = finite_float(name, value)
+    low_ok = value > 0 if low_open else value >= 0
+    high_ok = value < 1 if high_open else value <= 1
+    if not (low_ok and high_ok):
+        interval = ("(" if low_open else "[") + "0, 1" + (")" if high_open else "]")
+        raise ValueError(f"{name} must lie in {interval}, got {value}")
+    return value
+
+
+def integer(name: str, value, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def check_finite(name: str, array: np.ndarray) -> None:
+    """Raise naming the first non-finite entry as (run, time[, ...]) index."""
+    bad = ~np.isfinite(array)
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        labels = ("run", "time", "component")[: len(index)]
+        where = ", ".join(f"{label} {i}" for label, i in zip(labels, index, strict=False))
+        raise ValueError(f"{name} contains {array[index]} at {where}")

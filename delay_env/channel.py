@@ -1,0 +1,87 @@
+"""The attacked measurement channel ``y_t = y_true[t - delta_t]``.
+
+A delay longer than the history available (``t - delta_t < 0``) repeats the oldest sample, ``y_true[0]``:
+the adversary cannot send measurements from before the start. Batch (:func:`delay_measurements`) and
+streaming (:class:`DelayChannel`) forms give identical numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from delay_env._checks import integer
+
+
+def _check_delay_array(delay: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    delay = np.asarray(delay)
+    if delay.shape != shape:
+        raise ValueError(f"delay has shape {delay.shape}, expected {shape}")
+    if not np.issubdtype(delay.dtype, np.integer):
+        raise ValueError(f"delay must be an integer array, got dtype {delay.dtype}")
+    if delay.size and delay.min() < 0:
+        index = tuple(int(i) for i in np.argwhere(delay < 0)[0])
+        raise ValueError(f"delay must be >= 0, got {int(delay[index])} at index {index}")
+    return delay
+
+
+def delay_measurements(y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
+    """Apply the channel to a whole horizon.
+
+    Parameters
+    ----------
+    y_true : (n_runs, n_steps) or (n_runs, n_steps, n_y) undelayed measurements.
+    delay : (n_runs, n_steps) non-negative integer delays.
+
+    Returns
+    -------
+    The delayed measurements, same shape as ``y_true``.
+    """
+    y_true = np.asarray(y_true)
+    if y_true.ndim not in (2, 3):
+        raise ValueError(f"y_true must be (n_runs, n_steps[, n_y]), got shape {y_true.shape}")
+    delay = _check_delay_array(delay, y_true.shape[:2])
+    source = np.maximum(np.arange(y_true.shape[1])[None, :] - delay, 0)
+    return np.take_along_axis(y_true, source.reshape(source.shape + (1,) * (y_true.ndim - 2)), axis=1)
+
+
+class DelayChannel:
+    """Streaming channel: ``push(y_true_t, delay_t)`` returns ``y_t``; memory bounded by ``capacity``.
+
+    Parameters
+    ----------
+    n_runs : number of parallel runs.
+    n_y : measurement dimension.
+    capacity : largest delay the channel can serve (the ring buffer keeps ``capacity + 1`` samples). A
+        larger delay raises ValueError unless it reaches back before ``t = 0`` (then ``y_true[0]`` is
+        repeated, as in the batch form).
+    """
+
+    def __init__(self, n_runs: int, n_y: int, capacity: int) -> None:
+        self.n_runs = integer("n_runs", n_runs, minimum=1)
+        self.n_y = integer("n_y", n_y, minimum=1)
+        self.capacity = integer("capacity", capacity, minimum=0)
+        self.buffer = np.zeros((self.n_runs, self.capacity + 1, self.n_y))
+        self.first = np.zeros((self.n_runs, self.n_y))
+        self.t = 0
+
+    def push(self, y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
+        """Store ``y_true`` (n_runs, n_y) for step ``t`` and return the delayed measurement for step ``t``."""
+        delay = _check_delay_array(delay, (self.n_runs,))
+        y_true = np.asarray(y_true, dtype=float).reshape(self.n_runs, self.n_y)
+        source = self.t - delay
+        reachable = (delay <= self.capacity) | (source < 0)
+        if not reachable.all():
+            run = int(np.flatnonzero(~reachable)[0])
+            raise ValueError(
+                f"delay {int(delay[run])} of run {run} at step {self.t} exceeds the channel capacity {self.capacity}"
+            )
+        if self.t == 0:
+            self.first = y_true.copy()
+        slots = self.capacity + 1
+        self.buffer[:, self.t % slots] = y_true
+        source = np.maximum(source, 0)
+        out = self.buffer[np.arange(self.n_runs), source % slots]
+        # Steps older than the ring buffer can only be reached through the "before t=0" rule.
+        out = np.where((self.t - source >= slots)[:, None], self.first, out)
+        self.t += 1
+        return out

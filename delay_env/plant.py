@@ -1,0 +1,188 @@
+"""Linear Gaussian plant, the paper's cruise-control car, and the proportional "human driver".
+
+Time convention (see ``shared/DESIGN.md``): ``x_{t+1} = A x_t + B u_t + w_t``, ``y_t = C x_t + v_t``,
+``w_t ~ N(0, Q)``, ``v_t ~ N(0, R)``; ``u_t`` is applied after ``y_t`` was measured.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from delay_env._checks import as_matrix, integer, positive_float
+
+#: Time increment of the paper's car model, seconds (Sec. VI-A).
+CAR_DT = 0.1
+#: Initial and reference speed of the paper's simulations, km/h (Sec. VI-A).
+PAPER_SPEED = 60.0
+#: Saturation of the paper's proportional controller, |u| <= 5 (Sec. VI-A).
+PAPER_U_MAX = 5.0
+
+
+@dataclass(frozen=True, eq=False)
+class LinearPlant:
+    """Discrete-time linear plant ``x+ = A x + B u + w``, ``y = C x + v``.
+
+    Parameters
+    ----------
+    A : (n_x, n_x) state transition matrix.
+    B : (n_x, n_u) input matrix.
+    C : (n_y, n_x) output matrix.
+    Q : (n_x, n_x) process noise covariance, symmetric positive semi-definite.
+    R : (n_y, n_y) measurement noise covariance, symmetric positive definite.
+    dt : seconds per time step (used to report times in seconds).
+
+    Scalars are accepted and become 1x1 matrices. All matrices are stored as read-only float arrays.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    dt: float = 1.0
+    #: Matrix square roots used to draw the noises (``Q = Q_sqrt Q_sqrt^T``).
+    Q_sqrt: np.ndarray = field(init=False, repr=False)
+    R_sqrt: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        A = as_matrix("A", self.A)
+        n_x = A.shape[0]
+        if A.shape != (n_x, n_x):
+            raise ValueError(f"A must be square, got shape {A.shape}")
+        B = as_matrix("B", self.B, shape=(n_x, None))
+        C = as_matrix("C", self.C, shape=(None, n_x))
+        n_y = C.shape[0]
+        Q = as_matrix("Q", self.Q, shape=(n_x, n_x))
+        R = as_matrix("R", self.R, shape=(n_y, n_y))
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B", B)
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "Q", Q)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "dt", positive_float("dt", self.dt))
+        object.__setattr__(self, "Q_sqrt", _psd_sqrt("Q", Q, definite=False))
+        object.__setattr__(self, "R_sqrt", _psd_sqrt("R", R, definite=True))
+
+    @property
+    def n_x(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def n_u(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def n_y(self) -> int:
+        return self.C.shape[0]
+
+    def __repr__(self) -> str:
+        mats = ", ".join(f"{k}={getattr(self, k).tolist()}" for k in "ABCQR")
+        return f"LinearPlant({mats}, dt={self.dt})"
+
+
+def _psd_sqrt(name: str, matrix: np.ndarray, *, definite: bool) -> np.ndarray:
+    if not np.allclose(matrix, matrix.T, rtol=1e-10, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric, got {matrix.tolist()}")
+    eigval, eigvec = np.linalg.eigh(matrix)
+    tol = 1e-12 * max(1.0, float(np.abs(eigval).max()))
+    if definite and eigval.min() <= tol:
+        raise ValueError(f"{name} must be positive definite, got eigenvalues {eigval.tolist()}")
+    if eigval.min() < -tol:
+        raise ValueError(f"{name} must be positive semi-definite, got eigenvalues {eigval.tolist()}")
+    root = eigvec * np.sqrt(np.clip(eigval, 0.0, None))
+    root.setflags(write=False)
+    return root
+
+
+def cruise_control(delta: float = 0.99, q: float = 1.0, r: float = 0.01) -> LinearPlant:
+    """The paper's linearised car (Sec. VI-A): ``x_t = delta x_{t-1} + u_{t-1} + w_t``, ``y_t = x_t + v_t``.
+
+    Parameters
+    ----------
+    delta : speed retained per 0.1 s step (paper: 0.99).
+    q : process noise variance (paper: 1.0).
+    r : measurement noise variance (paper: 0.01).
+    """
+    return LinearPlant(A=[[delta]], B=[[1.0]], C=[[1.0]], Q=[[q]], R=[[r]], dt=CAR_DT)
+
+
+@dataclass(frozen=True, eq=False)
+class ProportionalController:
+    """Saturated proportional controller ``u_t = clip(gain (ref - y_t), -u_max, u_max)``.
+
+    The paper's stand-in for a human driver: it acts on the *undelayed* measurement, so the loop is open
+    with respect to the attack. From step ``closed_loop_from`` on it acts on the delayed measurement instead
+    (the cruise controller engaged, Fig. 1), which is where a delay attack does its damage.
+
+    Parameters
+    ----------
+    ref : reference output (paper: 60 km/h); a scalar or one value per output.
+    gain : proportional gain (paper: 1); a scalar (needs ``n_u == n_y``) or an (n_u, n_y) matrix.
+    u_max : saturation level, > 0 (paper: |u| < 5).
+    closed_loop_from : first step at which the controller uses the delayed measurement; None = never.
+    """
+
+    ref: float | np.ndarray = PAPER_SPEED
+    gain: float | np.ndarray = 1.0
+    u_max: float = PAPER_U_MAX
+    closed_loop_from: int | None = None
+
+    def __post_init__(self) -> None:
+        ref = np.array(self.ref, dtype=float)
+        if ref.ndim > 1 or not np.all(np.isfinite(ref)):
+            raise ValueError(f"ref must be a finite scalar or vector, got {self.ref!r}")
+        gain = np.array(self.gain, dtype=float)
+        if gain.ndim not in (0, 2) or not np.all(np.isfinite(gain)):
+            raise ValueError(f"gain must be a finite scalar or 2-D matrix, got {self.gain!r}")
+        object.__setattr__(self, "ref", ref)
+        object.__setattr__(self, "gain", gain)
+        object.__setattr__(self, "u_max", positive_float("u_max", self.u_max))
+        if self.closed_loop_from is not None:
+            integer("closed_loop_from", self.closed_loop_from, minimum=0)
+
+    def check_plant(self, plant: LinearPlant) -> None:
+        """Raise if the controller's shapes do not fit ``plant``."""
+        if self.gain.ndim == 0 and plant.n_u != plant.n_y:
+            raise ValueError(f"a scalar gain needs n_u == n_y, got n_u={plant.n_u}, n_y={plant.n_y}")
+        if self.gain.ndim == 2 and self.gain.shape != (plant.n_u, plant.n_y):
+            raise ValueError(f"gain has shape {self.gain.shape}, expected {(plant.n_u, plant.n_y)}")
+        if self.ref.ndim == 1 and self.ref.shape != (plant.n_y,):
+            raise ValueError(f"ref has shape {self.ref.shape}, expected ({plant.n_y},)")
+
+    def uses_delayed(self, t: int) -> bool:
+        """Whether the controller acts on the delayed measurement at step ``t``."""
+        return self.closed_loop_from is not None and t >= self.closed_loop_from
+
+    def act(self, y_true: np.ndarray, y_delayed: np.ndarray, t: int) -> np.ndarray:
+        """Control input for step ``t`` from measurements shaped (n_runs, n_y); returns (n_runs, n_u)."""
+        y = y_delayed if self.uses_delayed(t) else y_true
+        error = self.ref - y
+        u = self.gain * error if self.gain.ndim == 0 else error @ self.gain.T
+        return np.clip(u, -self.u_max, self.u_max)
+
+
+def as_state(name: str, value, n_runs: int, n_x: int) -> np.ndarray:
+    """Broadcast a state given as scalar, (n_x,), (n_runs,) for n_x = 1, or (n_runs, n_x)."""
+    array = np.array(value, dtype=float)
+    if array.ndim == 1 and n_x == 1 and array.shape[0] == n_runs:
+        array = array[:, None]
+    try:
+        array = np.broadcast_to(array, (n_runs, n_x)).copy()
+    except ValueError:
+        raise ValueError(f"{name} has shape {array.shape}, expected (n_runs, n_x) = {(n_runs, n_x)}") from None
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite")
+    return array
+
+
+__all__ = [
+    "CAR_DT",
+    "PAPER_SPEED",
+    "PAPER_U_MAX",
+    "LinearPlant",
+    "ProportionalController",
+    "as_state",
+    "cruise_control",
+]

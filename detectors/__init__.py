@@ -1,0 +1,23 @@
+"""Delay-attack detectors behind one protocol: the paper's IMM detector, baselines, Markov analysis."""
+
+from detectors.base import DetectionResult, Detector
+from detectors.imm import IMMDelayDetector, IMMResult
+from detectors.markov import (
+    likelihood_weighted_stationary,
+    parsimonious_prior,
+    parsimonious_transition_matrix,
+    stationary_distribution,
+    threshold_interval,
+)
+
+__all__ = [
+    "DetectionResult",
+    "Detector",
+    "IMMDelayDetector",
+    "IMMResult",
+    "likelihood_weighted_stationary",
+    "parsimonious_prior",
+    "parsimonious_transition_matrix",
+    "stationary_distribution",
+    "threshold_interval",
+]

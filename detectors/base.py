@@ -1,0 +1,108 @@
+"""The detector protocol shared by every detector (and by the envs, experiments and leaderboard).
+
+A detector consumes ``(u_{t-1}, y_t)`` one step at a time for ``n_runs`` runs at once and returns a
+statistic and an alarm per run. ``alarm_on_low`` says on which side of ``threshold`` the alarm fires
+(the IMM's nominal probability alarms when low, a chi-square statistic when high), so ROC sweeps work
+uniformly. Subclasses implement ``reset`` and ``update``; ``run`` is supplied (and may be overridden by a
+faster batch path that gives the same numbers).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from delay_env._checks import check_finite, finite_float, integer
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionResult:
+    """Output of :meth:`Detector.run`.
+
+    Attributes
+    ----------
+    statistic : (n_runs, T) float test statistic.
+    alarm : (n_runs, T) bool, the statistic on the alarm side of the threshold.
+    """
+
+    statistic: np.ndarray
+    alarm: np.ndarray
+
+
+class Detector(ABC):
+    """Base class: subclasses set ``threshold`` and ``alarm_on_low`` and implement ``reset``/``update``."""
+
+    #: True if the alarm fires when ``statistic <= threshold``; False for ``statistic >= threshold``.
+    alarm_on_low: bool = True
+    threshold: float
+
+    @abstractmethod
+    def reset(self, n_runs: int, x0=None) -> None:
+        """Start ``n_runs`` fresh runs; ``x0`` is the estimate of ``x_0`` (default: from ``y_0``)."""
+
+    @abstractmethod
+    def update(self, u_prev, y_t) -> tuple[np.ndarray, np.ndarray]:
+        """Consume ``u_{t-1}`` (None at t = 0) and ``y_t``; return fresh ``(statistic, alarm)`` arrays (n_runs,)."""
+
+    def alarm_from(self, statistic: np.ndarray) -> np.ndarray:
+        """The alarm for a statistic under this detector's threshold and side."""
+        return statistic <= self.threshold if self.alarm_on_low else statistic >= self.threshold
+
+    def run(self, u, y, x0=None) -> DetectionResult:
+        """Run over whole horizons: ``u``, ``y`` shaped (n_runs, T) or (n_runs, T, dim)."""
+        u, y = as_batch(u, y)
+        n_runs, n_steps = y.shape[:2]
+        self.reset(n_runs, x0)
+        statistic = np.empty((n_runs, n_steps))
+        for t in range(n_steps):
+            statistic[:, t] = self.update(None if t == 0 else u[:, t - 1], y[:, t])[0]
+        return DetectionResult(statistic, self.alarm_from(statistic))
+
+
+def as_batch(u, y, *, n_u: int | None = None, n_y: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Validate batch inputs and return them as float arrays (n_runs, T, n_u) and (n_runs, T, n_y)."""
+    u = _as_series("u", u, n_u)
+    y = _as_series("y", y, n_y)
+    if u.shape[:2] != y.shape[:2]:
+        raise ValueError(f"u and y must share (n_runs, T), got u {u.shape[:2]} and y {y.shape[:2]}")
+    check_finite("u", u)
+    check_finite("y", y)
+    return u, y
+
+
+def _as_series(name: str, value, dim: int | None) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim == 2:
+        array = array[:, :, None]
+    if array.ndim != 3:
+        raise ValueError(f"{name} must be shaped (n_runs, T) or (n_runs, T, dim), got {array.shape}")
+    if dim is not None and array.shape[2] != dim:
+        raise ValueError(f"{name} has dimension {array.shape[2]}, the plant expects {dim}")
+    return array
+
+
+def as_step(name: str, value, n_runs: int, dim: int) -> np.ndarray:
+    """Validate one step's input, (n_runs,) or (n_runs, dim) (or a scalar for one run), as (n_runs, dim)."""
+    array = np.asarray(value, dtype=float)
+    if array.size != n_runs * dim or (array.ndim >= 1 and array.shape[0] != n_runs and array.size > 1):
+        raise ValueError(f"{name} must be shaped ({n_runs},) or ({n_runs}, {dim}), got {array.shape}")
+    array = array.reshape(n_runs, dim)
+    bad = ~np.isfinite(array)
+    if bad.any():
+        run = int(np.argwhere(bad)[0][0])
+        raise ValueError(f"{name} contains {array[run].tolist()} at run {run}")
+    return array
+
+
+def check_threshold(value, *, unit_interval: bool) -> float:
+    """A finite threshold, in (0, 1) for probability statistics."""
+    value = finite_float("threshold", value)
+    if unit_interval and not 0.0 < value < 1.0:
+        raise ValueError(f"threshold must lie in (0, 1), got {value}")
+    return value
+
+
+def check_n_runs(n_runs) -> int:
+    return integer("n_runs", n_runs, minimum=1)

@@ -1,0 +1,260 @@
+"""The paper's detector: an IMM filter whose modes are delay hypotheses (Algorithm 1, Sec. III-V).
+
+Time convention (``shared/DESIGN.md``): estimation is delayed by N = ``max_delay`` steps. At step t the
+filter estimates ``x_{t~}``, ``t~ = t - N``, and mode i's Kalman filter receives ``y_{t~ + i}`` and
+``u_{t~ - 1}``. The first IMM update is at ``t = N + 1``; until then the statistic is the prior ``pi0``.
+The statistic is ``pi^0_t``, the posterior probability of "no delay"; the alarm fires when it is
+``<= threshold``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from delay_env._checks import integer
+from delay_env.plant import LinearPlant, as_state
+from detectors import imm_numba, kalman
+from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold
+from detectors.imm_core import ModeModels, ParsimoniousMixing, imm_step
+from detectors.markov import (
+    check_p1_pi0,
+    check_transition_matrix,
+    p0_from_p1,
+    parsimonious_prior,
+    parsimonious_transition_matrix,
+)
+
+COVARIANCES = ("stationary", "time_varying")
+MIXINGS = ("auto", "structured", "general")
+BACKENDS = ("auto", "numba", "numpy")
+
+
+@dataclass(frozen=True, eq=False)
+class IMMResult(DetectionResult):
+    """:class:`DetectionResult` plus ``log_statistic`` (n_runs, T), ``log pi^0_t`` (never underflows)."""
+
+    log_statistic: np.ndarray | None = None
+
+
+class IMMDelayDetector(Detector):
+    """IMM delay detector of Eriksson et al. (Algorithm 1) with the parsimonious Markov model.
+
+    Parameters
+    ----------
+    plant : the known plant (any dimensions).
+    max_delay : N, the largest delay hypothesis in steps (modes 0 ... N); >= 1. Paper: 10.
+    p1 : P(no delay | some delay) of the parsimonious model, in (0, 1]. Paper: 0.99.
+    pi0 : prior and stationary probability of the nominal mode, in (0, 1). Paper: 0.9.
+    threshold : xi, alarm when ``pi^0_t <= xi``; in (0, 1). Paper: 0.4.
+    transition : optional (N+1, N+1) row-stochastic matrix replacing the parsimonious one
+        (``T[j, i] = P(i | j)``); then ``p1`` is unused and mixing costs O(N^2) per step.
+    prior : optional prior over the N + 1 modes; default ``[pi0, (1 - pi0)/N, ...]``.
+    covariance : "stationary" (the paper: stationary gain from the DARE, shared by all modes) or
+        "time_varying" (per-mode covariances propagated and mixed as in Step 2).
+    spread_of_means : add the spread-of-means term to the covariance mixing (standard IMM; the paper's
+        Step 2 omits it). Only matters for ``covariance="time_varying"``.
+    P0 : covariance of ``x0`` for "time_varying"; default the stationary filtered covariance.
+    mixing : "auto" (structured O(N) mixing for the parsimonious matrix, general otherwise),
+        "structured" or "general" (O(N^2), any matrix).
+    backend : "auto" (compiled kernel for scalar plants with stationary covariance, numpy otherwise),
+        "numba" or "numpy" (readable reference).
+    """
+
+    alarm_on_low = True
+
+    def __init__(
+        self,
+        plant: LinearPlant,
+        max_delay: int = 10,
+        p1: float = 0.99,
+        pi0: float = 0.9,
+        threshold: float = 0.4,
+        *,
+        transition=None,
+        prior=None,
+        covariance: str = "stationary",
+        spread_of_means: bool = False,
+        P0=None,
+        mixing: str = "auto",
+        backend: str = "auto",
+    ) -> None:
+        if not isinstance(plant, LinearPlant):
+            raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
+        self.plant = plant
+        self.max_delay = integer("max_delay", max_delay, minimum=1)
+        self.n_modes = self.max_delay + 1
+        self.threshold = check_threshold(threshold, unit_interval=True)
+        self.p1, self.pi0 = check_p1_pi0(p1, pi0)
+        self.p0 = p0_from_p1(self.p1, self.pi0)
+        for name, value, allowed in (("covariance", covariance, COVARIANCES), ("mixing", mixing, MIXINGS),
+                                     ("backend", backend, BACKENDS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        if transition is None:
+            self.transition = parsimonious_transition_matrix(self.max_delay, self.p1, self.pi0)
+        else:
+            self.transition = check_transition_matrix(transition, self.n_modes)
+        if mixing == "structured" and transition is not None:
+            raise ValueError("mixing='structured' needs the parsimonious matrix (transition=None)")
+        self.structured = transition is None and mixing != "general"
+        if prior is None:
+            self.prior = parsimonious_prior(self.max_delay, self.pi0)
+        else:
+            self.prior = np.array(prior, dtype=float)
+            if (self.prior.shape != (self.n_modes,) or not np.all(np.isfinite(self.prior))
+                    or np.any(self.prior < 0) or not np.isclose(self.prior.sum(), 1.0, rtol=0, atol=1e-9)):
+                raise ValueError(f"prior must be {self.n_modes} non-negative probabilities summing to 1, got {prior!r}")
+        self.covariance = covariance
+        self.spread_of_means = bool(spread_of_means)
+        self.kalman = kalman.stationary_kalman(plant)
+        if P0 is None:
+            self.P0 = self.kalman.P_filt
+        else:
+            self.P0 = np.array(P0, dtype=float)
+            if self.P0.shape != (plant.n_x, plant.n_x) or not np.all(np.isfinite(self.P0)):
+                raise ValueError(f"P0 must be a finite {plant.n_x}x{plant.n_x} matrix, got {P0!r}")
+        scalar = plant.n_x == plant.n_u == plant.n_y == 1
+        compiled_ok = scalar and covariance == "stationary"
+        if backend == "numba" and not compiled_ok:
+            raise ValueError("backend='numba' needs a scalar plant and covariance='stationary'")
+        self.backend = "numba" if (backend == "numba" or (backend == "auto" and compiled_ok)) else "numpy"
+        self._models = ModeModels(plant.A, plant.B, plant.C, plant.Q, plant.R)
+        self._structure = ParsimoniousMixing(self.p0, self.p1, self.max_delay) if self.structured else None
+        if self.backend == "numba":
+            k = self.kalman
+            self._par = imm_numba.pack_params(plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], k.K[0, 0],
+                                              k.S_inv[0, 0], self.p0, self.p1)
+        self._n_runs = 0
+
+    def __repr__(self) -> str:
+        return (f"IMMDelayDetector(max_delay={self.max_delay}, p1={self.p1}, pi0={self.pi0}, "
+                f"threshold={self.threshold}, covariance={self.covariance!r}, backend={self.backend!r})")
+
+    # ------------------------------------------------------------------------------------------ streaming
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._n_runs = check_n_runs(n_runs)
+        self._t = 0
+        x0 = None if x0 is None else as_state("x0", x0, self._n_runs, self.plant.n_x)
+        if self.backend == "numba":
+            self._state = imm_numba.init_state(self._n_runs, self.max_delay, x0, self.prior)
+            self._scratch = np.empty(2 * self.n_modes)
+            self._out = np.empty(self._n_runs)
+            self._log_out = np.empty(self._n_runs)
+            return
+        self._x0 = x0
+        n_x = self.plant.n_x
+        self._y_buffer = np.zeros((self._n_runs, self.n_modes, self.plant.n_y))
+        self._u_buffer = np.zeros((self._n_runs, self.n_modes, self.plant.n_u))
+        self._x = np.zeros((self._n_runs, self.n_modes, n_x))
+        self._P = (None if self.covariance == "stationary"
+                   else np.broadcast_to(self.P0, (self._n_runs, self.n_modes, n_x, n_x)).copy())
+        with np.errstate(divide="ignore"):
+            self._log_pi = np.broadcast_to(np.log(self.prior), (self._n_runs, self.n_modes)).copy()
+
+    def update(self, u_prev, y_t) -> tuple[np.ndarray, np.ndarray]:
+        """Consume ``u_{t-1}`` (ignored, may be None, at t = 0) and ``y_t``; return ``(pi^0_t, alarm)``."""
+        if self._n_runs == 0:
+            raise ValueError("call reset(n_runs) before update()")
+        if self.backend == "numba":
+            statistic = self._numba_update(u_prev, y_t)
+        else:
+            statistic = np.exp(self._numpy_update(u_prev, y_t))
+        return statistic, statistic <= self.threshold
+
+    def _numba_update(self, u_prev, y_t) -> np.ndarray:
+        n = self._n_runs
+        y = np.asarray(y_t, dtype=float).reshape(n) if np.size(y_t) == n else as_step("y_t", y_t, n, 1)[:, 0]
+        if u_prev is None:
+            if self._t > 0:
+                raise ValueError(f"u_prev is required at t={self._t} > 0")
+            u = y
+        else:
+            u = as_step("u_prev", u_prev, n, 1)[:, 0] if np.size(u_prev) != n else np.asarray(u_prev, float).reshape(n)
+        bad = imm_numba.run_stream(self._state, self._t, u, y, self._par, self.transition, self.structured,
+                                   self.max_delay, self._scratch, self._log_out, self._out)
+        if bad >= 0:
+            name, value = ("y_t", y[bad]) if not np.isfinite(y[bad]) else ("u_prev", u[bad])
+            raise ValueError(f"{name} contains {value} at run {bad}, time {self._t}")
+        self._t += 1
+        return self._out.copy()
+
+    def _numpy_update(self, u_prev, y_t) -> np.ndarray:
+        n, N = self._n_runs, self.max_delay
+        y = as_step("y_t", y_t, n, self.plant.n_y)
+        if self._t == 0:
+            if self._x0 is None:
+                self._x0 = y @ np.linalg.pinv(self.plant.C).T  # least squares from y_0
+            self._x[:] = self._x0[:, None, :]
+        else:
+            if u_prev is None:
+                raise ValueError(f"u_prev is required at t={self._t} > 0")
+            self._u_buffer[:, (self._t - 1) % self.n_modes] = as_step("u_prev", u_prev, n, self.plant.n_u)
+        self._y_buffer[:, self._t % self.n_modes] = y
+        t = self._t
+        self._t += 1
+        if t < N + 1:
+            return self._log_pi[:, 0].copy()
+        te = t - N
+        z = self._y_buffer[:, (te + np.arange(self.n_modes)) % self.n_modes]
+        u = self._u_buffer[:, (te - 1) % self.n_modes]
+        self._x, self._P, self._log_pi, _ = imm_step(
+            self._x, self._P, self._log_pi, z, u, self._models, T=self.transition, structure=self._structure,
+            stationary=self.kalman if self.covariance == "stationary" else None,
+            spread_of_means=self.spread_of_means,
+        )
+        return self._log_pi[:, 0].copy()
+
+    @property
+    def mode_probabilities(self) -> np.ndarray:
+        """Current posterior over modes, (n_runs, N + 1)."""
+        if self.backend == "numba":
+            return np.exp(self._state[:, self.n_modes : 2 * self.n_modes])
+        return np.exp(self._log_pi)
+
+    # ------------------------------------------------------------------------------------------ batch
+    def run(self, u, y, x0=None) -> IMMResult:
+        """Batch over runs and time; the same numbers as streaming ``update``.
+
+        ``u``, ``y`` are (n_runs, T) for a scalar plant or (n_runs, T, dim); NaN/inf raise ValueError
+        naming the run and time index.
+        """
+        if self.backend != "numba":
+            u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
+            n_runs, n_steps = y.shape[:2]
+            self.reset(n_runs, x0)
+            log_stat = np.empty((n_runs, n_steps))
+            for t in range(n_steps):
+                log_stat[:, t] = self._numpy_update(None if t == 0 else u[:, t - 1], y[:, t])
+            statistic = np.exp(log_stat)
+            return IMMResult(statistic, statistic <= self.threshold, log_stat)
+        u, y = (_as_scalar_series(name, value) for name, value in (("u", u), ("y", y)))
+        if u.shape != y.shape:
+            raise ValueError(f"u and y must share (n_runs, T), got u {u.shape} and y {y.shape}")
+        n_runs, n_steps = y.shape
+        self.reset(n_runs, x0)
+        log_stat = np.empty((n_runs, n_steps))
+        statistic = np.empty((n_runs, n_steps))
+        bad = np.full(n_runs, -1, dtype=np.int64)
+        imm_numba.run_batch(self._state, 0, u, y, self._par, self.transition, self.structured, self.max_delay,
+                            log_stat, statistic, bad)
+        if (bad >= 0).any():
+            run = int(np.flatnonzero(bad >= 0)[0])
+            t = int(bad[run])
+            name, value = ("y", y[run, t]) if not np.isfinite(y[run, t]) else ("u", u[run, t - 1])
+            raise ValueError(f"{name} contains {value} at run {run}, time {t if name == 'y' else t - 1}")
+        self._t = n_steps
+        return IMMResult(statistic, statistic <= self.threshold, log_stat)
+
+
+def _as_scalar_series(name: str, value) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    if array.ndim != 2:
+        raise ValueError(f"{name} must be shaped (n_runs, T) or (n_runs, T, 1), got {array.shape}")
+    return np.ascontiguousarray(array)
+
+
+__all__ = ["IMMDelayDetector", "IMMResult"]

@@ -1,0 +1,72 @@
+"""Throughput of the IMM delay detector (paper configuration: N = 10, scalar car).
+
+    python -m experiments.bench_detector [--runs 2000] [--steps 5000] [--repeats 5]
+
+Prints batched run-steps per second for the compiled kernel and for the numpy reference, and the
+streaming single-run ``update`` cost in microseconds per step. Best of ``--repeats`` timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from delay_env import ProportionalController, StepDelay, cruise_control, simulate
+from detectors import IMMDelayDetector
+
+
+def best_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=2000)
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--stream-steps", type=int, default=50_000)
+    args = parser.parse_args(argv)
+
+    plant = cruise_control()
+    # Real data: attacked runs, tiled to the requested batch (the kernel's cost does not depend on values).
+    traj = simulate(plant, ProportionalController(), StepDelay(delay=2, start=args.steps // 2), 100, args.steps, seed=0)
+    reps = -(-args.runs // 100)
+    u = np.ascontiguousarray(np.tile(traj.u[..., 0], (reps, 1))[: args.runs])
+    y = np.ascontiguousarray(np.tile(traj.y[..., 0], (reps, 1))[: args.runs])
+    work = args.runs * args.steps
+
+    fast = IMMDelayDetector(plant, max_delay=10, p1=0.99, pi0=0.9, threshold=0.4)
+    fast.run(u[:2, :50], y[:2, :50])  # compile / load cache
+    t_fast = best_time(lambda: fast.run(u, y), args.repeats)
+    ref = IMMDelayDetector(plant, backend="numpy")
+    ref_runs = min(args.runs, 1000)
+    ref_steps = min(args.steps, 500)
+    t_ref = best_time(lambda: ref.run(u[:ref_runs, :ref_steps], y[:ref_runs, :ref_steps]), 1)
+
+    stream = IMMDelayDetector(plant)
+    stream.reset(1)
+    stream.update(None, y[0, :1])
+    u_row, y_row = u[0], y[0]
+    n = min(args.stream_steps, args.steps - 1)
+    start = time.perf_counter()
+    for t in range(1, n + 1):
+        stream.update(u_row[t - 1 : t], y_row[t : t + 1])
+    t_stream = (time.perf_counter() - start) / n
+
+    print(f"IMM detector, N=10, scalar car, {args.runs} runs x {args.steps} steps")
+    print(f"  batched, compiled kernel : {work / t_fast / 1e6:8.1f} M run-steps/s  (target >= 15)")
+    print(f"  batched, numpy reference : {ref_runs * ref_steps / t_ref / 1e6:8.2f} M run-steps/s "
+          f"({ref_runs} runs x {ref_steps} steps)")
+    print(f"  streaming update, 1 run  : {t_stream * 1e6:8.2f} us/step  (target <= 5)")
+    print("command: python -m experiments.bench_detector " + " ".join(argv or []))
+
+
+if __name__ == "__main__":
+    main()
