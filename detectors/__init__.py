@@ -1,6 +1,7 @@
 """Delay-attack detectors behind one protocol: the paper's IMM detector, baselines, Markov analysis."""
 
 from detectors.base import DetectionResult, Detector
+from detectors.baselines import ChiSquareDetector, CUSUMDetector, MultipleHypothesisDetector, ShiryaevDelayDetector
 from detectors.imm import IMMDelayDetector, IMMResult
 from detectors.markov import (
     likelihood_weighted_stationary,
@@ -11,6 +12,10 @@ from detectors.markov import (
 )
 
 __all__ = [
+    "CUSUMDetector",
+    "ChiSquareDetector",
+    "MultipleHypothesisDetector",
+    "ShiryaevDelayDetector",
     "DetectionResult",
     "Detector",
     "IMMDelayDetector",

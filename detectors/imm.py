@@ -17,7 +17,9 @@ from delay_env._checks import integer
 from delay_env.plant import LinearPlant, as_state
 from detectors import imm_numba, kalman
 from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold
+from detectors.buffer import DelayBuffer
 from detectors.imm_core import ModeModels, ParsimoniousMixing, imm_step
+from detectors.kalman import least_squares_state
 from detectors.markov import (
     check_p1_pi0,
     check_transition_matrix,
@@ -145,8 +147,7 @@ class IMMDelayDetector(Detector):
             return
         self._x0 = x0
         n_x = self.plant.n_x
-        self._y_buffer = np.zeros((self._n_runs, self.n_modes, self.plant.n_y))
-        self._u_buffer = np.zeros((self._n_runs, self.n_modes, self.plant.n_u))
+        self._buffer = DelayBuffer(self._n_runs, self.max_delay, self.plant.n_u, self.plant.n_y)
         self._x = np.zeros((self._n_runs, self.n_modes, n_x))
         self._P = (None if self.covariance == "stationary"
                    else np.broadcast_to(self.P0, (self._n_runs, self.n_modes, n_x, n_x)).copy())
@@ -181,29 +182,19 @@ class IMMDelayDetector(Detector):
         return self._out.copy()
 
     def _numpy_update(self, u_prev, y_t) -> np.ndarray:
-        n, N = self._n_runs, self.max_delay
-        y = as_step("y_t", y_t, n, self.plant.n_y)
-        if self._t == 0:
+        routed = self._buffer.push(u_prev, y_t)
+        if self._buffer.t == 1:
             if self._x0 is None:
-                self._x0 = y @ np.linalg.pinv(self.plant.C).T  # least squares from y_0
+                self._x0 = least_squares_state(self.plant, self._buffer.first_y)
             self._x[:] = self._x0[:, None, :]
-        else:
-            if u_prev is None:
-                raise ValueError(f"u_prev is required at t={self._t} > 0")
-            self._u_buffer[:, (self._t - 1) % self.n_modes] = as_step("u_prev", u_prev, n, self.plant.n_u)
-        self._y_buffer[:, self._t % self.n_modes] = y
-        t = self._t
-        self._t += 1
-        if t < N + 1:
-            return self._log_pi[:, 0].copy()
-        te = t - N
-        z = self._y_buffer[:, (te + np.arange(self.n_modes)) % self.n_modes]
-        u = self._u_buffer[:, (te - 1) % self.n_modes]
-        self._x, self._P, self._log_pi, _ = imm_step(
-            self._x, self._P, self._log_pi, z, u, self._models, T=self.transition, structure=self._structure,
-            stationary=self.kalman if self.covariance == "stationary" else None,
-            spread_of_means=self.spread_of_means,
-        )
+        if routed is not None:
+            z, u = routed
+            self._x, self._P, self._log_pi, _ = imm_step(
+                self._x, self._P, self._log_pi, z, u, self._models, T=self.transition, structure=self._structure,
+                stationary=self.kalman if self.covariance == "stationary" else None,
+                spread_of_means=self.spread_of_means,
+            )
+        self._t = self._buffer.t
         return self._log_pi[:, 0].copy()
 
     @property

@@ -52,6 +52,11 @@ def stationary_kalman(plant: LinearPlant) -> StationaryKalman:
     return StationaryKalman(P, 0.5 * (P_filt + P_filt.T), S, K, S_inv, float(logdet))
 
 
+def least_squares_state(plant: LinearPlant, y0: np.ndarray) -> np.ndarray:
+    """Default estimate of ``x_0`` from ``y_0`` (n_runs, n_y): least squares ``pinv(C) y_0``."""
+    return y0 @ np.linalg.pinv(plant.C).T
+
+
 def predict(x: np.ndarray, P: np.ndarray | None, A, B, u: np.ndarray, Q) -> tuple[np.ndarray, np.ndarray | None]:
     """Time update ``x+ = A x + B u``, ``P+ = A P A^T + Q`` (``P=None`` skips the covariance)."""
     x_pred = _mv(A, x) + _mv(B, u)

@@ -1,0 +1,254 @@
+"""Baseline delay-attack detectors behind the same protocol as the IMM detector.
+
+- :class:`ChiSquareDetector` -- windowed chi-square test of the nominal Kalman innovations
+  (Mehra & Peschon, Automatica 7(5), 1971; Brumback & Srinath, IEEE TAC 32(6), 1987).
+- :class:`CUSUMDetector` -- Page's CUSUM on the normalised innovation squared (Page, Biometrika 41, 1954;
+  as an attack detector: Murguia & Ruths, "CUSUM and chi-squared attack detection of compromised
+  sensors", IEEE CCA 2016).
+- :class:`MultipleHypothesisDetector` -- a bank of N + 1 delay-hypothesis Kalman filters, no mixing and no
+  Markov transitions, posterior from accumulated likelihoods: the hypothesis-testing approach the paper
+  compares against (Korkmaz et al., 2017).
+- :class:`ShiryaevDelayDetector` -- Bayesian quickest detection of a persistent change from "no delay" to
+  "some delay" with a geometric prior on the onset (Shiryaev, Theory Probab. Appl. 8(1), 1963; Veeravalli
+  & Banerjee, "Quickest change detection", 2014): the optimal rule that the paper's posterior threshold
+  approximates.
+
+All use the plant's stationary Kalman gain (scipy DARE), like the IMM detector.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.stats
+from scipy.special import logsumexp
+
+from delay_env._checks import finite_float, integer, positive_float, probability
+from delay_env.plant import LinearPlant, as_state
+from detectors import kalman
+from detectors.base import Detector, as_step, check_n_runs, check_threshold
+from detectors.buffer import DelayBuffer
+
+
+def _check_plant(plant) -> LinearPlant:
+    if not isinstance(plant, LinearPlant):
+        raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
+    return plant
+
+
+class _NominalInnovations:
+    """Stationary Kalman filter on the received measurements; yields the normalised innovation squared.
+
+    At t = 0 the filter is initialised (``x0`` or least squares from ``y_0``) and the NIS is 0.
+    """
+
+    def __init__(self, plant: LinearPlant) -> None:
+        self.plant = plant
+        self.kf = kalman.stationary_kalman(plant)
+
+    def reset(self, n_runs: int, x0) -> None:
+        self.n_runs = check_n_runs(n_runs)
+        self.x = None if x0 is None else as_state("x0", x0, n_runs, self.plant.n_x)
+        self.t = 0
+
+    def nis(self, u_prev, y_t) -> np.ndarray:
+        p = self.plant
+        y = as_step("y_t", y_t, self.n_runs, p.n_y)
+        if self.t == 0:
+            if self.x is None:
+                self.x = kalman.least_squares_state(p, y)
+            self.t = 1
+            return np.zeros(self.n_runs)
+        if u_prev is None:
+            raise ValueError(f"u_prev is required at t={self.t} > 0")
+        u = as_step("u_prev", u_prev, self.n_runs, p.n_u)
+        x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u, p.Q)
+        e = kalman.innovation(x_pred, y, p.C)
+        self.x = x_pred + e @ self.kf.K.T
+        self.t += 1
+        return np.einsum("ri,ij,rj->r", e, self.kf.S_inv, e)
+
+
+class ChiSquareDetector(Detector):
+    """Windowed chi-square detector: alarm when the sum of the last ``window`` NIS values is large.
+
+    Under no attack the statistic is chi-square with ``window * n_y`` degrees of freedom (once the window
+    is full); a delay makes the nominal filter's innovations too large.
+
+    Parameters
+    ----------
+    plant : the known plant.
+    window : number of steps summed, >= 1.
+    threshold : alarm when the statistic >= threshold; default the chi-square quantile at
+        ``1 - false_alarm_rate``.
+    false_alarm_rate : per-step false-alarm rate that sets the default threshold, in (0, 1).
+    """
+
+    alarm_on_low = False
+
+    def __init__(self, plant: LinearPlant, window: int = 10, threshold: float | None = None,
+                 false_alarm_rate: float = 1e-3) -> None:
+        self.plant = _check_plant(plant)
+        self.window = integer("window", window, minimum=1)
+        self.false_alarm_rate = probability("false_alarm_rate", false_alarm_rate, low_open=True, high_open=True)
+        if threshold is None:
+            threshold = float(scipy.stats.chi2.isf(self.false_alarm_rate, self.window * plant.n_y))
+        self.threshold = check_threshold(threshold, unit_interval=False)
+        self._filter = _NominalInnovations(plant)
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._filter.reset(n_runs, x0)
+        self._history = np.zeros((n_runs, self.window))
+        self._sum = np.zeros(n_runs)
+
+    def update(self, u_prev, y_t):
+        slot = self._filter.t % self.window
+        nis = self._filter.nis(u_prev, y_t)
+        self._history[:, slot] = nis
+        statistic = self._history.sum(axis=1)  # summed afresh: no drift of a running sum
+        return statistic, statistic >= self.threshold
+
+
+class CUSUMDetector(Detector):
+    """CUSUM on the NIS: ``g_t = max(0, g_{t-1} + NIS_t - n_y - drift)``; alarm when ``g_t >= threshold``.
+
+    Parameters
+    ----------
+    plant : the known plant.
+    drift : allowance subtracted per step beyond the NIS mean ``n_y``, >= 0 (trades delay for false alarms).
+    threshold : alarm level, > 0.
+    """
+
+    alarm_on_low = False
+
+    def __init__(self, plant: LinearPlant, drift: float = 1.0, threshold: float = 15.0) -> None:
+        self.plant = _check_plant(plant)
+        self.drift = finite_float("drift", drift)
+        if self.drift < 0:
+            raise ValueError(f"drift must be >= 0, got {drift}")
+        self.threshold = positive_float("threshold", threshold)
+        self._filter = _NominalInnovations(plant)
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._filter.reset(n_runs, x0)
+        self._g = np.zeros(n_runs)
+
+    def update(self, u_prev, y_t):
+        first = self._filter.t == 0
+        nis = self._filter.nis(u_prev, y_t)
+        if not first:
+            self._g = np.maximum(0.0, self._g + nis - self.plant.n_y - self.drift)
+        statistic = self._g.copy()
+        return statistic, statistic >= self.threshold
+
+
+class _HypothesisBank:
+    """N + 1 independent stationary Kalman filters, filter i fed ``y_{t~ + i}`` (no mixing)."""
+
+    def __init__(self, plant: LinearPlant, max_delay: int) -> None:
+        self.plant, self.max_delay = plant, max_delay
+        self.kf = kalman.stationary_kalman(plant)
+
+    def reset(self, n_runs: int, x0) -> None:
+        p = self.plant
+        self.n_runs = check_n_runs(n_runs)
+        self.buffer = DelayBuffer(n_runs, self.max_delay, p.n_u, p.n_y)
+        self.x0 = None if x0 is None else as_state("x0", x0, n_runs, p.n_x)
+        self.x = np.zeros((n_runs, self.max_delay + 1, p.n_x))
+
+    def loglik(self, u_prev, y_t) -> np.ndarray | None:
+        """Per-hypothesis predictive log-likelihoods (n_runs, N + 1), or None while the buffer fills."""
+        p = self.plant
+        routed = self.buffer.push(u_prev, y_t)
+        if self.buffer.t == 1:
+            self.x[:] = (kalman.least_squares_state(p, self.buffer.first_y) if self.x0 is None else self.x0)[:, None]
+        if routed is None:
+            return None
+        z, u = routed
+        x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u[:, None, :], p.Q)
+        e = kalman.innovation(x_pred, z, p.C)
+        self.x = x_pred + np.einsum("ij,rmj->rmi", self.kf.K, e)
+        return kalman.gaussian_loglik(e, self.kf.S_inv, self.kf.log_det_2pi_S)
+
+
+class MultipleHypothesisDetector(Detector):
+    """Bank of delay hypotheses 0 ... N tested by accumulated likelihoods; statistic P(no delay | data).
+
+    ``log P(i | data) = log prior_i + sum_k lambda^(t-k) loglik_i(k)`` (normalised), with forgetting factor
+    ``lambda`` (1 = plain accumulation: once the no-delay hypothesis has piled up evidence, an attack takes
+    long to overturn it -- the weakness the paper points out).
+
+    Parameters
+    ----------
+    plant : the known plant.
+    max_delay : N, largest delay hypothesis, >= 1.
+    pi0 : prior probability of no delay, in (0, 1); the rest is spread uniformly.
+    threshold : alarm when P(no delay) <= threshold, in (0, 1).
+    forgetting : lambda in (0, 1].
+    """
+
+    alarm_on_low = True
+
+    def __init__(self, plant: LinearPlant, max_delay: int = 10, pi0: float = 0.9, threshold: float = 0.4,
+                 forgetting: float = 1.0) -> None:
+        self.plant = _check_plant(plant)
+        self.max_delay = integer("max_delay", max_delay, minimum=1)
+        self.pi0 = probability("pi0", pi0, low_open=True, high_open=True)
+        self.threshold = check_threshold(threshold, unit_interval=True)
+        self.forgetting = probability("forgetting", forgetting, low_open=True)
+        self._log_prior = np.log(np.concatenate([[self.pi0], np.full(self.max_delay, (1 - self.pi0) / self.max_delay)]))
+        self._bank = _HypothesisBank(plant, self.max_delay)
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._bank.reset(n_runs, x0)
+        self._evidence = np.zeros((n_runs, self.max_delay + 1))
+
+    def update(self, u_prev, y_t):
+        loglik = self._bank.loglik(u_prev, y_t)
+        if loglik is not None:
+            self._evidence = self.forgetting * self._evidence + loglik
+        log_post = self._log_prior + self._evidence
+        statistic = np.exp(log_post[:, 0] - logsumexp(log_post, axis=1))
+        return statistic, statistic <= self.threshold
+
+
+class ShiryaevDelayDetector(Detector):
+    """Shiryaev's Bayesian quickest detection of "no delay" -> "some delay"; statistic P(no change | data).
+
+    The onset has a geometric prior with per-step hazard ``rho``. With odds ``o_t`` of "the change has
+    happened": ``o_t = (o_{t-1} + rho) / (1 - rho) * Lambda_t``, where ``Lambda_t`` is the predictive
+    likelihood ratio of "some delay" (a mixture over delays 1 ... N, weighted by their running posterior
+    among the delayed hypotheses) to "no delay". Computed in log space. Approximation (documented): the
+    delayed hypotheses' filters run from the start rather than from the unknown onset.
+
+    Parameters
+    ----------
+    plant : the known plant.
+    max_delay : N, largest delay hypothesis, >= 1.
+    rho : geometric onset hazard per step, in (0, 1) (e.g. 1 / expected onset step).
+    threshold : alarm when P(no change) <= threshold, in (0, 1).
+    """
+
+    alarm_on_low = True
+
+    def __init__(self, plant: LinearPlant, max_delay: int = 10, rho: float = 1e-3, threshold: float = 0.4) -> None:
+        self.plant = _check_plant(plant)
+        self.max_delay = integer("max_delay", max_delay, minimum=1)
+        self.rho = probability("rho", rho, low_open=True, high_open=True)
+        self.threshold = check_threshold(threshold, unit_interval=True)
+        self._bank = _HypothesisBank(plant, self.max_delay)
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._bank.reset(n_runs, x0)
+        self._log_odds = np.full(n_runs, -np.inf)  # P(change before the start) = 0
+        self._log_w = np.full((n_runs, self.max_delay), -np.log(self.max_delay))
+
+    def update(self, u_prev, y_t):
+        loglik = self._bank.loglik(u_prev, y_t)
+        if loglik is not None:
+            joint = self._log_w + loglik[:, 1:]
+            log_ratio = logsumexp(joint, axis=1) - loglik[:, 0]  # log Lambda_t
+            prior_odds = np.logaddexp(self._log_odds, np.log(self.rho)) - np.log1p(-self.rho)
+            self._log_odds = prior_odds + log_ratio
+            self._log_w = joint - logsumexp(joint, axis=1, keepdims=True)
+        statistic = np.exp(-np.logaddexp(0.0, self._log_odds))  # 1 / (1 + odds)
+        return statistic, statistic <= self.threshold

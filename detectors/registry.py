@@ -1,0 +1,69 @@
+"""Detector registry: built-ins by name, any user detector by import path ``package.module:Class``.
+
+A detector is any object with ``reset(n_runs, x0=None)``, ``update(u_prev, y_t) -> (statistic, alarm)``
+and a ``threshold`` attribute. Objects that do not derive from :class:`detectors.Detector` are wrapped so
+that they get ``run()`` (and ``alarm_on_low``, default True) from the base class.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from detectors.base import Detector
+from detectors.baselines import ChiSquareDetector, CUSUMDetector, MultipleHypothesisDetector, ShiryaevDelayDetector
+from detectors.imm import IMMDelayDetector
+
+BUILTIN = {
+    "imm": IMMDelayDetector,
+    "chi2": ChiSquareDetector,
+    "cusum": CUSUMDetector,
+    "mht": MultipleHypothesisDetector,
+    "shiryaev": ShiryaevDelayDetector,
+}
+
+
+class ProtocolAdapter(Detector):
+    """Gives a duck-typed detector the base class's ``run`` and ``alarm_from``."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.alarm_on_low = bool(getattr(inner, "alarm_on_low", True))
+
+    @property
+    def threshold(self) -> float:
+        return self.inner.threshold
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self.inner.reset(n_runs, x0)
+
+    def update(self, u_prev, y_t):
+        return self.inner.update(u_prev, y_t)
+
+    def __repr__(self) -> str:
+        return f"ProtocolAdapter({self.inner!r})"
+
+
+def load_detector(spec: str, **kwargs) -> Detector:
+    """Build a detector from a built-in name (``imm``, ``chi2``, ``cusum``, ``mht``, ``shiryaev``) or an
+    import path ``package.module:Class``; ``kwargs`` go to its constructor (e.g. ``plant=``, ``threshold=``).
+    """
+    if not isinstance(spec, str) or not spec:
+        raise ValueError(f"spec must be a detector name or 'package.module:Class', got {spec!r}")
+    if spec in BUILTIN:
+        factory = BUILTIN[spec]
+    elif ":" in spec:
+        module_name, _, attr = spec.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as err:
+            raise ValueError(f"cannot import module {module_name!r} of detector spec {spec!r}: {err}") from None
+        factory = getattr(module, attr, None)
+        if factory is None:
+            raise ValueError(f"module {module_name!r} has no attribute {attr!r} (detector spec {spec!r})")
+    else:
+        raise ValueError(f"unknown detector {spec!r}; built-ins: {sorted(BUILTIN)}, or give 'package.module:Class'")
+    detector = factory(**kwargs)
+    missing = [name for name in ("reset", "update", "threshold") if not hasattr(detector, name)]
+    if missing:
+        raise ValueError(f"detector {spec!r} lacks {missing} of the detector protocol")
+    return detector if isinstance(detector, Detector) else ProtocolAdapter(detector)
