@@ -123,18 +123,35 @@ class NoAttack(DelaySchedule):
         return 0
 
 
-# --------------------------------------------------------------------------------------------- step
-class _StepProcess(DelayProcess):
-    def __init__(self, onset, n_steps, delay):
+# --------------------------------------------------------------------------------------------- closed form
+class _ClosedFormProcess(DelayProcess):
+    """Process of a deterministic schedule: the delay is a function of the steps since the onset."""
+
+    def __init__(self, onset, n_steps, schedule):
         super().__init__(onset, n_steps)
-        self.delay = delay
+        self.schedule = schedule
 
     def _window(self, t):
-        return np.where(self._since_onset(t) >= 0, self.delay, 0).astype(np.int64)
+        since = self._since_onset(t)
+        return np.where(since >= 0, self.schedule._delay_since(np.maximum(since, 0)), 0).astype(np.int64)
 
 
+class _ClosedFormSchedule(DelaySchedule):
+    """A schedule with a (possibly random) onset and ``delta = f(t - t*)`` after it."""
+
+    start: Onset
+
+    def process(self, rngs, n_steps):
+        return _ClosedFormProcess(_draw_onsets(rngs, _check_onset(self.start), n_steps), n_steps, self)
+
+    @abstractmethod
+    def _delay_since(self, since: np.ndarray) -> np.ndarray:
+        """Delay at ``since = t - t* >= 0`` steps after the onset."""
+
+
+# --------------------------------------------------------------------------------------------- step
 @dataclass(frozen=True)
-class StepDelay(DelaySchedule):
+class StepDelay(_ClosedFormSchedule):
     """The paper's attack (Sec. VI): a fixed delay of ``delay`` steps from the onset on.
 
     Parameters
@@ -150,28 +167,16 @@ class StepDelay(DelaySchedule):
         _check_delay("delay", self.delay)
         _check_onset(self.start)
 
-    def process(self, rngs, n_steps):
-        return _StepProcess(_draw_onsets(rngs, _check_onset(self.start), n_steps), n_steps, self.delay)
+    def _delay_since(self, since):
+        return np.full(since.shape, self.delay)
 
     def max_delay(self, n_steps):
         return self.delay
 
 
 # --------------------------------------------------------------------------------------------- ramp
-class _RampProcess(DelayProcess):
-    def __init__(self, onset, n_steps, schedule):
-        super().__init__(onset, n_steps)
-        self.schedule = schedule
-
-    def _window(self, t):
-        s = self.schedule
-        since = self._since_onset(t)
-        ramp = np.minimum(s.final, s.initial + np.maximum(since, 0) // s.steps_per_increment)
-        return np.where(since >= 0, ramp, 0).astype(np.int64)
-
-
 @dataclass(frozen=True)
-class RampDelay(DelaySchedule):
+class RampDelay(_ClosedFormSchedule):
     """A slowly increasing delay: ``initial`` steps at the onset, one more every ``steps_per_increment``
     steps, up to ``final``. Models an adversary creeping up on the detector (Sec. II, "slowly increasing").
 
@@ -194,8 +199,8 @@ class RampDelay(DelaySchedule):
         integer("steps_per_increment", self.steps_per_increment, minimum=1)
         _check_onset(self.start)
 
-    def process(self, rngs, n_steps):
-        return _RampProcess(_draw_onsets(rngs, _check_onset(self.start), n_steps), n_steps, self)
+    def _delay_since(self, since):
+        return np.minimum(self.final, self.initial + since // self.steps_per_increment)
 
     def max_delay(self, n_steps):
         return self.final
@@ -260,20 +265,8 @@ class RandomDelay(DelaySchedule):
 
 
 # --------------------------------------------------------------------------------------------- intermittent
-class _IntermittentProcess(DelayProcess):
-    def __init__(self, onset, n_steps, schedule):
-        super().__init__(onset, n_steps)
-        self.schedule = schedule
-
-    def _window(self, t):
-        s = self.schedule
-        since = self._since_onset(t)
-        burst = (np.maximum(since, 0) % (s.on_steps + s.off_steps)) < s.on_steps
-        return np.where(since >= 0, np.where(burst, s.delay, s.base_delay), 0).astype(np.int64)
-
-
 @dataclass(frozen=True)
-class IntermittentDelay(DelaySchedule):
+class IntermittentDelay(_ClosedFormSchedule):
     """On/off bursts: ``delay`` steps for ``on_steps``, then ``base_delay`` steps for ``off_steps``, repeated.
 
     Models an adversary who injects large delays only in short bursts. ``base_delay`` >= 1 keeps the
@@ -301,26 +294,17 @@ class IntermittentDelay(DelaySchedule):
         integer("off_steps", self.off_steps, minimum=1)
         _check_onset(self.start)
 
-    def process(self, rngs, n_steps):
-        return _IntermittentProcess(_draw_onsets(rngs, _check_onset(self.start), n_steps), n_steps, self)
+    def _delay_since(self, since):
+        burst = since % (self.on_steps + self.off_steps) < self.on_steps
+        return np.where(burst, self.delay, self.base_delay)
 
     def max_delay(self, n_steps):
         return max(self.delay, self.base_delay)
 
 
 # --------------------------------------------------------------------------------------------- replay
-class _ReplayProcess(DelayProcess):
-    def __init__(self, onset, n_steps, window):
-        super().__init__(onset, n_steps)
-        self.window = window
-
-    def _window(self, t):
-        since = self._since_onset(t)
-        return np.where(since >= 0, self.window * (1 + np.maximum(since, 0) // self.window), 0).astype(np.int64)
-
-
 @dataclass(frozen=True)
-class ReplayAttack(DelaySchedule):
+class ReplayAttack(_ClosedFormSchedule):
     """Replay attack: record the last ``window`` measurements before the onset, then replay them in a loop.
 
     As a delay, ``y_t = y_true[t* - window + (t - t*) mod window]``, i.e. ``delta_t = window (1 + floor((t -
@@ -343,8 +327,8 @@ class ReplayAttack(DelaySchedule):
         if low < self.window:
             raise ValueError(f"start must be >= window={self.window} so a window can be recorded, got {self.start!r}")
 
-    def process(self, rngs, n_steps):
-        return _ReplayProcess(_draw_onsets(rngs, _check_onset(self.start), n_steps), n_steps, self.window)
+    def _delay_since(self, since):
+        return self.window * (1 + since // self.window)
 
     def max_delay(self, n_steps):
         low, _ = _check_onset(self.start)

@@ -186,3 +186,13 @@ def test_bad_inputs_name_run_and_time(backend):
         det.update(np.array([0.0, np.nan, 0.0]), np.zeros(3))
     with pytest.raises(ValueError, match="y_t"):
         det.update(np.zeros(3), np.zeros(4))
+
+
+def test_inputs_that_do_not_match_the_plant_raise():
+    plant_2u = LinearPlant(A=np.eye(2), B=np.eye(2), C=np.eye(2), Q=np.eye(2), R=np.eye(2))
+    with pytest.raises(ValueError, match="y has dimension 1, the plant expects 2"):
+        IMMDelayDetector(plant_2u).run(np.zeros((2, 30, 2)), np.zeros((2, 30, 1)))
+    with pytest.raises(ValueError, match="u must be shaped"):
+        IMMDelayDetector(PLANT).run(np.zeros((2, 30, 2)), np.zeros((2, 30, 2)))
+    with pytest.raises(ValueError, match="x0"):
+        IMMDelayDetector(PLANT).run(np.zeros((2, 30)), np.zeros((2, 30)), x0=np.zeros(3))
