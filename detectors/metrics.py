@@ -1,0 +1,122 @@
+"""Detection metrics of Sec. II-B: detection time, ADD (Def. 2), PFA (Def. 3), with Monte Carlo errors.
+
+Conventions: ``tau`` is the first alarm step of a run; a run without alarm in the horizon is *censored*
+(``tau = n_steps``, flagged, counted and reported -- never dropped). ``onset`` is ``t*`` per run
+(``n_steps`` if never attacked). Times in seconds are steps times ``dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.stats
+
+from delay_env._checks import positive_float, probability
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (``(nan, nan)`` when ``n == 0``)."""
+    confidence = probability("confidence", confidence, low_open=True, high_open=True)
+    if n == 0:
+        return float("nan"), float("nan")
+    z = float(scipy.stats.norm.isf((1 - confidence) / 2))
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)  # exact end points (no rounding residue)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return float(low), float(high)
+
+
+def first_alarm(alarm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(tau, censored)`` per run from a (n_runs, n_steps) bool alarm array."""
+    alarm = np.asarray(alarm)
+    if alarm.ndim != 2 or alarm.dtype != bool:
+        raise ValueError(f"alarm must be a (n_runs, n_steps) bool array, got {alarm.dtype} {alarm.shape}")
+    fired = alarm.any(axis=1)
+    tau = np.where(fired, alarm.argmax(axis=1), alarm.shape[1])
+    return tau, ~fired
+
+
+def _mean_se(values: np.ndarray) -> tuple[float, float]:
+    if values.size == 0:
+        return float("nan"), float("nan")
+    se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
+    return float(values.mean()), se
+
+
+@dataclass(frozen=True)
+class DetectionMetrics:
+    """Summary of one detector on one scenario (all times in seconds).
+
+    Attributes
+    ----------
+    n_runs, n_attacked : runs, and runs with an onset inside the horizon.
+    pfa, pfa_low, pfa_high : Def. 3 per episode, ``P(tau < t*)``, with its Wilson 95 % interval.
+    add, add_se : Def. 2, ``E[max(0, tau - t*)]`` over attacked runs that alarmed (false alarms count 0).
+    conditional_add, conditional_add_se : ``E[tau - t* | tau >= t*]``, the delay of true detections.
+    n_censored : attacked runs with no alarm in the horizon (excluded from ADD, reported here).
+    detection_rate : share of attacked runs with an alarm at or after the onset within the horizon.
+    false_alarm_rate_per_step : share of pre-onset steps whose alarm is on (every alarm step counts).
+    arl_per_step : ``dt / false_alarm_rate_per_step``, mean time between false alarms (the per-step
+        reading of the paper's ``ARL = 1/PFA * steps/s``).
+    arl_per_episode : ``dt / pfa``, the literal formula with the per-episode PFA.
+    """
+
+    n_runs: int
+    n_attacked: int
+    pfa: float
+    pfa_low: float
+    pfa_high: float
+    add: float
+    add_se: float
+    conditional_add: float
+    conditional_add_se: float
+    n_censored: int
+    detection_rate: float
+    false_alarm_rate_per_step: float
+    arl_per_step: float
+    arl_per_episode: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float) -> DetectionMetrics:
+    """Metrics of an alarm array (n_runs, n_steps) against the onsets (n_runs,), steps of ``dt`` seconds."""
+    dt = positive_float("dt", dt)
+    tau, censored = first_alarm(alarm)
+    n_runs, n_steps = alarm.shape
+    onset = np.asarray(onset)
+    if onset.shape != (n_runs,) or not np.issubdtype(onset.dtype, np.integer) or onset.min(initial=0) < 0:
+        raise ValueError(f"onset must be ({n_runs},) non-negative integers, got {onset.dtype} {onset.shape}")
+    false = tau < onset
+    attacked = onset < n_steps
+    uncensored = attacked & ~censored
+    delay = np.maximum(0, tau - onset) * dt
+    add, add_se = _mean_se(delay[uncensored])
+    true_detection = attacked & ~false & ~censored
+    cond, cond_se = _mean_se(((tau - onset) * dt)[true_detection])
+    before = np.arange(n_steps)[None, :] < onset[:, None]
+    pre_steps = int(before.sum())
+    rate = float(alarm[before].sum() / pre_steps) if pre_steps else float("nan")
+    pfa = float(false.mean())
+    low, high = wilson_interval(int(false.sum()), n_runs)
+    n_attacked = int(attacked.sum())
+    return DetectionMetrics(
+        n_runs=n_runs,
+        n_attacked=n_attacked,
+        pfa=pfa,
+        pfa_low=low,
+        pfa_high=high,
+        add=add,
+        add_se=add_se,
+        conditional_add=cond,
+        conditional_add_se=cond_se,
+        n_censored=int((attacked & censored).sum()),
+        detection_rate=float(true_detection.sum() / n_attacked) if n_attacked else float("nan"),
+        false_alarm_rate_per_step=rate,
+        arl_per_step=dt / rate if rate > 0 else float("inf"),
+        arl_per_episode=dt / pfa if pfa > 0 else float("inf"),
+    )
