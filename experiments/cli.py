@@ -8,6 +8,7 @@ import importlib
 COMMANDS = {
     "demo": ("experiments.demo", "simulate clean and attacked runs and summarise the IMM detector"),
     "bench-detector": ("experiments.bench_detector", "IMM detector throughput benchmark"),
+    "table1": ("experiments.table1", "paper Table I (literal reading of Sec. VI)"),
 }
 
 
