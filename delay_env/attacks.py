@@ -133,7 +133,10 @@ class _ClosedFormProcess(DelayProcess):
 
     def _window(self, t):
         since = self._since_onset(t)
-        return np.where(since >= 0, self.schedule._delay_since(np.maximum(since, 0)), 0).astype(np.int64)
+        attacked = since >= 0
+        np.maximum(since, 0, out=since)
+        delay = np.asarray(self.schedule._delay_since(since), dtype=np.int64)
+        return np.where(attacked, delay, 0)
 
 
 class _ClosedFormSchedule(DelaySchedule):
@@ -168,7 +171,7 @@ class StepDelay(_ClosedFormSchedule):
         _check_onset(self.start)
 
     def _delay_since(self, since):
-        return np.full(since.shape, self.delay)
+        return self.delay
 
     def max_delay(self, n_steps):
         return self.delay

@@ -66,22 +66,38 @@ class DelayChannel:
 
     def push(self, y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
         """Store ``y_true`` (n_runs, n_y) for step ``t`` and return the delayed measurement for step ``t``."""
-        delay = _check_delay_array(delay, (self.n_runs,))
-        y_true = np.asarray(y_true, dtype=float).reshape(self.n_runs, self.n_y)
-        source = self.t - delay
+        y_true = np.asarray(y_true, dtype=float).reshape(self.n_runs, 1, self.n_y)
+        return self.push_many(y_true, np.asarray(delay).reshape(self.n_runs, 1))[:, 0]
+
+    def push_many(self, y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
+        """Store ``n`` consecutive steps ``y_true`` (n_runs, n, n_y); return their delayed measurements."""
+        y_true = np.asarray(y_true, dtype=float)
+        if y_true.ndim != 3 or y_true.shape[0] != self.n_runs or y_true.shape[2] != self.n_y:
+            raise ValueError(f"y_true must be ({self.n_runs}, n, {self.n_y}), got {y_true.shape}")
+        n = y_true.shape[1]
+        delay = _check_delay_array(delay, (self.n_runs, n))
+        if n == 0:
+            return y_true.copy()
+        source = (self.t + np.arange(n))[None, :] - delay
         reachable = (delay <= self.capacity) | (source < 0)
         if not reachable.all():
-            run = int(np.flatnonzero(~reachable)[0])
-            raise ValueError(
-                f"delay {int(delay[run])} of run {run} at step {self.t} exceeds the channel capacity {self.capacity}"
-            )
+            run, k = (int(i) for i in np.argwhere(~reachable)[0])
+            raise ValueError(f"delay {int(delay[run, k])} of run {run} at step {self.t + k} exceeds the channel "
+                             f"capacity {self.capacity}")
         if self.t == 0:
-            self.first = y_true.copy()
+            self.first = y_true[:, 0].copy()
         slots = self.capacity + 1
-        self.buffer[:, self.t % slots] = y_true
-        source = np.maximum(source, 0)
-        out = self.buffer[np.arange(self.n_runs), source % slots]
-        # Steps older than the ring buffer can only be reached through the "before t=0" rule.
-        out = np.where((self.t - source >= slots)[:, None], self.first, out)
-        self.t += 1
+        src = np.maximum(source, 0)  # before t = 0: the oldest sample
+        out = np.take_along_axis(y_true, np.clip(src - self.t, 0, n - 1)[:, :, None], axis=1)
+        run, k = np.nonzero(src < self.t)  # sources before this chunk: from the ring buffer
+        if run.size:
+            before = src[run, k]
+            values = self.buffer[run, before % slots]
+            # t = 0 may have left the ring buffer; it is reachable only through the "before t = 0" rule.
+            stale = self.t - before >= slots
+            values[stale] = self.first[run[stale]]
+            out[run, k] = values
+        keep = min(n, slots)
+        self.buffer[:, (self.t + np.arange(n - keep, n)) % slots] = y_true[:, n - keep :]
+        self.t += n
         return out

@@ -18,6 +18,7 @@ from delay_env.attacks import DelaySchedule
 from delay_env.channel import DelayChannel
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
 from delay_env.random import run_generators, stacked
+from delay_env.simulate_numba import open_loop_scalar
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,12 +73,15 @@ def simulate_stream(
     *,
     first_run: int = 0,
     chunk_steps: int = 10_000,
+    backend: str = "auto",
 ) -> Iterator[Trajectories]:
     """Yield the simulation in time chunks of ``chunk_steps``; memory stays bounded for long horizons.
 
     Parameters are those of :func:`simulate`, plus ``chunk_steps`` (> 0), the length of each chunk. The
     channel keeps only ``schedule.max_delay(n_steps) + 1`` samples per run.
     """
+    if backend not in ("auto", "numpy"):
+        raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
     n_runs = integer("n_runs", n_runs, minimum=1)
     n_steps = integer("n_steps", n_steps, minimum=1)
     chunk_steps = integer("chunk_steps", chunk_steps, minimum=1)
@@ -92,23 +96,43 @@ def simulate_stream(
     rng_v = run_generators(seed, n_runs, first_run=first_run, stream="measurement")
     channel = DelayChannel(n_runs, plant.n_y, min(schedule.max_delay(n_steps), n_steps))
     A_T, B_T, C_T = plant.A.T, plant.B.T, plant.C.T
+    scalar_controller = controller.gain.ndim == 0 and controller.ref.size == 1
+    fast = backend != "numpy" and plant.n_x == plant.n_u == plant.n_y == 1 and scalar_controller
+    if fast:
+        scalar = (plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], float(controller.ref.reshape(-1)[0]),
+                  float(controller.gain), controller.u_max)
 
     for t0 in range(0, n_steps, chunk_steps):
         n = min(chunk_steps, n_steps - t0)
         delay = process.take(n)
         w = stacked(rng_w, "standard_normal", (n, plant.n_x)) @ plant.Q_sqrt.T
         v = stacked(rng_v, "standard_normal", (n, plant.n_y)) @ plant.R_sqrt.T
-        xs = np.empty((n_runs, n, plant.n_x))
-        ys_true = np.empty((n_runs, n, plant.n_y))
-        ys = np.empty((n_runs, n, plant.n_y))
-        us = np.empty((n_runs, n, plant.n_u))
+        if fast and not controller.uses_delayed(t0 + n - 1):
+            xs, ys_true, us = (np.empty((n_runs, n, 1)) for _ in range(3))
+            x = open_loop_scalar(x[:, 0], w[..., 0], v[..., 0], *scalar, xs[..., 0], ys_true[..., 0], us[..., 0])
+            x = x[:, None]
+            yield Trajectories(xs, ys_true, channel.push_many(ys_true, delay), us, delay, process.onset, t0=t0,
+                               dt=plant.dt)
+            continue
+        # reference loop, time-major: each step reads and writes contiguous (n_runs, dim) slices
+        w, v = np.swapaxes(w, 0, 1), np.swapaxes(v, 0, 1)
+        xs = np.empty((n, n_runs, plant.n_x))
+        ys_true = np.empty((n, n_runs, plant.n_y))
+        ys = np.empty((n, n_runs, plant.n_y))
+        us = np.empty((n, n_runs, plant.n_u))
+        pending = 0  # first step of this chunk not yet passed through the channel
         for k in range(n):
-            xs[:, k] = x
-            ys_true[:, k] = x @ C_T + v[:, k]
-            ys[:, k] = channel.push(ys_true[:, k], delay[:, k])
-            us[:, k] = controller.act(ys_true[:, k], ys[:, k], t0 + k)
-            x = x @ A_T + us[:, k] @ B_T + w[:, k]
-        yield Trajectories(xs, ys_true, ys, us, delay, process.onset, t0=t0, dt=plant.dt)
+            xs[k] = x
+            ys_true[k] = x @ C_T + v[k]
+            if controller.uses_delayed(t0 + k):
+                ys[pending : k + 1] = np.swapaxes(
+                    channel.push_many(np.swapaxes(ys_true[pending : k + 1], 0, 1), delay[:, pending : k + 1]), 0, 1)
+                pending = k + 1
+            us[k] = controller.act(ys_true[k], ys[k], t0 + k)
+            x = xs[k] @ A_T + us[k] @ B_T + w[k]
+        ys[pending:] = np.swapaxes(channel.push_many(np.swapaxes(ys_true[pending:], 0, 1), delay[:, pending:]), 0, 1)
+        yield Trajectories(*(np.ascontiguousarray(np.swapaxes(a, 0, 1)) for a in (xs, ys_true, ys, us)),
+                           delay, process.onset, t0=t0, dt=plant.dt)
 
 
 def simulate(
@@ -121,6 +145,7 @@ def simulate(
     x0=None,
     *,
     first_run: int = 0,
+    backend: str = "auto",
 ) -> Trajectories:
     """Simulate ``n_runs`` attacked runs of ``n_steps`` steps.
 
@@ -134,7 +159,9 @@ def simulate(
     seed : experiment seed (non-negative integer).
     x0 : true initial state: scalar, (n_x,), (n_runs,) if n_x = 1, or (n_runs, n_x); default 60 (km/h).
     first_run : global index of the first run, to split a large experiment into batches.
+    backend : "auto" (compiled open-loop rollout for scalar plants, numpy otherwise) or "numpy" (the
+        readable reference loop); both give the same numbers.
     """
     stream = simulate_stream(plant, controller, schedule, n_runs, n_steps, seed, x0, first_run=first_run,
-                             chunk_steps=n_steps)
-    return Trajectories.concatenate(list(stream))
+                             chunk_steps=n_steps, backend=backend)
+    return next(stream)  # a single chunk

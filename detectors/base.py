@@ -50,15 +50,32 @@ class Detector(ABC):
         """The alarm for a statistic under this detector's threshold and side."""
         return statistic <= self.threshold if self.alarm_on_low else statistic >= self.threshold
 
+    def step_many(self, u_prev, y) -> np.ndarray:
+        """Continue the current runs over ``n`` steps and return the statistics (n_runs, n).
+
+        ``u_prev[:, k]`` is the input applied before ``y[:, k]`` (ignored at t = 0); shapes (n_runs, n) or
+        (n_runs, n, dim). The same numbers as ``n`` calls of ``update``.
+        """
+        u_prev, y = as_batch(u_prev, y)
+        statistic = np.empty(y.shape[:2])
+        for k in range(y.shape[1]):
+            statistic[:, k] = self.update(u_prev[:, k], y[:, k])[0]
+        return statistic
+
     def run(self, u, y, x0=None) -> DetectionResult:
         """Run over whole horizons: ``u``, ``y`` shaped (n_runs, T) or (n_runs, T, dim)."""
         u, y = as_batch(u, y)
-        n_runs, n_steps = y.shape[:2]
-        self.reset(n_runs, x0)
-        statistic = np.empty((n_runs, n_steps))
-        for t in range(n_steps):
-            statistic[:, t] = self.update(None if t == 0 else u[:, t - 1], y[:, t])[0]
+        self.reset(y.shape[0], x0)
+        statistic = self.step_many(shift_inputs(u), y)
         return DetectionResult(statistic, self.alarm_from(statistic))
+
+
+def shift_inputs(u: np.ndarray, u_before: np.ndarray | None = None) -> np.ndarray:
+    """``u_prev[:, k] = u[:, k - 1]``, with ``u_before`` (zeros if None: unused at t = 0) in column 0."""
+    u_prev = np.empty_like(u)
+    u_prev[:, 1:] = u[:, :-1]
+    u_prev[:, 0] = 0.0 if u_before is None else u_before
+    return u_prev
 
 
 def as_batch(u, y, *, n_u: int | None = None, n_y: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ import numpy as np
 from delay_env._checks import integer
 from delay_env.plant import LinearPlant, as_state
 from detectors import imm_numba, kalman
-from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold
+from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold, shift_inputs
 from detectors.buffer import DelayBuffer
 from detectors.imm_core import ModeModels, ParsimoniousMixing, imm_step
 from detectors.kalman import least_squares_state
@@ -211,32 +211,48 @@ class IMMDelayDetector(Detector):
         ``u``, ``y`` are (n_runs, T) for a scalar plant or (n_runs, T, dim); NaN/inf raise ValueError
         naming the run and time index.
         """
-        if self.backend != "numba":
+        if self.backend == "numba":
+            u, y = _as_scalar_series("u", u), _as_scalar_series("y", y)
+        else:
             u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
-            n_runs, n_steps = y.shape[:2]
-            self.reset(n_runs, x0)
-            log_stat = np.empty((n_runs, n_steps))
-            for t in range(n_steps):
-                log_stat[:, t] = self._numpy_update(None if t == 0 else u[:, t - 1], y[:, t])
-            statistic = np.exp(log_stat)
-            return IMMResult(statistic, statistic <= self.threshold, log_stat)
-        u, y = (_as_scalar_series(name, value) for name, value in (("u", u), ("y", y)))
-        if u.shape != y.shape:
+        if u.shape != y.shape and u.shape[:2] != y.shape[:2]:
             raise ValueError(f"u and y must share (n_runs, T), got u {u.shape} and y {y.shape}")
+        self.reset(y.shape[0], x0)
+        log_stat, statistic = self._step_many(shift_inputs(u), y)
+        return IMMResult(statistic, statistic <= self.threshold, log_stat)
+
+    def step_many(self, u_prev, y) -> np.ndarray:
+        return self._step_many(u_prev, y)[1]
+
+    def _step_many(self, u_prev, y) -> tuple[np.ndarray, np.ndarray]:
+        """``(log pi^0, pi^0)`` over the next steps."""
+        if self._n_runs == 0:
+            raise ValueError("call reset(n_runs) before stepping")
+        if self.backend != "numba":
+            u_prev, y = as_batch(u_prev, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
+            if y.shape[0] != self._n_runs:
+                raise ValueError(f"y has {y.shape[0]} runs, the detector was reset for {self._n_runs}")
+            log_stat = np.empty(y.shape[:2])
+            for k in range(y.shape[1]):
+                log_stat[:, k] = self._numpy_update(u_prev[:, k], y[:, k])
+            return log_stat, np.exp(log_stat)
+        u_prev, y = _as_scalar_series("u", u_prev), _as_scalar_series("y", y)
+        if u_prev.shape != y.shape or y.shape[0] != self._n_runs:
+            raise ValueError(f"u and y must be ({self._n_runs}, n), got u {u_prev.shape} and y {y.shape}")
         n_runs, n_steps = y.shape
-        self.reset(n_runs, x0)
         log_stat = np.empty((n_runs, n_steps))
         statistic = np.empty((n_runs, n_steps))
         bad = np.full(n_runs, -1, dtype=np.int64)
-        imm_numba.run_batch(self._state, 0, u, y, self._par, self.transition, self.structured, self.max_delay,
-                            log_stat, statistic, bad)
+        imm_numba.run_batch(self._state, self._t, u_prev, y, self._par, self.transition, self.structured,
+                            self.max_delay, log_stat, statistic, bad)
         if (bad >= 0).any():
             run = int(np.flatnonzero(bad >= 0)[0])
-            t = int(bad[run])
-            name, value = ("y", y[run, t]) if not np.isfinite(y[run, t]) else ("u", u[run, t - 1])
+            k = int(bad[run])
+            name, value = ("y", y[run, k]) if not np.isfinite(y[run, k]) else ("u", u_prev[run, k])
+            t = self._t + k
             raise ValueError(f"{name} contains {value} at run {run}, time {t if name == 'y' else t - 1}")
-        self._t = n_steps
-        return IMMResult(statistic, statistic <= self.threshold, log_stat)
+        self._t += n_steps
+        return log_stat, statistic
 
 
 def _as_scalar_series(name: str, value) -> np.ndarray:

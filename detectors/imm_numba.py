@@ -102,22 +102,23 @@ def _step(row, t, u_prev, y_t, par, T, structured, n_delay, scratch):
 
 
 @njit(cache=True, parallel=True)
-def run_batch(state, t_start, u, y, par, T, structured, n_delay, log_out, out, bad):
+def run_batch(state, t_start, u_prev, y, par, T, structured, n_delay, log_out, out, bad):
     """Advance every run over ``y.shape[1]`` steps from global step ``t_start``.
 
-    Writes ``log pi^0`` and ``pi^0`` per step; ``bad[r]`` is set to the first step of run r with a
-    non-finite input (the run stops there), and stays -1 otherwise.
+    ``u_prev[r, k]`` is the input applied before ``y[r, k]`` (unused at global step 0). Writes ``log pi^0``
+    and ``pi^0`` per step; ``bad[r]`` is set to the first step of run r with a non-finite input (the run
+    stops there), and stays -1 otherwise.
     """
     n_runs, n_steps = y.shape
     for r in prange(n_runs):
         scratch = np.empty(2 * (n_delay + 1))
         row = state[r]
         for k in range(n_steps):
-            u_prev = u[r, k - 1] if k > 0 else 0.0
-            if not (np.isfinite(y[r, k]) and np.isfinite(u_prev)):
+            u = u_prev[r, k]
+            if not (np.isfinite(y[r, k]) and (np.isfinite(u) or t_start + k == 0)):
                 bad[r] = k
                 break
-            log_stat = _step(row, t_start + k, u_prev, y[r, k], par, T, structured, n_delay, scratch)
+            log_stat = _step(row, t_start + k, u, y[r, k], par, T, structured, n_delay, scratch)
             log_out[r, k] = log_stat
             out[r, k] = np.exp(log_stat)
 

@@ -83,22 +83,33 @@ class DetectionMetrics:
         return asdict(self)
 
 
-def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float) -> DetectionMetrics:
-    """Metrics of an alarm array (n_runs, n_steps) against the onsets (n_runs,), steps of ``dt`` seconds."""
+def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float, *, horizon: int | None = None,
+             observed: np.ndarray | None = None) -> DetectionMetrics:
+    """Metrics of an alarm array (n_runs, n_steps) against the onsets (n_runs,), steps of ``dt`` seconds.
+
+    ``horizon`` is the simulated horizon (default ``n_steps``; an onset at or beyond it means "not
+    attacked"). ``observed`` (n_runs,) is how many steps of each run were simulated when a run was stopped
+    early after its first alarm; unobserved steps count neither as alarms nor in the per-step rate.
+    """
     dt = positive_float("dt", dt)
     tau, censored = first_alarm(alarm)
     n_runs, n_steps = alarm.shape
+    horizon = n_steps if horizon is None else horizon
+    observed = np.full(n_runs, n_steps) if observed is None else np.asarray(observed)
+    if np.any(censored & (observed < horizon)):
+        raise ValueError("a run without alarm must be observed over the whole horizon")
+    tau = np.where(censored, horizon, tau)
     onset = np.asarray(onset)
     if onset.shape != (n_runs,) or not np.issubdtype(onset.dtype, np.integer) or onset.min(initial=0) < 0:
         raise ValueError(f"onset must be ({n_runs},) non-negative integers, got {onset.dtype} {onset.shape}")
     false = tau < onset
-    attacked = onset < n_steps
+    attacked = onset < horizon
     uncensored = attacked & ~censored
     delay = np.maximum(0, tau - onset) * dt
     add, add_se = _mean_se(delay[uncensored])
     true_detection = attacked & ~false & ~censored
     cond, cond_se = _mean_se(((tau - onset) * dt)[true_detection])
-    before = np.arange(n_steps)[None, :] < onset[:, None]
+    before = np.arange(n_steps)[None, :] < np.minimum(onset, observed)[:, None]
     pre_steps = int(before.sum())
     rate = float(alarm[before].sum() / pre_steps) if pre_steps else float("nan")
     pfa = float(false.mean())

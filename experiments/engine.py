@@ -1,7 +1,9 @@
-"""Monte Carlo engine: any detector of the protocol on any schedule, many runs, chunked over runs.
+"""Monte Carlo engine: any detector of the protocol on any schedule, many runs, chunked.
 
-Run ``r`` of seed ``s`` draws its noise and attack from its own streams, so the metrics do not depend on
-``chunk_runs``. Memory is bounded by ``chunk_runs x n_steps``. A progress bar shows the chunks.
+Runs are processed in chunks of ``chunk_runs`` (bounding memory) and time in chunks of ``chunk_steps``;
+a run chunk stops early once every run in it has alarmed (its metrics are then complete). Run ``r`` of
+seed ``s`` draws its noise and attack from its own streams, so the results do not depend on the chunk
+sizes. A progress bar shows the run chunks.
 """
 
 from __future__ import annotations
@@ -11,9 +13,10 @@ from collections.abc import Callable
 import numpy as np
 from tqdm.auto import tqdm
 
-from delay_env import DelaySchedule, LinearPlant, ProportionalController, simulate
+from delay_env import DelaySchedule, LinearPlant, ProportionalController, simulate_stream
 from delay_env._checks import integer
-from detectors.base import Detector
+from delay_env.plant import PAPER_SPEED, as_state
+from detectors.base import Detector, shift_inputs
 from detectors.metrics import DetectionMetrics, evaluate
 
 
@@ -27,10 +30,13 @@ def monte_carlo(
     n_steps: int,
     seed: int,
     chunk_runs: int = 1000,
+    chunk_steps: int = 500,
+    stop_when_all_alarmed: bool = True,
     true_initial_estimate: bool = True,
+    keep_statistic: bool = False,
     progress: bool = True,
     description: str = "runs",
-) -> tuple[DetectionMetrics, np.ndarray, np.ndarray]:
+) -> tuple[DetectionMetrics, np.ndarray, np.ndarray, np.ndarray | None]:
     """Simulate, detect and evaluate.
 
     Parameters
@@ -38,27 +44,46 @@ def monte_carlo(
     plant, controller, schedule : the scenario.
     make_detector : builds a fresh detector (called once).
     n_runs, n_steps, seed : Monte Carlo size, horizon in steps, experiment seed.
-    chunk_runs : runs simulated and detected at once (bounds memory; does not change the numbers).
+    chunk_runs, chunk_steps : chunk sizes (bound memory; they do not change the numbers).
+    stop_when_all_alarmed : stop a run chunk once all its runs have alarmed.
     true_initial_estimate : give the detector the true ``x_0`` (the paper: "the initial estimates are the
         true state"); otherwise it uses its default (least squares from ``y_0``).
+    keep_statistic : also return the statistic (n_runs, n_steps), NaN where not simulated.
     progress : show a progress bar.
 
     Returns
     -------
-    metrics, first alarm step per run (``n_steps`` if none), onset per run.
+    metrics, first alarm step per run (``n_steps`` if none), onset per run, statistic or None.
     """
     n_runs = integer("n_runs", n_runs, minimum=1)
+    n_steps = integer("n_steps", n_steps, minimum=1)
     chunk_runs = integer("chunk_runs", chunk_runs, minimum=1)
     detector = make_detector()
-    alarms, onsets = [], []
-    starts = range(0, n_runs, chunk_runs)
-    for first in tqdm(starts, desc=description, disable=not progress, unit="chunk", leave=False):
-        n = min(chunk_runs, n_runs - first)
-        traj = simulate(plant, controller, schedule, n, n_steps, seed, first_run=first)
-        x0 = traj.x[:, 0] if true_initial_estimate else None
-        alarms.append(detector.run(traj.u, traj.y, x0=x0).alarm)
-        onsets.append(traj.onset)
-    alarm = np.concatenate(alarms)
-    onset = np.concatenate(onsets)
+    alarm = np.zeros((n_runs, n_steps), dtype=bool)
+    statistic = np.full((n_runs, n_steps), np.nan) if keep_statistic else None
+    onset = np.empty(n_runs, dtype=np.int64)
+    observed = np.empty(n_runs, dtype=np.int64)
+    for first in tqdm(range(0, n_runs, chunk_runs), desc=description, disable=not progress, unit="chunk",
+                      leave=False):
+        runs = slice(first, min(first + chunk_runs, n_runs))
+        n = runs.stop - runs.start
+        x0 = as_state("x0", PAPER_SPEED, n, plant.n_x)
+        detector.reset(n, x0 if true_initial_estimate else None)
+        u_before = None
+        done = 0
+        for chunk in simulate_stream(plant, controller, schedule, n, n_steps, seed, x0, first_run=first,
+                                     chunk_steps=chunk_steps):
+            stat = detector.step_many(shift_inputs(chunk.u, u_before), chunk.y)
+            u_before = chunk.u[:, -1]
+            steps = slice(chunk.t0, chunk.t0 + chunk.n_steps)
+            alarm[runs, steps] = detector.alarm_from(stat)
+            if statistic is not None:
+                statistic[runs, steps] = stat
+            onset[runs] = chunk.onset
+            done = steps.stop
+            if stop_when_all_alarmed and alarm[runs, :done].any(axis=1).all():
+                break
+        observed[runs] = done
+    metrics = evaluate(alarm, onset, plant.dt, horizon=n_steps, observed=observed)
     tau = np.where(alarm.any(axis=1), alarm.argmax(axis=1), n_steps)
-    return evaluate(alarm, onset, plant.dt), tau, onset
+    return metrics, tau, onset, statistic

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{'PFA ours [95% CI]':>24}")
     for steps in range(1, 13):
         delay_s = round(steps * plant.dt, 1)
-        m, _, _ = monte_carlo(
+        m, *_ = monte_carlo(
             plant, controller, StepDelay(delay=steps, start=onset_range),
             lambda: IMMDelayDetector(plant, max_delay=10, p1=0.99, pi0=0.9, threshold=0.4),
             n_runs=args.runs, n_steps=n_steps, seed=args.seed, description=f"{delay_s} s",

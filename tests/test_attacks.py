@@ -122,6 +122,11 @@ def test_channel_delays_by_exactly_delta():
     channel = DelayChannel(5, 2, capacity=39)
     streamed = np.stack([channel.push(y_true[:, t], delay[:, t]) for t in range(300)], axis=1)
     np.testing.assert_array_equal(streamed, y)
+    for capacity in (39, 100):  # chunks shorter and longer than the ring buffer
+        channel = DelayChannel(5, 2, capacity=capacity)
+        bounds = [0, 1, 7, 47, 48, 190, 300]
+        chunks = [channel.push_many(y_true[:, a:b], delay[:, a:b]) for a, b in zip(bounds, bounds[1:], strict=False)]
+        np.testing.assert_array_equal(np.concatenate(chunks, axis=1), y)
 
 
 def test_channel_rejects_bad_delays():
@@ -143,7 +148,12 @@ def test_simulate_batch_equals_stream_and_run_chunks(schedule):
     chunks = simulate_stream(plant, ctrl, schedule, 12, N_STEPS, seed=5, chunk_steps=77)
     streamed = Trajectories.concatenate(list(chunks))
     halves = [simulate(plant, ctrl, schedule, 6, N_STEPS, seed=5, first_run=f) for f in (0, 6)]
+    reference = simulate(plant, ctrl, schedule, 12, N_STEPS, seed=5, backend="numpy")
+    open_fast = simulate(plant, ProportionalController(), schedule, 12, N_STEPS, seed=5)
+    open_ref = simulate(plant, ProportionalController(), schedule, 12, N_STEPS, seed=5, backend="numpy")
     for name in ("x", "y_true", "y", "u", "delay"):
         np.testing.assert_array_equal(getattr(full, name), getattr(streamed, name))
         np.testing.assert_array_equal(getattr(full, name), np.concatenate([getattr(h, name) for h in halves]))
+        np.testing.assert_array_equal(getattr(full, name), getattr(reference, name))
+        np.testing.assert_array_equal(getattr(open_fast, name), getattr(open_ref, name))  # compiled == numpy
     np.testing.assert_array_equal(full.y[..., 0], delay_measurements(full.y_true[..., 0], full.delay))

@@ -11,14 +11,20 @@ PLANT = cruise_control()
 def test_engine_is_deterministic_whatever_the_chunk_size():
     kwargs = dict(n_runs=30, n_steps=900, seed=4, progress=False)
     sched = StepDelay(delay=3, start=(300, 600))
-    a, tau_a, onset_a = monte_carlo(PLANT, ProportionalController(), sched, lambda: CUSUMDetector(PLANT),
-                                    chunk_runs=30, **kwargs)
-    b, tau_b, onset_b = monte_carlo(PLANT, ProportionalController(), sched, lambda: CUSUMDetector(PLANT),
-                                    chunk_runs=7, **kwargs)
+
+    def run(**chunking):
+        return monte_carlo(PLANT, ProportionalController(), sched, lambda: CUSUMDetector(PLANT), **kwargs,
+                           **chunking)
+
+    a, tau_a, onset_a, _ = run(chunk_runs=30, chunk_steps=900, stop_when_all_alarmed=False)
+    b, tau_b, onset_b, _ = run(chunk_runs=7, chunk_steps=77, stop_when_all_alarmed=False)
+    c, tau_c, _, _ = run(chunk_runs=7, chunk_steps=77, stop_when_all_alarmed=True)
     np.testing.assert_array_equal(tau_a, tau_b)
     np.testing.assert_array_equal(onset_a, onset_b)
     assert a == b
-    assert a.n_runs == 30 and 0 <= a.pfa <= 1
+    np.testing.assert_array_equal(tau_a, tau_c)  # stopping early loses no first alarm ...
+    assert (c.pfa, c.add, c.conditional_add, c.n_censored) == (a.pfa, a.add, a.conditional_add, a.n_censored)
+    assert a.n_runs == 30 and 0 < a.detection_rate <= 1
 
 
 def test_table1_row_within_monte_carlo_error(tmp_path, capsys):
@@ -28,7 +34,7 @@ def test_table1_row_within_monte_carlo_error(tmp_path, capsys):
     sched = StepDelay(delay=2, start=(20, 320))
     results = [monte_carlo(PLANT, ProportionalController(), sched, lambda: IMMDelayDetector(PLANT),
                            n_runs=80, n_steps=500, seed=seed, progress=False) for seed in (1, 2)]
-    (m1, tau1, _), (m2, tau2, _) = results
+    (m1, tau1, *_), (m2, tau2, *_) = results
     se = np.sqrt(tau1.var(ddof=1) / tau1.size + tau2.var(ddof=1) / tau2.size)
     assert abs(tau1.mean() - tau2.mean()) < 4 * se
     assert m1.pfa_low <= m2.pfa <= m1.pfa_high and m2.pfa_low <= m1.pfa <= m2.pfa_high

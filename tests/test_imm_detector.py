@@ -196,3 +196,17 @@ def test_inputs_that_do_not_match_the_plant_raise():
         IMMDelayDetector(PLANT).run(np.zeros((2, 30, 2)), np.zeros((2, 30, 2)))
     with pytest.raises(ValueError, match="x0"):
         IMMDelayDetector(PLANT).run(np.zeros((2, 30)), np.zeros((2, 30)), x0=np.zeros(3))
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_step_many_in_chunks_equals_run(attacked, backend):
+    from detectors.base import shift_inputs
+
+    u, y, traj = attacked
+    det = IMMDelayDetector(PLANT, backend=backend)
+    full = det.run(u, y, x0=traj.x[:, 0, 0]).statistic
+    det.reset(u.shape[0], x0=traj.x[:, 0, 0])
+    u_prev = shift_inputs(u)
+    bounds = [0, 5, 11, 12, 400, 800]
+    parts = [det.step_many(u_prev[:, a:b], y[:, a:b]) for a, b in zip(bounds, bounds[1:], strict=False)]
+    np.testing.assert_array_equal(np.concatenate(parts, axis=1), full)
