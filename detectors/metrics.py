@@ -84,14 +84,19 @@ class DetectionMetrics:
 
 
 def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float, *, horizon: int | None = None,
-             observed: np.ndarray | None = None) -> DetectionMetrics:
+             observed: np.ndarray | None = None, counted_from: int = 0) -> DetectionMetrics:
     """Metrics of an alarm array (n_runs, n_steps) against the onsets (n_runs,), steps of ``dt`` seconds.
 
     ``horizon`` is the simulated horizon (default ``n_steps``; an onset at or beyond it means "not
     attacked"). ``observed`` (n_runs,) is how many steps of each run were simulated when a run was stopped
     early after its first alarm; unobserved steps count neither as alarms nor in the per-step rate.
+    ``counted_from`` is a burn-in: alarms before this step are ignored and those steps are left out of the
+    per-step rate.
     """
     dt = positive_float("dt", dt)
+    alarm = np.asarray(alarm)
+    if counted_from > 0:
+        alarm = alarm & (np.arange(alarm.shape[1]) >= counted_from)[None, :]
     tau, censored = first_alarm(alarm)
     n_runs, n_steps = alarm.shape
     horizon = n_steps if horizon is None else horizon
@@ -109,7 +114,8 @@ def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float, *, horizon: int | 
     add, add_se = _mean_se(delay[uncensored])
     true_detection = attacked & ~false & ~censored
     cond, cond_se = _mean_se(((tau - onset) * dt)[true_detection])
-    before = np.arange(n_steps)[None, :] < np.minimum(onset, observed)[:, None]
+    steps = np.arange(n_steps)[None, :]
+    before = (steps < np.minimum(onset, observed)[:, None]) & (steps >= counted_from)
     pre_steps = int(before.sum())
     rate = float(alarm[before].sum() / pre_steps) if pre_steps else float("nan")
     pfa = float(false.mean())

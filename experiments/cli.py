@@ -8,7 +8,12 @@ import importlib
 COMMANDS = {
     "demo": ("experiments.demo", "simulate clean and attacked runs and summarise the IMM detector"),
     "bench-detector": ("experiments.bench_detector", "IMM detector throughput benchmark"),
-    "table1": ("experiments.table1", "paper Table I (literal reading of Sec. VI)"),
+    "table1": ("experiments.table1", "paper Table I under a reading of Sec. VI"),
+    "p1-sweep": ("experiments.p1_sweep", "paper Figs. 3/4: ADD and PFA versus p1"),
+    "roc": ("experiments.roc", "paper Fig. 5: ROC, ADD versus ARL"),
+    "trajectory": ("experiments.trajectory", "paper Fig. 6: one trajectory of the nominal probability"),
+    "attack-level": ("experiments.attack_level", "nominal probability after the attack, threshold interval"),
+    "readings": ("experiments.readings_report", "what each reading of Sec. VI gives"),
 }
 
 

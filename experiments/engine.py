@@ -34,6 +34,7 @@ def monte_carlo(
     stop_when_all_alarmed: bool = True,
     true_initial_estimate: bool = True,
     keep_statistic: bool = False,
+    ignore_alarms_before: int = 0,
     progress: bool = True,
     description: str = "runs",
 ) -> tuple[DetectionMetrics, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -49,6 +50,8 @@ def monte_carlo(
     true_initial_estimate : give the detector the true ``x_0`` (the paper: "the initial estimates are the
         true state"); otherwise it uses its default (least squares from ``y_0``).
     keep_statistic : also return the statistic (n_runs, n_steps), NaN where not simulated.
+    ignore_alarms_before : burn-in: alarms before this step are ignored and those steps are left out of
+        the per-step false-alarm rate.
     progress : show a progress bar.
 
     Returns
@@ -81,9 +84,10 @@ def monte_carlo(
                 statistic[runs, steps] = stat
             onset[runs] = chunk.onset
             done = steps.stop
-            if stop_when_all_alarmed and alarm[runs, :done].any(axis=1).all():
+            if stop_when_all_alarmed and alarm[runs, ignore_alarms_before:done].any(axis=1).all():
                 break
         observed[runs] = done
-    metrics = evaluate(alarm, onset, plant.dt, horizon=n_steps, observed=observed)
+    metrics = evaluate(alarm, onset, plant.dt, horizon=n_steps, observed=observed, counted_from=ignore_alarms_before)
+    alarm[:, :ignore_alarms_before] = False
     tau = np.where(alarm.any(axis=1), alarm.argmax(axis=1), n_steps)
     return metrics, tau, onset, statistic

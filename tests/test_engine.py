@@ -39,6 +39,6 @@ def test_table1_row_within_monte_carlo_error(tmp_path, capsys):
     assert abs(tau1.mean() - tau2.mean()) < 4 * se
     assert m1.pfa_low <= m2.pfa <= m1.pfa_high and m2.pfa_low <= m1.pfa <= m2.pfa_high
     assert m1.n_censored == 0  # every attacked run alarms before the horizon ends
-    table1_main(["--runs", "4", "--post-s", "1", "--out", str(tmp_path)])
-    assert (tmp_path / "table1.csv").read_text().count("\n") == 13
+    table1_main(["--runs", "4", "--out", str(tmp_path), "--no-progress"])
+    assert (tmp_path / "table1_literal.csv").read_text().count("\n") == 13
     assert "0.1" in capsys.readouterr().out

@@ -54,3 +54,17 @@ def test_metrics_bad_input():
         evaluate(np.zeros((2, 3), dtype=bool), np.array([1.0, 1.0]), dt=0.1)
     with pytest.raises(ValueError, match="dt"):
         evaluate(np.zeros((2, 3), dtype=bool), np.array([1, 1]), dt=0.0)
+
+
+def test_burn_in_and_early_stop():
+    a = alarms([[1, 6], [2], [7]])
+    onset = np.array([5, 5, 5])
+    m = evaluate(a, onset, dt=1.0, counted_from=3)
+    # run 0: alarm at 1 ignored, first counted at 6 (true detection, 1 s); run 1: ignored, censored
+    assert m.pfa == 0.0 and m.n_censored == 1 and m.conditional_add == pytest.approx(1.5)
+    assert m.false_alarm_rate_per_step == 0.0  # steps 3, 4 of each run, no alarm there
+    # run stopped early after its first alarm: only the observed steps count in the per-step rate
+    m = evaluate(alarms([[2], [3]], n_steps=10), np.array([8, 8]), dt=1.0, observed=np.array([5, 10]))
+    assert m.false_alarm_rate_per_step == pytest.approx(2 / (5 + 8))
+    with pytest.raises(ValueError, match="whole horizon"):
+        evaluate(alarms([[], [3]], n_steps=10), np.array([8, 8]), dt=1.0, observed=np.array([5, 10]))

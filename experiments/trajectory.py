@@ -1,0 +1,57 @@
+"""Fig. 6 of the paper: one trajectory of the nominal probability, 0.2 s delay from 200 s.
+
+    python -m experiments.trajectory [--reading literal] [--seed 0] [--out results]
+
+Plots pi^0_t with the threshold xi = 0.4 and the paper's threshold band (0.28, 0.9). Writes
+``trajectory_<reading>.csv/.png``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from delay_env import StepDelay, simulate
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, write_csv
+
+ONSET_STEP = 2000  # 200 s
+PAPER_BAND = (0.28, 0.9)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser_with_common_args(__doc__, runs=1).parse_args(argv)
+    reading = reading_of(args)
+    plant = reading.sim_plant()
+    n_steps = ONSET_STEP + round(reading.post_attack_s / plant.dt)
+    traj = simulate(plant, reading.controller(), StepDelay(delay=2, start=ONSET_STEP), 1, n_steps, args.seed)
+    det = reading.detector()
+    stat = det.run(traj.u, traj.y, x0=traj.x[:, 0] if reading.initial_estimate == "true" else None).statistic[0]
+    t = np.arange(n_steps) * plant.dt
+    before, after = stat[11:ONSET_STEP], stat[ONSET_STEP:]
+    print(f"Single trajectory (Fig. 6), reading '{args.reading}', seed {args.seed}")
+    print(f"  mean pi0 before the attack {before.mean():.3f}, after {after.mean():.3f}")
+    print(f"  alarms (pi0 <= 0.4): {int((before <= 0.4).sum())} steps before the onset, "
+          f"{int((after <= 0.4).sum())} after; first at {t[np.argmax(stat <= 0.4)]:.1f} s")
+    csv_path = args.out / f"trajectory_{args.reading}.csv"
+    write_csv(csv_path, [dict(t_s=float(a), nominal_probability=float(b), delay_steps=int(c))
+                         for a, b, c in zip(t, stat, traj.delay[0], strict=True)])
+    outputs = [csv_path]
+    if (plt := pyplot()) is not None:
+        path = args.out / f"trajectory_{args.reading}.png"
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        ax.plot(t, stat, lw=0.6, label=r"$\pi^0_t$")
+        for level, style in zip(PAPER_BAND, ("--", "--"), strict=True):
+            ax.axhline(level, ls=style, color="gray")
+        ax.axhline(0.4, color="red", lw=0.8, label=r"threshold $\xi = 0.4$")
+        ax.axvline(ONSET_STEP * plant.dt, color="k", lw=0.8, label="attack onset")
+        ax.set(xlabel="time [s]", ylabel="nominal probability", ylim=(0, 1),
+               title=f"Fig. 6: single trajectory, 0.2 s delay from 200 s ({args.reading}); band (0.28, 0.9)")
+        ax.legend(fontsize=8, loc="lower left")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        outputs.append(path)
+    footer("trajectory", argv, outputs)
+
+
+if __name__ == "__main__":
+    main()
