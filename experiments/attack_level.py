@@ -16,7 +16,7 @@ import numpy as np
 
 from delay_env import StepDelay
 from detectors.markov import stationary_distribution, threshold_interval
-from experiments.common import footer, parser_with_common_args, reading_of, run_scenario, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, write_csv
 
 ONSET_STEP = 2500
 
@@ -35,7 +35,7 @@ def attack_level(reading, *, n_runs: int, seed: int, progress: bool = True) -> d
         lower, upper = threshold_interval(T, attack_level=q99, level_kind="posterior")
     except ValueError:  # the attack does not push pi^0 below its no-attack level: no interval
         lower = float("nan")
-    return dict(runs=n_runs, mean_of_run_means=float(per_run.mean()), q99_of_run_means=q99,
+    return dict(per_run=per_run, runs=n_runs, mean_of_run_means=float(per_run.mean()), q99_of_run_means=q99,
                 pooled_mean=float(after.mean()), pooled_q99=float(np.quantile(after, 0.99)),
                 mean_before_onset=float(statistic[:, 11:ONSET_STEP].mean()), interval_low=lower,
                 interval_high=upper, paper_mean=0.20, paper_q99=0.28, paper_interval="(0.28, 0.9)")
@@ -50,9 +50,23 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  pooled per-step mean      {row['pooled_mean']:.3f};  pooled 99th pct {row['pooled_q99']:.3f}")
     print(f"  mean before the onset     {row['mean_before_onset']:.3f}")
     print(f"  threshold interval        ({row['interval_low']:.3f}, {row['interval_high']:.3f})   (paper (0.28, 0.9))")
+    per_run = row.pop("per_run")
     csv_path = args.out / f"attack_level_{args.reading}.csv"
     write_csv(csv_path, [row])
-    footer("attack_level", argv, [csv_path])
+    outputs = [csv_path]
+    if (plt := pyplot()) is not None:
+        path = args.out / f"attack_level_{args.reading}.png"
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.hist(per_run, bins=20, range=(0, 1), color="C0", alpha=0.8, label="ours: per-run mean after onset")
+        ax.axvline(0.20, color="k", ls="--", label="paper mean 0.20")
+        ax.axvline(0.28, color="gray", ls="--", label="paper 99th pct 0.28")
+        ax.set(xlabel=r"mean $\pi^0_t$ after the onset", ylabel="runs", title=f"Attack level ({args.reading})")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        outputs.append(path)
+    footer("attack_level", argv, outputs)
 
 
 if __name__ == "__main__":

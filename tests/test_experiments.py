@@ -27,7 +27,7 @@ def test_p1_sweep_roc_trajectory_attack_level(tmp_path, capsys):
     attack_level.main(out)
     level = rows(tmp_path / "attack_level_literal.csv")[0]
     assert 0 < float(level["mean_of_run_means"]) < 1
-    for name in ("p1_sweep", "roc", "trajectory"):
+    for name in ("p1_sweep", "roc", "trajectory", "attack_level"):
         assert (tmp_path / f"{name}_literal.png").stat().st_size > 1000
     assert "command: python -m experiments." in capsys.readouterr().out
 
