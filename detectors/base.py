@@ -46,6 +46,12 @@ class Detector(ABC):
     def update(self, u_prev, y_t) -> tuple[np.ndarray, np.ndarray]:
         """Consume ``u_{t-1}`` (None at t = 0) and ``y_t``; return fresh ``(statistic, alarm)`` arrays (n_runs,)."""
 
+    def reset_runs(self, runs, x0=None) -> None:
+        """Restart only the runs selected by ``runs`` (bool mask or indices); needed by vector environments,
+        whose sub-environments reset independently. Optional for user detectors."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement reset_runs(), which vector "
+                                  "environments need to restart single runs")
+
     def alarm_from(self, statistic: np.ndarray) -> np.ndarray:
         """The alarm for a statistic under this detector's threshold and side."""
         return statistic <= self.threshold if self.alarm_on_low else statistic >= self.threshold

@@ -25,8 +25,8 @@ from scipy.special import logsumexp
 from delay_env._checks import finite_float, integer, positive_float, probability
 from delay_env.plant import LinearPlant, as_state
 from detectors import kalman
-from detectors.base import Detector, as_step, check_n_runs, check_threshold
-from detectors.buffer import DelayBuffer
+from detectors.base import Detector, check_n_runs, check_threshold
+from detectors.buffer import DelayBuffer, step_inputs
 
 
 def _check_plant(plant) -> LinearPlant:
@@ -38,37 +38,57 @@ def _check_plant(plant) -> LinearPlant:
 class _NominalInnovations:
     """Stationary Kalman filter on the received measurements; yields the normalised innovation squared.
 
-    At t = 0 the filter is initialised (``x0`` or least squares from ``y_0``) and the NIS is 0.
+    At a run's first step the filter is initialised (``x0`` or least squares from ``y_0``) and the NIS is 0.
     """
 
     def __init__(self, plant: LinearPlant) -> None:
         self.plant = plant
         self.kf = kalman.stationary_kalman(plant)
 
-    def reset(self, n_runs: int, x0) -> None:
+    def reset(self, n_runs: int) -> None:
         self.n_runs = check_n_runs(n_runs)
-        self.x = None if x0 is None else as_state("x0", x0, n_runs, self.plant.n_x)
-        self.t = 0
+        self.x = np.zeros((n_runs, self.plant.n_x))
+        self.x0 = np.full((n_runs, self.plant.n_x), np.nan)
+        self.t = np.zeros(n_runs, dtype=np.int64)
+
+    def reset_runs(self, runs: np.ndarray, x0) -> None:
+        self.t[runs] = 0
+        self.x0[runs] = np.nan if x0 is None else as_state("x0", x0, runs.size, self.plant.n_x)
 
     def nis(self, u_prev, y_t) -> np.ndarray:
         p = self.plant
-        y = as_step("y_t", y_t, self.n_runs, p.n_y)
-        if self.t == 0:
-            if self.x is None:
-                self.x = kalman.least_squares_state(p, y)
-            self.t = 1
-            return np.zeros(self.n_runs)
-        if u_prev is None:
-            raise ValueError(f"u_prev is required at t={self.t} > 0")
-        u = as_step("u_prev", u_prev, self.n_runs, p.n_u)
-        x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u, p.Q)
-        e = kalman.innovation(x_pred, y, p.C)
-        self.x = x_pred + e @ self.kf.K.T
+        u, y = step_inputs(u_prev, y_t, self.t, p.n_u, p.n_y)
+        fresh = self.t == 0
+        nis = np.zeros(self.n_runs)
+        if u is not None:
+            x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u, p.Q)
+            e = kalman.innovation(x_pred, y, p.C)
+            self.x = np.where(fresh[:, None], self.x, x_pred + e @ self.kf.K.T)
+            nis = np.where(fresh, 0.0, np.einsum("ri,ij,rj->r", e, self.kf.S_inv, e))
+        if fresh.any():
+            x0 = self.x0[fresh]
+            missing = np.isnan(x0).any(axis=1)
+            x0[missing] = kalman.least_squares_state(p, y[fresh][missing])
+            self.x[fresh] = x0
         self.t += 1
-        return np.einsum("ri,ij,rj->r", e, self.kf.S_inv, e)
+        return nis
 
 
-class ChiSquareDetector(Detector):
+class _BaselineDetector(Detector):
+    """Shared reset logic: ``reset`` allocates, ``reset_runs`` restarts selected runs."""
+
+    def reset(self, n_runs: int, x0=None) -> None:
+        self._allocate(check_n_runs(n_runs))
+        self.reset_runs(np.ones(n_runs, dtype=bool), x0)
+
+    def reset_runs(self, runs, x0=None) -> None:
+        """Restart the runs selected by ``runs`` (bool mask or indices); ``x0`` one estimate per selected run."""
+        runs = np.asarray(runs)
+        runs = np.flatnonzero(runs) if runs.dtype == bool else runs.astype(int)
+        self._restart(runs, x0)
+
+
+class ChiSquareDetector(_BaselineDetector):
     """Windowed chi-square detector: alarm when the sum of the last ``window`` NIS values is large.
 
     Under no attack the statistic is chi-square with ``window * n_y`` degrees of freedom (once the window
@@ -95,20 +115,23 @@ class ChiSquareDetector(Detector):
         self.threshold = check_threshold(threshold, unit_interval=False)
         self._filter = _NominalInnovations(plant)
 
-    def reset(self, n_runs: int, x0=None) -> None:
-        self._filter.reset(n_runs, x0)
+    def _allocate(self, n_runs):
+        self._filter.reset(n_runs)
         self._history = np.zeros((n_runs, self.window))
-        self._sum = np.zeros(n_runs)
+
+    def _restart(self, runs, x0):
+        self._filter.reset_runs(runs, x0)
+        self._history[runs] = 0.0
 
     def update(self, u_prev, y_t):
         slot = self._filter.t % self.window
         nis = self._filter.nis(u_prev, y_t)
-        self._history[:, slot] = nis
+        self._history[np.arange(nis.size), slot] = nis
         statistic = self._history.sum(axis=1)  # summed afresh: no drift of a running sum
         return statistic, statistic >= self.threshold
 
 
-class CUSUMDetector(Detector):
+class CUSUMDetector(_BaselineDetector):
     """CUSUM on the NIS: ``g_t = max(0, g_{t-1} + NIS_t - n_y - drift)``; alarm when ``g_t >= threshold``.
 
     Parameters
@@ -128,15 +151,18 @@ class CUSUMDetector(Detector):
         self.threshold = positive_float("threshold", threshold)
         self._filter = _NominalInnovations(plant)
 
-    def reset(self, n_runs: int, x0=None) -> None:
-        self._filter.reset(n_runs, x0)
+    def _allocate(self, n_runs):
+        self._filter.reset(n_runs)
         self._g = np.zeros(n_runs)
 
+    def _restart(self, runs, x0):
+        self._filter.reset_runs(runs, x0)
+        self._g[runs] = 0.0
+
     def update(self, u_prev, y_t):
-        first = self._filter.t == 0
+        started = self._filter.t > 0
         nis = self._filter.nis(u_prev, y_t)
-        if not first:
-            self._g = np.maximum(0.0, self._g + nis - self.plant.n_y - self.drift)
+        self._g = np.where(started, np.maximum(0.0, self._g + nis - self.plant.n_y - self.drift), 0.0)
         statistic = self._g.copy()
         return statistic, statistic >= self.threshold
 
@@ -148,29 +174,33 @@ class _HypothesisBank:
         self.plant, self.max_delay = plant, max_delay
         self.kf = kalman.stationary_kalman(plant)
 
-    def reset(self, n_runs: int, x0) -> None:
+    def reset(self, n_runs: int) -> None:
         p = self.plant
-        self.n_runs = check_n_runs(n_runs)
         self.buffer = DelayBuffer(n_runs, self.max_delay, p.n_u, p.n_y)
-        self.x0 = None if x0 is None else as_state("x0", x0, n_runs, p.n_x)
+        self.x0 = np.full((n_runs, p.n_x), np.nan)
         self.x = np.zeros((n_runs, self.max_delay + 1, p.n_x))
 
-    def loglik(self, u_prev, y_t) -> np.ndarray | None:
-        """Per-hypothesis predictive log-likelihoods (n_runs, N + 1), or None while the buffer fills."""
+    def reset_runs(self, runs: np.ndarray, x0) -> None:
+        self.buffer.reset_runs(runs)
+        self.x0[runs] = np.nan if x0 is None else as_state("x0", x0, runs.size, self.plant.n_x)
+
+    def loglik(self, u_prev, y_t) -> tuple[np.ndarray, np.ndarray]:
+        """Per-hypothesis predictive log-likelihoods (n_runs, N + 1) and the runs whose filters updated."""
         p = self.plant
         routed = self.buffer.push(u_prev, y_t)
-        if self.buffer.t == 1:
-            self.x[:] = (kalman.least_squares_state(p, self.buffer.first_y) if self.x0 is None else self.x0)[:, None]
-        if routed is None:
-            return None
-        z, u = routed
-        x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u[:, None, :], p.Q)
-        e = kalman.innovation(x_pred, z, p.C)
-        self.x = x_pred + np.einsum("ij,rmj->rmi", self.kf.K, e)
-        return kalman.gaussian_loglik(e, self.kf.S_inv, self.kf.log_det_2pi_S)
+        if routed.fresh.any():
+            x0 = self.x0[routed.fresh]
+            missing = np.isnan(x0).any(axis=1)
+            x0[missing] = kalman.least_squares_state(p, routed.y[routed.fresh][missing])
+            self.x[routed.fresh] = x0[:, None]
+        x_pred, _ = kalman.predict(self.x, None, p.A, p.B, routed.u[:, None, :], p.Q)
+        e = kalman.innovation(x_pred, routed.z, p.C)
+        ready = routed.ready
+        self.x = np.where(ready[:, None, None], x_pred + np.einsum("ij,rmj->rmi", self.kf.K, e), self.x)
+        return kalman.gaussian_loglik(e, self.kf.S_inv, self.kf.log_det_2pi_S), ready
 
 
-class MultipleHypothesisDetector(Detector):
+class MultipleHypothesisDetector(_BaselineDetector):
     """Bank of delay hypotheses 0 ... N tested by accumulated likelihoods; statistic P(no delay | data).
 
     ``log P(i | data) = log prior_i + sum_k lambda^(t-k) loglik_i(k)`` (normalised), with forgetting factor
@@ -198,20 +228,23 @@ class MultipleHypothesisDetector(Detector):
         self._log_prior = np.log(np.concatenate([[self.pi0], np.full(self.max_delay, (1 - self.pi0) / self.max_delay)]))
         self._bank = _HypothesisBank(plant, self.max_delay)
 
-    def reset(self, n_runs: int, x0=None) -> None:
-        self._bank.reset(n_runs, x0)
+    def _allocate(self, n_runs):
+        self._bank.reset(n_runs)
         self._evidence = np.zeros((n_runs, self.max_delay + 1))
 
+    def _restart(self, runs, x0):
+        self._bank.reset_runs(runs, x0)
+        self._evidence[runs] = 0.0
+
     def update(self, u_prev, y_t):
-        loglik = self._bank.loglik(u_prev, y_t)
-        if loglik is not None:
-            self._evidence = self.forgetting * self._evidence + loglik
+        loglik, ready = self._bank.loglik(u_prev, y_t)
+        self._evidence = np.where(ready[:, None], self.forgetting * self._evidence + loglik, self._evidence)
         log_post = self._log_prior + self._evidence
         statistic = np.exp(log_post[:, 0] - logsumexp(log_post, axis=1))
         return statistic, statistic <= self.threshold
 
 
-class ShiryaevDelayDetector(Detector):
+class ShiryaevDelayDetector(_BaselineDetector):
     """Shiryaev's Bayesian quickest detection of "no delay" -> "some delay"; statistic P(no change | data).
 
     The onset has a geometric prior with per-step hazard ``rho``. With odds ``o_t`` of "the change has
@@ -237,18 +270,22 @@ class ShiryaevDelayDetector(Detector):
         self.threshold = check_threshold(threshold, unit_interval=True)
         self._bank = _HypothesisBank(plant, self.max_delay)
 
-    def reset(self, n_runs: int, x0=None) -> None:
-        self._bank.reset(n_runs, x0)
-        self._log_odds = np.full(n_runs, -np.inf)  # P(change before the start) = 0
-        self._log_w = np.full((n_runs, self.max_delay), -np.log(self.max_delay))
+    def _allocate(self, n_runs):
+        self._bank.reset(n_runs)
+        self._log_odds = np.zeros(n_runs)
+        self._log_w = np.zeros((n_runs, self.max_delay))
+
+    def _restart(self, runs, x0):
+        self._bank.reset_runs(runs, x0)
+        self._log_odds[runs] = -np.inf  # P(change before the start) = 0
+        self._log_w[runs] = -np.log(self.max_delay)
 
     def update(self, u_prev, y_t):
-        loglik = self._bank.loglik(u_prev, y_t)
-        if loglik is not None:
-            joint = self._log_w + loglik[:, 1:]
-            log_ratio = logsumexp(joint, axis=1) - loglik[:, 0]  # log Lambda_t
-            prior_odds = np.logaddexp(self._log_odds, np.log(self.rho)) - np.log1p(-self.rho)
-            self._log_odds = prior_odds + log_ratio
-            self._log_w = joint - logsumexp(joint, axis=1, keepdims=True)
+        loglik, ready = self._bank.loglik(u_prev, y_t)
+        joint = self._log_w + loglik[:, 1:]
+        log_ratio = logsumexp(joint, axis=1) - loglik[:, 0]  # log Lambda_t
+        prior_odds = np.logaddexp(self._log_odds, np.log(self.rho)) - np.log1p(-self.rho)
+        self._log_odds = np.where(ready, prior_odds + log_ratio, self._log_odds)
+        self._log_w = np.where(ready[:, None], joint - logsumexp(joint, axis=1, keepdims=True), self._log_w)
         statistic = np.exp(-np.logaddexp(0.0, self._log_odds))  # 1 / (1 + odds)
         return statistic, statistic <= self.threshold

@@ -136,23 +136,39 @@ class IMMDelayDetector(Detector):
 
     # ------------------------------------------------------------------------------------------ streaming
     def reset(self, n_runs: int, x0=None) -> None:
-        self._n_runs = check_n_runs(n_runs)
-        self._t = 0
-        x0 = None if x0 is None else as_state("x0", x0, self._n_runs, self.plant.n_x)
+        """Start ``n_runs`` runs; ``x0`` estimates ``x_0`` (default: least squares from ``y_0``)."""
+        n = self._n_runs = check_n_runs(n_runs)
+        self._time = np.zeros(n, dtype=np.int64)
         if self.backend == "numba":
-            self._state = imm_numba.init_state(self._n_runs, self.max_delay, x0, self.prior)
+            self._state = np.zeros((n, imm_numba.state_width(self.max_delay)))
             self._scratch = np.empty(2 * self.n_modes)
-            self._out = np.empty(self._n_runs)
-            self._log_out = np.empty(self._n_runs)
+            self._out = np.empty(n)
+            self._log_out = np.empty(n)
+        else:
+            n_x = self.plant.n_x
+            self._buffer = DelayBuffer(n, self.max_delay, self.plant.n_u, self.plant.n_y)
+            self._x0 = np.full((n, n_x), np.nan)
+            self._x = np.zeros((n, self.n_modes, n_x))
+            self._P = None if self.covariance == "stationary" else np.zeros((n, self.n_modes, n_x, n_x))
+            self._log_pi = np.zeros((n, self.n_modes))
+        self.reset_runs(np.ones(n, dtype=bool), x0)
+
+    def reset_runs(self, runs, x0=None) -> None:
+        """Restart the runs selected by ``runs`` (bool mask or indices); ``x0`` one estimate per selected run."""
+        if self._n_runs == 0:
+            raise ValueError("call reset(n_runs) before reset_runs()")
+        runs = np.flatnonzero(np.asarray(runs)) if np.asarray(runs).dtype == bool else np.asarray(runs, dtype=int)
+        x0 = None if x0 is None else as_state("x0", x0, runs.size, self.plant.n_x)
+        self._time[runs] = 0
+        if self.backend == "numba":
+            imm_numba.init_rows(self._state, runs, self.max_delay, x0, self.prior)
             return
-        self._x0 = x0
-        n_x = self.plant.n_x
-        self._buffer = DelayBuffer(self._n_runs, self.max_delay, self.plant.n_u, self.plant.n_y)
-        self._x = np.zeros((self._n_runs, self.n_modes, n_x))
-        self._P = (None if self.covariance == "stationary"
-                   else np.broadcast_to(self.P0, (self._n_runs, self.n_modes, n_x, n_x)).copy())
+        self._buffer.reset_runs(runs)
+        self._x0[runs] = np.nan if x0 is None else x0
         with np.errstate(divide="ignore"):
-            self._log_pi = np.broadcast_to(np.log(self.prior), (self._n_runs, self.n_modes)).copy()
+            self._log_pi[runs] = np.log(self.prior)
+        if self._P is not None:
+            self._P[runs] = self.P0
 
     def update(self, u_prev, y_t) -> tuple[np.ndarray, np.ndarray]:
         """Consume ``u_{t-1}`` (ignored, may be None, at t = 0) and ``y_t``; return ``(pi^0_t, alarm)``."""
@@ -168,33 +184,40 @@ class IMMDelayDetector(Detector):
         n = self._n_runs
         y = np.asarray(y_t, dtype=float).reshape(n) if np.size(y_t) == n else as_step("y_t", y_t, n, 1)[:, 0]
         if u_prev is None:
-            if self._t > 0:
-                raise ValueError(f"u_prev is required at t={self._t} > 0")
+            if self._time.any():
+                raise ValueError(f"u_prev is required at t={int(self._time.max())} > 0")
             u = y
         else:
             u = as_step("u_prev", u_prev, n, 1)[:, 0] if np.size(u_prev) != n else np.asarray(u_prev, float).reshape(n)
-        bad = imm_numba.run_stream(self._state, self._t, u, y, self._par, self.transition, self.structured,
+        bad = imm_numba.run_stream(self._state, self._time, u, y, self._par, self.transition, self.structured,
                                    self.max_delay, self._scratch, self._log_out, self._out)
         if bad >= 0:
             name, value = ("y_t", y[bad]) if not np.isfinite(y[bad]) else ("u_prev", u[bad])
-            raise ValueError(f"{name} contains {value} at run {bad}, time {self._t}")
-        self._t += 1
+            raise ValueError(f"{name} contains {value} at run {bad}, time {self._time[bad]}")
         return self._out.copy()
 
     def _numpy_update(self, u_prev, y_t) -> np.ndarray:
         routed = self._buffer.push(u_prev, y_t)
-        if self._buffer.t == 1:
-            if self._x0 is None:
-                self._x0 = least_squares_state(self.plant, self._buffer.first_y)
-            self._x[:] = self._x0[:, None, :]
-        if routed is not None:
-            z, u = routed
-            self._x, self._P, self._log_pi, _ = imm_step(
-                self._x, self._P, self._log_pi, z, u, self._models, T=self.transition, structure=self._structure,
-                stationary=self.kalman if self.covariance == "stationary" else None,
+        self._time = self._buffer.t
+        if routed.fresh.any():
+            fresh = routed.fresh
+            x0 = self._x0[fresh]
+            missing = np.isnan(x0).any(axis=1)
+            x0[missing] = least_squares_state(self.plant, routed.y[fresh][missing])
+            self._x[fresh] = x0[:, None, :]
+        if routed.ready.any():
+            x, P, log_pi, _ = imm_step(
+                self._x, self._P, self._log_pi, routed.z, routed.u, self._models, T=self.transition,
+                structure=self._structure, stationary=self.kalman if self.covariance == "stationary" else None,
                 spread_of_means=self.spread_of_means,
             )
-        self._t = self._buffer.t
+            ready = routed.ready
+            if ready.all():
+                self._x, self._P, self._log_pi = x, P, log_pi
+            else:
+                self._x[ready], self._log_pi[ready] = x[ready], log_pi[ready]
+                if P is not None:
+                    self._P[ready] = P[ready]
         return self._log_pi[:, 0].copy()
 
     @property
@@ -215,7 +238,7 @@ class IMMDelayDetector(Detector):
             u, y = _as_scalar_series("u", u), _as_scalar_series("y", y)
         else:
             u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
-        if u.shape != y.shape and u.shape[:2] != y.shape[:2]:
+        if u.shape[:2] != y.shape[:2]:
             raise ValueError(f"u and y must share (n_runs, T), got u {u.shape} and y {y.shape}")
         self.reset(y.shape[0], x0)
         log_stat, statistic = self._step_many(shift_inputs(u), y)
@@ -243,15 +266,15 @@ class IMMDelayDetector(Detector):
         log_stat = np.empty((n_runs, n_steps))
         statistic = np.empty((n_runs, n_steps))
         bad = np.full(n_runs, -1, dtype=np.int64)
-        imm_numba.run_batch(self._state, self._t, u_prev, y, self._par, self.transition, self.structured,
+        t_before = self._time.copy()
+        imm_numba.run_batch(self._state, self._time, u_prev, y, self._par, self.transition, self.structured,
                             self.max_delay, log_stat, statistic, bad)
         if (bad >= 0).any():
             run = int(np.flatnonzero(bad >= 0)[0])
             k = int(bad[run])
             name, value = ("y", y[run, k]) if not np.isfinite(y[run, k]) else ("u", u_prev[run, k])
-            t = self._t + k
+            t = int(t_before[run]) + k
             raise ValueError(f"{name} contains {value} at run {run}, time {t if name == 'y' else t - 1}")
-        self._t += n_steps
         return log_stat, statistic
 
 

@@ -102,10 +102,10 @@ def _step(row, t, u_prev, y_t, par, T, structured, n_delay, scratch):
 
 
 @njit(cache=True, parallel=True)
-def run_batch(state, t_start, u_prev, y, par, T, structured, n_delay, log_out, out, bad):
-    """Advance every run over ``y.shape[1]`` steps from global step ``t_start``.
+def run_batch(state, t_runs, u_prev, y, par, T, structured, n_delay, log_out, out, bad):
+    """Advance every run over ``y.shape[1]`` steps from its own clock ``t_runs[r]`` (advanced in place).
 
-    ``u_prev[r, k]`` is the input applied before ``y[r, k]`` (unused at global step 0). Writes ``log pi^0``
+    ``u_prev[r, k]`` is the input applied before ``y[r, k]`` (unused at a run's step 0). Writes ``log pi^0``
     and ``pi^0`` per step; ``bad[r]`` is set to the first step of run r with a non-finite input (the run
     stops there), and stays -1 otherwise.
     """
@@ -113,26 +113,30 @@ def run_batch(state, t_start, u_prev, y, par, T, structured, n_delay, log_out, o
     for r in prange(n_runs):
         scratch = np.empty(2 * (n_delay + 1))
         row = state[r]
+        t0 = t_runs[r]
         for k in range(n_steps):
             u = u_prev[r, k]
-            if not (np.isfinite(y[r, k]) and (np.isfinite(u) or t_start + k == 0)):
+            if not (np.isfinite(y[r, k]) and (np.isfinite(u) or t0 + k == 0)):
                 bad[r] = k
                 break
-            log_stat = _step(row, t_start + k, u, y[r, k], par, T, structured, n_delay, scratch)
+            log_stat = _step(row, t0 + k, u, y[r, k], par, T, structured, n_delay, scratch)
             log_out[r, k] = log_stat
             out[r, k] = np.exp(log_stat)
+        t_runs[r] = t0 + n_steps
 
 
 @njit(cache=True)
-def run_stream(state, t, u_prev, y, par, T, structured, n_delay, scratch, log_out, out):
-    """One streaming step for every run; returns the first run with non-finite input, or -1."""
+def run_stream(state, t_runs, u_prev, y, par, T, structured, n_delay, scratch, log_out, out):
+    """One streaming step for every run; returns the first run with non-finite input (nothing is
+    advanced then), or -1."""
     n_runs = y.shape[0]
     for r in range(n_runs):
-        if not np.isfinite(y[r]) or (t > 0 and not np.isfinite(u_prev[r])):
+        if not np.isfinite(y[r]) or (t_runs[r] > 0 and not np.isfinite(u_prev[r])):
             return r
     for r in range(n_runs):
-        log_out[r] = _step(state[r], t, u_prev[r], y[r], par, T, structured, n_delay, scratch)
+        log_out[r] = _step(state[r], t_runs[r], u_prev[r], y[r], par, T, structured, n_delay, scratch)
         out[r] = np.exp(log_out[r])
+        t_runs[r] += 1
     return -1
 
 
@@ -146,12 +150,10 @@ def state_width(n_delay: int) -> int:
     return 5 * (n_delay + 1)
 
 
-def init_state(n_runs: int, n_delay: int, x0: np.ndarray | None, prior: np.ndarray) -> np.ndarray:
-    """Fresh state rows; ``x0`` (n_runs,) or None (initialise from ``y_0``)."""
+def init_rows(state: np.ndarray, runs, n_delay: int, x0: np.ndarray | None, prior: np.ndarray) -> None:
+    """Restart the state rows ``runs``; ``x0`` one value per selected run, or None (from ``y_0``)."""
     M = n_delay + 1
-    state = np.zeros((n_runs, state_width(n_delay)))
-    state[:, :M] = np.nan if x0 is None else np.asarray(x0, dtype=float).reshape(n_runs, 1)
+    state[runs, :M] = np.nan if x0 is None else np.asarray(x0, dtype=float).reshape(-1, 1)
     with np.errstate(divide="ignore"):
-        state[:, M : 2 * M] = np.log(prior)
-    state[:, 2 * M : 3 * M] = prior
-    return state
+        state[runs, M : 2 * M] = np.log(prior)
+    state[runs, 2 * M : 3 * M] = prior
