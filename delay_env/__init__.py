@@ -1,4 +1,10 @@
-"""Delay-attack testbed: plant, controller, delay channel, adversary schedules and batched simulator."""
+"""Delay-attack testbed: plant, controller, delay channel, adversary schedules, batched simulator, envs.
+
+Importing the package registers the Gymnasium ids ``DelayAttack-v0`` and ``DelayDetect-v0`` (gymnasium
+1.x loads no plugins; ``gym.make("delay_env:DelayAttack-v0")`` imports it on the fly).
+"""
+
+import gymnasium as _gym
 
 from delay_env.attacks import (
     DelaySample,
@@ -36,3 +42,15 @@ __all__ = [
     "simulate",
     "simulate_stream",
 ]
+
+
+def _register() -> None:
+    for env_id, entry, vector in (
+        ("DelayAttack-v0", "delay_env.envs.attack:make_attack_env", "delay_env.envs.attack:DelayAttackVectorEnv"),
+        ("DelayDetect-v0", "delay_env.envs.detect:DelayDetectEnv", "delay_env.envs.detect:DelayDetectVectorEnv"),
+    ):
+        if env_id not in _gym.registry:
+            _gym.register(id=env_id, entry_point=entry, vector_entry_point=vector)
+
+
+_register()

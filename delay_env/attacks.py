@@ -91,6 +91,10 @@ class DelaySchedule(ABC):
     def max_delay(self, n_steps: int) -> int:
         """An upper bound on the delay within a horizon of ``n_steps``."""
 
+    def check_horizon(self, n_steps: int) -> None:
+        """Raise ValueError if the schedule cannot be drawn over ``n_steps`` (e.g. an onset beyond it)."""
+        self.process([np.random.default_rng(0)], n_steps)
+
     def sample(self, rngs: Sequence[np.random.Generator], n_steps: int) -> DelaySample:
         """The whole horizon at once: delays (n_runs, n_steps) and onsets (n_runs,)."""
         process = self.process(rngs, n_steps)
@@ -397,6 +401,10 @@ class MixtureSchedule(DelaySchedule):
 
     def max_delay(self, n_steps):
         return max(c.max_delay(n_steps) for c in self.components)
+
+    def check_horizon(self, n_steps):
+        for component in self.components:
+            component.check_horizon(n_steps)
 
 
 __all__ = [

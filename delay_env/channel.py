@@ -47,6 +47,8 @@ def delay_measurements(y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
 class DelayChannel:
     """Streaming channel: ``push(y_true_t, delay_t)`` returns ``y_t``; memory bounded by ``capacity``.
 
+    Every run keeps its own clock, so runs can be restarted independently (:meth:`reset_runs`).
+
     Parameters
     ----------
     n_runs : number of parallel runs.
@@ -62,42 +64,54 @@ class DelayChannel:
         self.capacity = integer("capacity", capacity, minimum=0)
         self.buffer = np.zeros((self.n_runs, self.capacity + 1, self.n_y))
         self.first = np.zeros((self.n_runs, self.n_y))
-        self.t = 0
+        self.t = np.zeros(self.n_runs, dtype=np.int64)
 
-    def push(self, y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
-        """Store ``y_true`` (n_runs, n_y) for step ``t`` and return the delayed measurement for step ``t``."""
-        y_true = np.asarray(y_true, dtype=float).reshape(self.n_runs, 1, self.n_y)
-        return self.push_many(y_true, np.asarray(delay).reshape(self.n_runs, 1))[:, 0]
+    def reset_runs(self, runs) -> None:
+        """Restart the selected runs (bool mask or indices) at t = 0."""
+        self.t[runs] = 0
 
-    def push_many(self, y_true: np.ndarray, delay: np.ndarray) -> np.ndarray:
-        """Store ``n`` consecutive steps ``y_true`` (n_runs, n, n_y); return their delayed measurements."""
+    def push(self, y_true: np.ndarray, delay: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
+        """Store ``y_true`` (n, n_y) for each run's step ``t``; return the delayed measurements.
+
+        ``runs`` (indices) restricts the step to those runs (``y_true`` and ``delay`` then have one row per
+        selected run); the other runs' clocks do not move.
+        """
+        n = self.n_runs if runs is None else len(runs)
+        y_true = np.asarray(y_true, dtype=float).reshape(n, 1, self.n_y)
+        return self.push_many(y_true, np.asarray(delay).reshape(n, 1), runs)[:, 0]
+
+    def push_many(self, y_true: np.ndarray, delay: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
+        """Store ``n`` consecutive steps ``y_true`` (runs, n, n_y); return their delayed measurements."""
+        rows = np.arange(self.n_runs) if runs is None else np.asarray(runs, dtype=np.int64)
         y_true = np.asarray(y_true, dtype=float)
-        if y_true.ndim != 3 or y_true.shape[0] != self.n_runs or y_true.shape[2] != self.n_y:
-            raise ValueError(f"y_true must be ({self.n_runs}, n, {self.n_y}), got {y_true.shape}")
+        if y_true.ndim != 3 or y_true.shape[0] != rows.size or y_true.shape[2] != self.n_y:
+            raise ValueError(f"y_true must be ({rows.size}, n, {self.n_y}), got {y_true.shape}")
         n = y_true.shape[1]
-        delay = _check_delay_array(delay, (self.n_runs, n))
+        delay = _check_delay_array(delay, (rows.size, n))
         if n == 0:
             return y_true.copy()
-        source = (self.t + np.arange(n))[None, :] - delay
+        clock = self.t[rows]
+        t = clock[:, None]
+        source = t + np.arange(n)[None, :] - delay
         reachable = (delay <= self.capacity) | (source < 0)
         if not reachable.all():
-            run, k = (int(i) for i in np.argwhere(~reachable)[0])
-            raise ValueError(f"delay {int(delay[run, k])} of run {run} at step {self.t + k} exceeds the channel "
-                             f"capacity {self.capacity}")
-        if self.t == 0:
-            self.first = y_true[:, 0].copy()
+            i, k = (int(j) for j in np.argwhere(~reachable)[0])
+            raise ValueError(f"delay {int(delay[i, k])} of run {int(rows[i])} at step {int(clock[i]) + k} exceeds "
+                             f"the channel capacity {self.capacity}")
+        starting = clock == 0
+        self.first[rows[starting]] = y_true[starting, 0]
         slots = self.capacity + 1
         src = np.maximum(source, 0)  # before t = 0: the oldest sample
-        out = np.take_along_axis(y_true, np.clip(src - self.t, 0, n - 1)[:, :, None], axis=1)
-        run, k = np.nonzero(src < self.t)  # sources before this chunk: from the ring buffer
-        if run.size:
-            before = src[run, k]
-            values = self.buffer[run, before % slots]
+        out = np.take_along_axis(y_true, np.clip(src - t, 0, n - 1)[:, :, None], axis=1)
+        i, k = np.nonzero(src < t)  # sources before this chunk: from the ring buffer
+        if i.size:
+            before = src[i, k]
+            values = self.buffer[rows[i], before % slots]
             # t = 0 may have left the ring buffer; it is reachable only through the "before t = 0" rule.
-            stale = self.t - before >= slots
-            values[stale] = self.first[run[stale]]
-            out[run, k] = values
+            stale = clock[i] - before >= slots
+            values[stale] = self.first[rows[i][stale]]
+            out[i, k] = values
         keep = min(n, slots)
-        self.buffer[:, (self.t + np.arange(n - keep, n)) % slots] = y_true[:, n - keep :]
-        self.t += n
+        self.buffer[rows[:, None], (t + np.arange(n - keep, n)[None, :]) % slots] = y_true[:, n - keep :]
+        self.t[rows] = clock + n
         return out

@@ -151,13 +151,16 @@ class ProportionalController:
         if self.ref.ndim == 1 and self.ref.shape != (plant.n_y,):
             raise ValueError(f"ref has shape {self.ref.shape}, expected ({plant.n_y},)")
 
-    def uses_delayed(self, t: int) -> bool:
-        """Whether the controller acts on the delayed measurement at step ``t``."""
-        return self.closed_loop_from is not None and t >= self.closed_loop_from
+    def uses_delayed(self, t):
+        """Whether the controller acts on the delayed measurement at step ``t`` (int or per-run array)."""
+        if self.closed_loop_from is None:
+            return np.zeros(np.shape(t), dtype=bool) if np.ndim(t) else False
+        return np.asarray(t) >= self.closed_loop_from if np.ndim(t) else t >= self.closed_loop_from
 
-    def act(self, y_true: np.ndarray, y_delayed: np.ndarray, t: int) -> np.ndarray:
-        """Control input for step ``t`` from measurements shaped (n_runs, n_y); returns (n_runs, n_u)."""
-        y = y_delayed if self.uses_delayed(t) else y_true
+    def act(self, y_true: np.ndarray, y_delayed: np.ndarray, t) -> np.ndarray:
+        """Control input for step ``t`` (int, or one step per run) from measurements (n_runs, n_y)."""
+        delayed = self.uses_delayed(t)
+        y = np.where(delayed[:, None], y_delayed, y_true) if np.ndim(delayed) else (y_delayed if delayed else y_true)
         error = self.ref - y
         u = self.gain * error if self.gain.ndim == 0 else error @ self.gain.T
         return np.clip(u, -self.u_max, self.u_max)

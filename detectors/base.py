@@ -37,6 +37,8 @@ class Detector(ABC):
     #: True if the alarm fires when ``statistic <= threshold``; False for ``statistic >= threshold``.
     alarm_on_low: bool = True
     threshold: float
+    #: The statistic before any measurement (e.g. the prior), shown by environments at reset.
+    initial_statistic: float = 0.0
 
     @abstractmethod
     def reset(self, n_runs: int, x0=None) -> None:

@@ -225,6 +225,7 @@ class MultipleHypothesisDetector(_BaselineDetector):
         self.pi0 = probability("pi0", pi0, low_open=True, high_open=True)
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.forgetting = probability("forgetting", forgetting, low_open=True)
+        self.initial_statistic = self.pi0
         self._log_prior = np.log(np.concatenate([[self.pi0], np.full(self.max_delay, (1 - self.pi0) / self.max_delay)]))
         self._bank = _HypothesisBank(plant, self.max_delay)
 
@@ -262,6 +263,7 @@ class ShiryaevDelayDetector(_BaselineDetector):
     """
 
     alarm_on_low = True
+    initial_statistic = 1.0
 
     def __init__(self, plant: LinearPlant, max_delay: int = 10, rho: float = 1e-3, threshold: float = 0.4) -> None:
         self.plant = _check_plant(plant)

@@ -108,6 +108,7 @@ class IMMDelayDetector(Detector):
             if (self.prior.shape != (self.n_modes,) or not np.all(np.isfinite(self.prior))
                     or np.any(self.prior < 0) or not np.isclose(self.prior.sum(), 1.0, rtol=0, atol=1e-9)):
                 raise ValueError(f"prior must be {self.n_modes} non-negative probabilities summing to 1, got {prior!r}")
+        self.initial_statistic = float(self.prior[0])
         self.covariance = covariance
         self.spread_of_means = bool(spread_of_means)
         self.kalman = kalman.stationary_kalman(plant)

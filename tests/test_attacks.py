@@ -157,3 +157,38 @@ def test_simulate_batch_equals_stream_and_run_chunks(schedule):
         np.testing.assert_array_equal(getattr(full, name), getattr(reference, name))
         np.testing.assert_array_equal(getattr(open_fast, name), getattr(open_ref, name))  # compiled == numpy
     np.testing.assert_array_equal(full.y[..., 0], delay_measurements(full.y_true[..., 0], full.delay))
+
+
+def test_channel_runs_restart_independently():
+    rng = np.random.default_rng(3)
+    y_true = rng.standard_normal((2, 120, 1))
+    delay = rng.integers(0, 8, size=(2, 120))
+    channel = DelayChannel(2, 1, capacity=7)
+    out = []
+    for t in range(120):
+        if t == 50:
+            channel.reset_runs(np.array([False, True]))
+        out.append(channel.push(y_true[:, t], delay[:, t]))
+    out = np.stack(out, axis=1)
+    np.testing.assert_array_equal(out[0], delay_measurements(y_true[:1], delay[:1])[0])
+    np.testing.assert_array_equal(out[1, :50], delay_measurements(y_true[1:, :50], delay[1:, :50])[0])
+    np.testing.assert_array_equal(out[1, 50:], delay_measurements(y_true[1:, 50:], delay[1:, 50:])[0])
+
+
+def test_channel_push_on_a_subset_of_runs():
+    rng = np.random.default_rng(5)
+    y_true = rng.standard_normal((3, 60, 1))
+    delay = rng.integers(0, 5, size=(3, 60))
+    channel = DelayChannel(3, 1, capacity=4)
+    out = np.zeros((3, 60, 1))
+    clock = [0, 0, 0]
+    for step in range(200):
+        runs = np.array([r for r in range(3) if (step + r) % (r + 1) == 0 and clock[r] < 60])
+        if runs.size == 0:
+            continue
+        ts = [clock[r] for r in runs]
+        out[runs, ts] = channel.push(y_true[runs, ts], delay[runs, ts], runs=runs)
+        for r in runs:
+            clock[r] += 1
+    assert clock == [60, 60, 60]
+    np.testing.assert_array_equal(out, delay_measurements(y_true, delay))

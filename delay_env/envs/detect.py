@@ -1,0 +1,366 @@
+"""DelayDetect-v0: the detector is the agent; a hidden adversary draws a delay schedule every episode."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from delay_env._checks import finite_float, integer, probability
+from delay_env.attacks import DelaySchedule, MixtureSchedule, NoAttack, StepDelay
+from delay_env.envs.attack import MEASUREMENT_BOUND, check_autoreset_mode, default_detector, sub_env_generators
+from delay_env.envs.core import LoopCore
+from delay_env.envs.detection import DetectionTracker
+from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
+
+PAPER_ONSETS = (20, 3020)  # Table I: onset uniform on [2, 302] s
+
+
+def paper_scenario(no_attack_share: float = 0.2) -> MixtureSchedule:
+    """Table I's attacks: a step delay uniform on 1 ... 12 steps (0.1 ... 1.2 s) from an onset uniform on
+    [2, 302] s, and a share ``no_attack_share`` of clean episodes."""
+    share = probability("no_attack_share", no_attack_share, high_open=True)
+    attacks = tuple(StepDelay(delay=d, start=PAPER_ONSETS) for d in range(1, 13))
+    return MixtureSchedule(components=(NoAttack(), *attacks), weights=(share, *[(1 - share) / 12] * 12))
+
+
+class _DetectLogic:
+    """Everything of DelayDetect that is arrays over runs (shared by the env and the vector env)."""
+
+    def __init__(self, n_runs, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost, history, x0):
+        self.plant = cruise_control() if plant is None else plant
+        if not isinstance(self.plant, LinearPlant):
+            raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
+        self.controller = ProportionalController() if controller is None else controller
+        self.scenario = paper_scenario(no_attack_share) if scenario is None else scenario
+        if not isinstance(self.scenario, DelaySchedule):
+            raise ValueError(f"scenario must be a DelaySchedule, got {scenario!r}")
+        self.horizon = integer("horizon", horizon, minimum=1)
+        self.false_alarm_cost = finite_float("false_alarm_cost", false_alarm_cost)
+        if self.false_alarm_cost < 0:
+            raise ValueError(f"false_alarm_cost must be >= 0, got {false_alarm_cost}")
+        self.history = integer("history", history, minimum=1)
+        try:  # fail now, not at the first reset, if the scenario does not fit the horizon
+            self.scenario.check_horizon(self.horizon + 1)
+        except ValueError as err:
+            raise ValueError(f"scenario does not fit horizon={self.horizon}: {err}") from None
+        self.x0 = as_state("x0", PAPER_SPEED if x0 is None else x0, 1, self.plant.n_x)[0]
+        capacity = min(self.scenario.max_delay(self.horizon + 1), self.horizon + 1)
+        self.core = LoopCore(self.plant, self.controller, n_runs, capacity)
+        self.ref = np.broadcast_to(self.controller.ref, (self.plant.n_y,)).astype(float)
+        self.delays = np.zeros((n_runs, self.horizon + 1), dtype=np.int64)
+        self.onset = np.zeros(n_runs, dtype=np.int64)
+        width = self.plant.n_u + self.plant.n_y
+        self.window = np.zeros((n_runs, self.history, width), dtype=np.float32)
+        high = np.tile(np.concatenate([np.full(self.plant.n_u, self.controller.u_max),
+                                       np.full(self.plant.n_y, MEASUREMENT_BOUND)]), self.history)
+        self.observation_space = gym.spaces.Box(-high.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self._rows = np.arange(n_runs)
+
+    def reset_runs(self, runs: np.ndarray, rngs) -> None:
+        for r, rng in zip(runs, rngs, strict=True):
+            process = self.scenario.process([rng], self.horizon + 1)
+            self.delays[r] = process.take(self.horizon + 1)[0]
+            self.onset[r] = process.onset[0]
+        self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
+        self.core.deliver(self.delays[runs, 0], runs=runs)
+        self.window[runs] = 0.0
+        self._record(runs)
+
+    def _record(self, runs) -> None:
+        """Shift the observation window of ``runs`` and append (u_{t-1}, y_t - ref)."""
+        c = self.core
+        self.window[runs, 1:] = self.window[runs, :-1]
+        self.window[runs, 0] = np.concatenate([c.u[runs], c.delivered[runs] - self.ref], axis=1)
+
+    def observation(self) -> np.ndarray:
+        return self.window.reshape(self.core.n_runs, -1).copy()
+
+    def check_actions(self, actions) -> np.ndarray:
+        actions = np.asarray(actions)
+        n = self.core.n_runs
+        if actions.shape not in ((n,), ()) or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"action must be 0 (no alarm) or 1 (alarm) per env, got {actions!r}")
+        actions = actions.reshape(n)
+        bad = (actions != 0) & (actions != 1)
+        if bad.any():
+            raise ValueError(f"action must be 0 (no alarm) or 1 (alarm), got {int(actions[bad][0])}")
+        return actions
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None):
+        """Score the decisions on y_t, move to t + 1; returns reward, terminated, truncated, info."""
+        c = self.core
+        t = c.t.copy()
+        alarm = actions == 1
+        attacked = t >= self.onset
+        dt = self.plant.dt
+        reward = np.where(alarm, np.where(attacked, 0.0, -self.false_alarm_cost), np.where(attacked, -dt, 0.0))
+        info = {"onset": self.onset.copy(), "attacked": attacked, "false_alarm": alarm & ~attacked,
+                "detection_delay": np.where(alarm & attacked, (t - self.onset) * dt, np.nan),
+                "delay": self.delays[self._rows, t].copy()}
+        c.move(active)
+        c.deliver(self.delays[self._rows, np.minimum(c.t, self.horizon)])
+        self._record(self._rows)
+        return reward, alarm, c.t >= self.horizon, info
+
+
+_DOC_COMMON = """
+    ## Action Space
+
+    ``Discrete(2)``: 1 raises the alarm (ending the episode), 0 waits.
+
+    ## Observation Space
+
+    ``Box((history (n_u + n_y),), float32)`` (limits +-u_max and +-1e6): what a detector sees, the last
+    ``history`` pairs ``(u_{t-1}, y_t - ref)``, newest first (zeros before the start). The IMM detector can add its
+    statistic (``DetectorObservation``; ``detector_observation`` in the vector env).
+
+    ## Rewards
+
+    From ADD and PFA: ``-dt`` for every step the attack runs undetected, ``-false_alarm_cost`` for an alarm
+    before the onset, 0 otherwise. The return is ``-(detection delay in s) - false_alarm_cost * [false alarm]``.
+
+    ## Starting State
+
+    ``x_0 = 60`` km/h; a hidden adversary draws its delay schedule from ``scenario`` (default: Table I's
+    step attacks, delay uniform on 0.1 ... 1.2 s, onset uniform on [2, 302] s, plus ``no_attack_share``
+    clean episodes).
+
+    ## Episode End
+
+    Termination: the alarm. Truncation: ``horizon`` decisions (default 3520 steps, 352 s).
+
+    ## Info
+
+    Ground truth of the step just scored: ``onset`` (the horizon + 1 if no attack), ``attacked``,
+    ``false_alarm``, ``detection_delay`` (s; None -- NaN in the vector env -- unless an alarm after the
+    onset), ``delay``.
+
+    ## Arguments
+
+    - ``scenario``: a :class:`~delay_env.attacks.DelaySchedule` (default :func:`paper_scenario`).
+    - ``no_attack_share``: share of clean episodes of the default scenario (default 0.2).
+    - ``horizon``: decisions per episode (default 3520).
+    - ``false_alarm_cost``: cost of a false alarm in seconds of undetected attack (default 50).
+    - ``history``: number of (u, y) pairs observed (default 1).
+    - ``plant``, ``controller``, ``x0``: the loop (default the paper's car and driver, 60 km/h).
+"""
+
+
+class DelayDetectEnv(gym.Env):
+    __doc__ = ("""The detector is the agent; the adversary is hidden in the environment.
+
+    ## Description
+
+    The paper's cruise control runs in open loop with respect to the attack; each episode a hidden
+    adversary draws a delay schedule and delays the measurements the agent sees. The agent decides each
+    step whether to raise the alarm. Registered as ``DelayDetect-v0``.
+""" + _DOC_COMMON + """
+    ## Version History
+
+    - v0: initial version.
+""")
+
+    metadata = {"render_modes": [], "render_fps": 10}
+
+    def __init__(self, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2, horizon: int = 3520,
+                 false_alarm_cost: float = 50.0, history: int = 1, plant: LinearPlant | None = None,
+                 controller: ProportionalController | None = None, x0: float | None = None,
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        self.logic = _DetectLogic(1, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
+                                  history, x0)
+        self.observation_space = self.logic.observation_space
+        self.action_space = self.logic.action_space
+        self.render_mode = render_mode
+
+    @property
+    def core(self) -> LoopCore:
+        return self.logic.core
+
+    @property
+    def onset(self) -> np.ndarray:
+        return self.logic.onset
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.logic.reset_runs(np.arange(1), [self.np_random])
+        return self.logic.observation()[0], {"onset": int(self.logic.onset[0])}
+
+    def step(self, action):
+        actions = self.logic.check_actions(action)
+        reward, terminated, truncated, info = self.logic.step(actions)
+        info = {k: (v[0].item() if isinstance(v, np.ndarray) else v) for k, v in info.items()}
+        if np.isnan(info["detection_delay"]):
+            info["detection_delay"] = None  # NaN in the vector env's arrays
+        return self.logic.observation()[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
+
+
+class DetectorObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Append a detector's statistic (e.g. the IMM's pi^0_t) to DelayDetect's observation.
+
+    The detector reads the unwrapped env's delivered measurement and input (ground truth), so its statistic
+    matches :meth:`detectors.Detector.run` on the episode's data.
+
+    Parameters
+    ----------
+    env : a :class:`DelayDetectEnv`.
+    detector : any detector of the protocol; "imm" for the paper's configuration.
+    """
+
+    def __init__(self, env: gym.Env, detector="imm") -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, detector=detector)
+        gym.ObservationWrapper.__init__(self, env)
+        base = env.unwrapped
+        if not isinstance(base, DelayDetectEnv):
+            raise ValueError(f"DetectorObservation needs a DelayDetectEnv, got {base!r}")
+        self.detector = default_detector(base.logic.plant) if detector == "imm" else detector
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(env.observation_space.shape[0] + 1,),
+                                                dtype=np.float32)
+        self._statistic = 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        core = self.env.unwrapped.core
+        self.detector.reset(1, core.x.copy())
+        self._statistic = float(self.detector.update(None, core.delivered)[0][0])
+        return self.observation(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        core = self.env.unwrapped.core
+        self._statistic = float(self.detector.update(core.u, core.delivered)[0][0])
+        info["statistic"] = self._statistic
+        return self.observation(obs), reward, terminated, truncated, info
+
+    def observation(self, observation):
+        return np.append(observation, np.float32(self._statistic)).astype(np.float32)
+
+
+class ThresholdPolicy:
+    """A detector's threshold rule as a policy on observations whose last entry is its statistic.
+
+    ``policy(obs)`` -> action(s); ``predict`` has stable-baselines3's signature, so the IMM detector's
+    episode return is evaluated exactly like a learned detector's (``evaluate_policy``).
+
+    Parameters
+    ----------
+    threshold : the alarm threshold (paper: 0.4).
+    alarm_on_low : alarm when the statistic <= threshold (True, the IMM) or >= threshold.
+    """
+
+    def __init__(self, threshold: float = 0.4, alarm_on_low: bool = True) -> None:
+        self.threshold = finite_float("threshold", threshold)
+        self.alarm_on_low = bool(alarm_on_low)
+
+    def __call__(self, observation) -> np.ndarray:
+        stat = np.asarray(observation)[..., -1]
+        alarm = stat <= self.threshold if self.alarm_on_low else stat >= self.threshold
+        return alarm.astype(np.int64)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        return self(observation), state
+
+
+class DelayDetectVectorEnv(VectorEnv):
+    __doc__ = ("""Native vector version of ``DelayDetect-v0``: all sub-envs (and the optional detector) in one step.
+
+    ## Description
+
+    ``gym.make_vec("DelayDetect-v0", num_envs, vectorization_mode="vector_entry_point")``. Sub-env i is
+    seeded with ``seed + i``, so ``num_envs = 1`` reproduces the single env step for step.
+    Autoreset: gymnasium's next-step mode. Infos are arrays over the sub-envs.
+""" + _DOC_COMMON + """    - ``num_envs``: number of sub-environments.
+    - ``detector_observation``: None, "imm" (the paper's configuration) or a detector with ``reset_runs``
+      whose statistic is appended to the observation (like :class:`DetectorObservation`).
+    - ``autoreset_mode``: "next_step" (default) or "same_step" (used by the SB3 adapter; not with
+      ``detector_observation``).
+
+    ## Version History
+
+    - v0: initial version.
+""")
+
+    metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2,
+                 horizon: int = 3520, false_alarm_cost: float = 50.0, history: int = 1,
+                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 x0: float | None = None, detector_observation=None, autoreset_mode: str = "next_step",
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        self.metadata = {**self.metadata, "autoreset_mode": check_autoreset_mode(autoreset_mode)}
+        if detector_observation is not None and self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+            raise ValueError("autoreset_mode='same_step' is not available with detector_observation: a restarted "
+                             "sub-env's first measurement would have to reach the detector alone")
+        self.num_envs = integer("num_envs", num_envs, minimum=1)
+        self.logic = _DetectLogic(self.num_envs, plant, controller, scenario, no_attack_share, horizon,
+                                  false_alarm_cost, history, x0)
+        det = detector_observation
+        self.tracker = None if det is None else DetectionTracker(
+            default_detector(self.logic.plant) if det == "imm" else det, self.num_envs, self.logic.plant.dt)
+        self.single_action_space = self.logic.action_space
+        single = self.logic.observation_space
+        if self.tracker is not None:
+            single = gym.spaces.Box(-np.inf, np.inf, shape=(single.shape[0] + 1,), dtype=np.float32)
+        self.single_observation_space = single
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.render_mode = render_mode
+        self._rngs: list[np.random.Generator] = []
+        self._done = np.zeros(self.num_envs, dtype=bool)
+
+    def _obs(self) -> np.ndarray:
+        obs = self.logic.observation()
+        if self.tracker is not None:
+            obs = np.concatenate([obs, self.tracker.statistic[:, None].astype(np.float32)], axis=1)
+        return obs
+
+    def _restart(self, runs: np.ndarray) -> None:
+        self.logic.reset_runs(runs, [self._rngs[r] for r in runs])
+        if self.tracker is not None:
+            self.tracker.reset_runs(runs, self.logic.core.x[runs].copy())
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """Feed every run's (u_{t-1}, y_t) to the detector (restarted runs: their y_0)."""
+        core = self.logic.core
+        return self.tracker.observe(core.u, core.delivered, core.t, self.logic.onset)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
+        self._restart(np.arange(self.num_envs))
+        if self.tracker is not None:
+            self._observe()
+        self._done[:] = False
+        return self._obs(), {"onset": self.logic.onset.copy()}
+
+    def step(self, actions):
+        if not self._rngs:
+            raise ValueError("call reset() before step()")
+        actions = self.logic.check_actions(actions)
+        done = self._done
+        reward, terminated, truncated, info = self.logic.step(actions, ~done)
+        if done.any():
+            runs = np.flatnonzero(done)
+            self._restart(runs)
+            reward[runs], terminated[runs], truncated[runs] = 0.0, False, False
+            for key, value in (("attacked", False), ("false_alarm", False), ("detection_delay", np.nan)):
+                info[key][runs] = value
+            info["onset"][runs] = self.logic.onset[runs]
+        if self.tracker is not None:
+            info["statistic"] = self._observe()["statistic"]
+        self._done = terminated | truncated
+        obs = self._obs()
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and self._done.any():
+            info["final_obs"], info["_final_obs"] = obs.copy(), self._done.copy()
+            self._restart(np.flatnonzero(self._done))
+            self._done = np.zeros(self.num_envs, dtype=bool)
+            obs = self._obs()
+        return obs, reward, terminated, truncated, info

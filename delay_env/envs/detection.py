@@ -1,0 +1,132 @@
+"""A detector running beside the environments: alarms, ground-truth bookkeeping, the DetectorWrapper.
+
+:class:`DetectionTracker` feeds a detector of the protocol with what the unwrapped environment delivered
+(``u_{t-1}``, ``y_t``) and keeps, per run, the detection step and whether an alarm was false -- computed
+from the environment's ground truth (the attack onset), never from observations an agent-side wrapper
+could alter. :class:`DetectorWrapper` (single env) and the native vector envs both use it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from delay_env._checks import finite_float
+from detectors.base import Detector
+
+
+class DetectionTracker:
+    """Detector state and detection bookkeeping for ``n_runs`` environment runs."""
+
+    def __init__(self, detector: Detector, n_runs: int, dt: float) -> None:
+        for name in ("reset", "update", "threshold"):
+            if not hasattr(detector, name):
+                raise ValueError(f"detector {detector!r} lacks {name!r} of the detector protocol")
+        self.detector, self.n_runs, self.dt = detector, n_runs, dt
+        self.initial_statistic = float(getattr(detector, "initial_statistic", 0.0))
+        self.statistic = np.full(n_runs, self.initial_statistic)
+        self.alarm = np.zeros(n_runs, dtype=bool)
+        self.detection_step = np.full(n_runs, -1, dtype=np.int64)
+        self._started = False
+
+    def reset_runs(self, runs: np.ndarray, x0: np.ndarray) -> None:
+        """Restart the detector for ``runs`` (indices) with the true initial states ``x0``."""
+        if not self._started or runs.size == self.n_runs:
+            if runs.size != self.n_runs:
+                raise ValueError("the first reset must cover every run")
+            self.detector.reset(self.n_runs, x0)
+            self._started = True
+        else:
+            if not hasattr(self.detector, "reset_runs"):
+                raise ValueError(f"detector {self.detector!r} needs reset_runs() to run in a vector environment")
+            self.detector.reset_runs(runs, x0)
+        self.statistic[runs] = self.initial_statistic
+        self.alarm[runs] = False
+        self.detection_step[runs] = -1
+
+    def observe(self, u_prev: np.ndarray, y: np.ndarray, t: np.ndarray, onset: np.ndarray) -> dict[str, np.ndarray]:
+        """Feed ``(u_{t-1}, y_t)`` of every run; ``t`` the step of ``y``, ``onset`` the attack onset (-1: none yet).
+
+        Returns the info arrays: statistic, alarm, detection_step, detection_delay (s, NaN unless a true
+        detection happened now), false_alarm (an alarm before the onset).
+        """
+        statistic, alarm = self.detector.update(u_prev, y)
+        self.statistic = np.asarray(statistic, dtype=float).reshape(self.n_runs)
+        self.alarm = np.asarray(alarm, dtype=bool).reshape(self.n_runs)
+        first = self.alarm & (self.detection_step < 0)
+        self.detection_step[first] = t[first]
+        attacked = (onset >= 0) & (t >= onset)
+        false_alarm = self.alarm & ~attacked
+        delay = np.where(self.alarm & attacked, (t - onset) * self.dt, np.nan)
+        return {"statistic": self.statistic.copy(), "alarm": self.alarm.copy(),
+                "detection_step": self.detection_step.copy(), "detection_delay": delay, "false_alarm": false_alarm}
+
+
+class DetectorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Run a detector on the measurements the wrapped env delivers; penalise and end the episode at an alarm.
+
+    Works with :class:`~delay_env.envs.DelayAttackEnv` (and any env whose ``unwrapped`` exposes
+    ``core`` and ``onset`` the same way). The detector reads the unwrapped env's delivered measurement and
+    previous input, so agent-side observation wrappers cannot change what it sees.
+
+    Parameters
+    ----------
+    env : the environment.
+    detector : any detector of the protocol (``reset``/``update``/``threshold``).
+    alarm_penalty : subtracted from the reward at the alarm step, >= 0.
+    terminate_on_alarm : end the episode at the first alarm.
+    observe_statistic : append the detector statistic to the observation (white-box attacker).
+    """
+
+    def __init__(self, env: gym.Env, detector: Detector, alarm_penalty: float = 10.0,
+                 terminate_on_alarm: bool = True, observe_statistic: bool = False) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, detector=detector, alarm_penalty=alarm_penalty,
+                                                 terminate_on_alarm=terminate_on_alarm,
+                                                 observe_statistic=observe_statistic)
+        gym.Wrapper.__init__(self, env)
+        base = env.unwrapped
+        if not hasattr(base, "core") or not hasattr(base, "onset"):
+            raise ValueError(f"DetectorWrapper needs an env exposing 'core' and 'onset', got {base!r}")
+        self.alarm_penalty = finite_float("alarm_penalty", alarm_penalty)
+        if self.alarm_penalty < 0:
+            raise ValueError(f"alarm_penalty must be >= 0, got {alarm_penalty}")
+        self.terminate_on_alarm = bool(terminate_on_alarm)
+        self.observe_statistic = bool(observe_statistic)
+        self.tracker = DetectionTracker(detector, 1, base.core.plant.dt)
+        if self.observe_statistic:
+            space = env.observation_space
+            self.observation_space = gym.spaces.Box(
+                np.append(space.low, -np.inf).astype(np.float32), np.append(space.high, np.inf).astype(np.float32),
+                dtype=np.float32)
+
+    @property
+    def detector(self) -> Detector:
+        return self.tracker.detector
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        if not self.observe_statistic:
+            return obs
+        return np.append(obs, np.float32(self.tracker.statistic[0])).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.tracker.reset_runs(np.arange(1), self.env.unwrapped.core.x.copy())
+        info.update(statistic=self.tracker.initial_statistic, alarm=False, detection_step=-1,
+                    detection_delay=None, false_alarm=False)
+        return self._obs(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        base = self.env.unwrapped
+        found = self.tracker.observe(base.u_before_delivery, base.core.delivered, base.core.t - 1, base.onset)
+        alarm = bool(found["alarm"][0])
+        delay = float(found["detection_delay"][0])
+        info.update(statistic=float(found["statistic"][0]), alarm=alarm,
+                    detection_step=int(found["detection_step"][0]),
+                    detection_delay=None if np.isnan(delay) else delay, false_alarm=bool(found["false_alarm"][0]))
+        if alarm:
+            reward = float(reward) - self.alarm_penalty
+            terminated = terminated or self.terminate_on_alarm
+        return self._obs(obs), reward, bool(terminated), bool(truncated), info
