@@ -49,6 +49,8 @@ class _AttackLogic:
         low = np.concatenate([-high[: 2 * p.n_y + p.n_u], [0.0, 0.0]])
         self.observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(self.max_attack_delay + 1)
+        self._obs = np.zeros((n_runs, low.size), dtype=np.float32)
+        self._one = np.zeros(1, dtype=np.int64)
 
     def reset_runs(self, runs: np.ndarray, rngs) -> None:
         self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
@@ -57,14 +59,22 @@ class _AttackLogic:
 
     def observation(self) -> np.ndarray:
         """[y_true_t - ref, y_{t-1} - ref, u_{t-1}, delta_{t-1} / max, t / horizon] per run (float32)."""
-        c = self.core
-        return np.concatenate([c.y_true - self.ref, c.delivered - self.ref, c.u,
-                               (self.delay / self.max_attack_delay)[:, None], (c.t / self.horizon)[:, None]],
-                              axis=1).astype(np.float32)
+        c, obs, n_y = self.core, self._obs, self.plant.n_y
+        obs[:, :n_y] = c.y_true - self.ref
+        obs[:, n_y : 2 * n_y] = c.delivered - self.ref
+        obs[:, 2 * n_y : -2] = c.u
+        obs[:, -2] = self.delay / self.max_attack_delay
+        obs[:, -1] = c.t / self.horizon
+        return obs.copy()
 
     def check_actions(self, actions) -> np.ndarray:
-        actions = np.asarray(actions)
         n = self.core.n_runs
+        if n == 1 and isinstance(actions, int | np.integer) and not isinstance(actions, bool):
+            if 0 <= actions <= self.max_attack_delay:
+                self._one[0] = actions
+                return self._one
+            raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay}, got {actions}")
+        actions = np.asarray(actions)
         if actions.shape not in ((n,), ()) or not np.issubdtype(actions.dtype, np.integer):
             raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay} per env, "
                              f"got {actions!r}")
@@ -78,18 +88,17 @@ class _AttackLogic:
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Deliver with delays ``actions``, move on; returns (reward, truncated) per run."""
         c = self.core
-        t = c.t.copy()
+        starting = (self.onset < 0) & (actions > 0)
+        if starting.any():
+            self.onset[starting] = c.t[starting]
         self.u_before_delivery = c.u.copy()
-        c.deliver(actions)
-        c.move(active)
-        self.onset = np.where((self.onset < 0) & (actions > 0), t, self.onset)
-        self.delay = actions
-        dt = self.plant.dt
+        c.step(actions, active)
+        self.delay = actions.copy()
         if self.reward == "delay":
-            reward = actions * dt
+            reward = actions * self.plant.dt
         else:  # squared tracking error of the true speed after this step
-            reward = ((c.x @ self.plant.C.T - self.ref) ** 2).sum(axis=1) * dt
-        return reward.astype(np.float64), c.t >= self.horizon
+            reward = ((c.x @ self.plant.C.T - self.ref) ** 2).sum(axis=1) * self.plant.dt
+        return reward, c.t >= self.horizon
 
 
 _DOC_COMMON = """

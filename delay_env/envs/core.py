@@ -17,55 +17,97 @@ from collections.abc import Sequence
 import numpy as np
 
 from delay_env.channel import DelayChannel
+from delay_env.envs.core_numba import deliver_then_move, move_then_deliver
 from delay_env.plant import LinearPlant, ProportionalController
 
-NOISE_BLOCK = 256
+NOISE_BLOCK = 1024
 
 
 class LoopCore:
     """State of ``n_runs`` closed loops; every run can be restarted on its own.
 
-    Attributes ((n_runs, dim) arrays): ``y_true`` = y_true_t, ``delivered`` = y_t once delivered, ``u`` =
-    the last input (u_{t-1} before :meth:`move`, u_t after), ``x`` = x_t; ``t`` (n_runs,) the step.
+    Attributes ((n_runs, dim) views into one state matrix): ``y_true`` = y_true_t, ``delivered`` = y_t once
+    delivered, ``u`` = the last input (u_{t-1} before :meth:`move`, u_t after), ``x`` = x_t; ``t``
+    (n_runs,) the step. For scalar plants with a scalar controller, :meth:`step` runs a compiled kernel
+    (``backend="auto"``); ``backend="numpy"`` keeps the readable path (the two are tested equal).
     """
 
-    def __init__(self, plant: LinearPlant, controller: ProportionalController, n_runs: int, capacity: int) -> None:
+    def __init__(self, plant: LinearPlant, controller: ProportionalController, n_runs: int, capacity: int,
+                 backend: str = "auto") -> None:
         controller.check_plant(plant)
+        if backend not in ("auto", "numpy"):
+            raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
         self.plant, self.controller, self.n_runs = plant, controller, n_runs
-        self.channel = DelayChannel(n_runs, plant.n_y, capacity)
-        self.x = np.zeros((n_runs, plant.n_x))
-        self.y_true = np.zeros((n_runs, plant.n_y))
-        self.delivered = np.zeros((n_runs, plant.n_y))
-        self.u = np.zeros((n_runs, plant.n_u))
-        self.t = np.zeros(n_runs, dtype=np.int64)
+        n_x, n_y, n_u = plant.n_x, plant.n_y, plant.n_u
+        self.state = np.zeros((n_runs, n_x + 2 * n_y + n_u))
+        self.clock = np.zeros((n_runs, 3), dtype=np.int64)  # step, channel clock, noise position
+        self.channel = DelayChannel(n_runs, n_y, capacity)
         self.rngs: list[np.random.Generator | None] = [None] * n_runs
-        self._w = np.zeros((n_runs, NOISE_BLOCK, plant.n_x))
-        self._v = np.zeros((n_runs, NOISE_BLOCK, plant.n_y))
-        self._pos = np.zeros(n_runs, dtype=np.int64)
+        # time-major noise blocks: one step of all runs is contiguous
+        self._w = np.zeros((NOISE_BLOCK, n_runs, n_x))
+        self._v = np.zeros((NOISE_BLOCK, n_runs, n_y))
         self._rows = np.arange(n_runs)
+        scalar = n_x == n_y == n_u == 1 and controller.gain.ndim == 0 and controller.ref.size == 1
+        self.compiled = scalar and backend == "auto"
+        if self.compiled:
+            clf = -1 if controller.closed_loop_from is None else controller.closed_loop_from
+            self._par = np.array([plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], float(controller.ref.reshape(-1)[0]),
+                                  float(controller.gain), controller.u_max, clf, capacity], dtype=float)
+            self._all = np.ones(n_runs, dtype=bool)
+        self._bind()
+
+    _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "_ring", "_first")
+
+    def _bind(self) -> None:
+        """(Re)create the views into ``state``, ``clock`` and the channel (also after unpickling)."""
+        n_x, n_y = self.plant.n_x, self.plant.n_y
+        self.x = self.state[:, :n_x]
+        self.y_true = self.state[:, n_x : n_x + n_y]
+        self.delivered = self.state[:, n_x + n_y : n_x + 2 * n_y]
+        self.u = self.state[:, n_x + 2 * n_y :]
+        self.t = self.clock[:, 0]
+        self._pos = self.clock[:, 2]
+        self.channel.t = self.clock[:, 1]
+        self._ring = self.channel.buffer[:, :, 0]
+        self._first = self.channel.first[:, 0]
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     def reset_runs(self, runs: np.ndarray, rngs: Sequence[np.random.Generator], x0: np.ndarray) -> None:
-        """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators; measures y_true_0."""
+        """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators; measures y_true_0.
+
+        A run restarted with the generator it already has continues its noise stream (no new draw);
+        a new generator (a reseed) starts a fresh block.
+        """
         for r, rng in zip(runs, rngs, strict=True):
-            self.rngs[r] = rng
-            self._refill(r)
+            if rng is not self.rngs[r]:
+                self.rngs[r] = rng
+                self._refill(r)
         self.x[runs] = x0
         self.t[runs] = 0
         self.u[runs] = 0.0
         self.channel.reset_runs(runs)
-        self.y_true[runs] = self.x[runs] @ self.plant.C.T + self._v[runs, 0]
+        self._measure(runs)
         self.delivered[runs] = self.y_true[runs]  # placeholder until y_0 is delivered
 
     def _refill(self, r: int) -> None:
-        rng = self.rngs[r]
-        self._w[r] = rng.standard_normal((NOISE_BLOCK, self.plant.n_x)) @ self.plant.Q_sqrt.T
-        self._v[r] = rng.standard_normal((NOISE_BLOCK, self.plant.n_y)) @ self.plant.R_sqrt.T
+        rng, p = self.rngs[r], self.plant
+        self._w[:, r] = rng.standard_normal((NOISE_BLOCK, p.n_x)) @ p.Q_sqrt.T
+        self._v[:, r] = rng.standard_normal((NOISE_BLOCK, p.n_y)) @ p.R_sqrt.T
         self._pos[r] = 0
+
+    def _measure(self, runs) -> None:
+        self.y_true[runs] = self.x[runs] @ self.plant.C.T + self._v[self._pos[runs], runs]
 
     def deliver(self, delay: np.ndarray, runs: np.ndarray | None = None) -> None:
         """Pass ``y_true_t`` through the channel with integer delays (all runs, or the indices ``runs``)."""
         if runs is None:
-            self.delivered = self.channel.push(self.y_true, delay)
+            self.delivered[:] = self.channel.push(self.y_true, delay)
         else:
             self.delivered[runs] = self.channel.push(self.y_true[runs], delay, runs=runs)
 
@@ -73,10 +115,44 @@ class LoopCore:
         """Apply u_t, advance to x_{t+1}, measure y_true_{t+1}. Rows outside ``active`` (bool mask) are
         computed but draw no noise: they are about to be restarted."""
         p = self.plant
-        self.u = self.controller.act(self.y_true, self.delivered, self.t)
-        self.x = self.x @ p.A.T + self.u @ p.B.T + self._w[self._rows, self._pos]
-        self.t = self.t + 1
-        self._pos = self._pos + (1 if active is None else active)
+        self.u[:] = self.controller.act(self.y_true, self.delivered, self.t)
+        self.x[:] = self.x @ p.A.T + self.u @ p.B.T + self._w[self._pos, self._rows]
+        self.t += 1
+        self._pos += 1 if active is None else active
         for r in np.flatnonzero(self._pos == NOISE_BLOCK):
             self._refill(int(r))
-        self.y_true = self.x @ p.C.T + self._v[self._rows, self._pos]
+        self._measure(self._rows)
+
+    def step(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
+        """:meth:`deliver` with ``delay`` (all runs), then :meth:`move`; compiled when possible."""
+        if not self.compiled:
+            self.deliver(delay)
+            self.move(active)
+            return
+        result = self._kernel(deliver_then_move, delay, active)
+        if result < 0:
+            self.deliver(delay)  # raises the channel's error naming the run
+        if result > 0:
+            for r in np.flatnonzero(self._pos == NOISE_BLOCK):
+                self._refill(int(r))
+                self._measure([r])
+
+    def move_and_deliver(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
+        """:meth:`move`, then :meth:`deliver` the new measurement with ``delay``; compiled when possible."""
+        if not self.compiled:
+            self.move(active)
+            self.deliver(delay)
+            return
+        result = self._kernel(move_then_deliver, delay, active)
+        if result < 0:
+            self.deliver(delay)  # raises the channel's error naming the run
+        if result > 0:
+            runs = np.flatnonzero(self._pos == NOISE_BLOCK)
+            for r in runs:
+                self._refill(int(r))
+                self._measure([r])
+            self.deliver(delay[runs], runs=runs)
+
+    def _kernel(self, kernel, delay, active) -> int:
+        return kernel(np.asarray(delay, dtype=np.int64), self._all if active is None else active, self.state,
+                      self.clock, self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par)

@@ -102,8 +102,7 @@ class _DetectLogic:
         info = {"onset": self.onset.copy(), "attacked": attacked, "false_alarm": alarm & ~attacked,
                 "detection_delay": np.where(alarm & attacked, (t - self.onset) * dt, np.nan),
                 "delay": self.delays[self._rows, t].copy()}
-        c.move(active)
-        c.deliver(self.delays[self._rows, np.minimum(c.t, self.horizon)])
+        c.move_and_deliver(self.delays[self._rows, np.minimum(c.t + 1, self.horizon)], active)
         self._record(self._rows)
         return reward, alarm, c.t >= self.horizon, info
 

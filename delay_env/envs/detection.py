@@ -55,13 +55,15 @@ class DetectionTracker:
         statistic, alarm = self.detector.update(u_prev, y)
         self.statistic = np.asarray(statistic, dtype=float).reshape(self.n_runs)
         self.alarm = np.asarray(alarm, dtype=bool).reshape(self.n_runs)
-        first = self.alarm & (self.detection_step < 0)
-        self.detection_step[first] = t[first]
         attacked = (onset >= 0) & (t >= onset)
-        false_alarm = self.alarm & ~attacked
-        delay = np.where(self.alarm & attacked, (t - onset) * self.dt, np.nan)
-        return {"statistic": self.statistic.copy(), "alarm": self.alarm.copy(),
-                "detection_step": self.detection_step.copy(), "detection_delay": delay, "false_alarm": false_alarm}
+        if self.alarm.any():
+            first = self.alarm & (self.detection_step < 0)
+            self.detection_step[first] = t[first]
+            delay = np.where(self.alarm & attacked, (t - onset) * self.dt, np.nan)
+        else:
+            delay = np.full(self.n_runs, np.nan)
+        return {"statistic": self.statistic, "alarm": self.alarm, "detection_step": self.detection_step.copy(),
+                "detection_delay": delay, "false_alarm": self.alarm & ~attacked}
 
 
 class DetectorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
