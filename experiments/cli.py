@@ -8,6 +8,7 @@ import importlib
 COMMANDS = {
     "demo": ("experiments.demo", "simulate clean and attacked runs and summarise the IMM detector"),
     "bench-detector": ("experiments.bench_detector", "IMM detector throughput benchmark"),
+    "bench-envs": ("experiments.bench_envs", "environment throughput benchmark"),
     "table1": ("experiments.table1", "paper Table I under a reading of Sec. VI"),
     "p1-sweep": ("experiments.p1_sweep", "paper Figs. 3/4: ADD and PFA versus p1"),
     "roc": ("experiments.roc", "paper Fig. 5: ROC, ADD versus ARL"),
