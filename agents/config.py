@@ -1,0 +1,81 @@
+"""Training configuration: rl-zoo-style YAML hyperparameters and the attacked environment they train on."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from delay_env import cruise_control
+from delay_env.envs import DelayAttackVectorEnv
+from detectors.registry import BUILTIN, load_detector
+
+HYPERPARAMS = Path(__file__).parent / "hyperparams"
+ALGOS = ("ppo", "a2c", "dqn")
+ENV_ID = "DelayAttack-v0"
+
+
+def load_hyperparams(algo: str, path: Path | None = None) -> dict[str, Any]:
+    """The YAML entry for ``DelayAttack-v0`` of ``algo`` (``agents/hyperparams/<algo>.yml`` by default)."""
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    path = HYPERPARAMS / f"{algo}.yml" if path is None else Path(path)
+    with open(path) as f:
+        entries = yaml.safe_load(f)
+    if ENV_ID not in entries:
+        raise ValueError(f"{path} has no entry for {ENV_ID}")
+    params = copy.deepcopy(entries[ENV_ID])
+    if isinstance(params.get("policy_kwargs"), str):  # rl-zoo writes "dict(net_arch=[64, 64])"
+        params["policy_kwargs"] = eval(params["policy_kwargs"], {"__builtins__": {}}, {"dict": dict})  # noqa: S307
+    return params
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved beside the model as ``config.yml``.
+
+    Parameters
+    ----------
+    algo : "ppo", "a2c" or "dqn".
+    detector : detector name of :mod:`detectors.registry` (e.g. "imm", "cusum") or an import path.
+    detector_kwargs : keyword arguments of the detector (besides ``plant``).
+    timesteps : total environment steps.
+    seed : seed of the model and of the environments.
+    hyperparams : the algorithm's arguments (from the YAML file), ``n_envs`` and ``env_kwargs``.
+    """
+
+    algo: str = "ppo"
+    detector: str = "imm"
+    detector_kwargs: dict[str, Any] = field(default_factory=dict)
+    timesteps: int = 100_000
+    seed: int = 0
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+
+    def to_yaml(self, path: Path) -> None:
+        with open(path, "w") as f:
+            yaml.safe_dump(asdict(self), f, sort_keys=False)
+
+    @staticmethod
+    def from_yaml(path: Path) -> TrainConfig:
+        with open(path) as f:
+            return TrainConfig(**yaml.safe_load(f))
+
+
+def make_detector(name: str, kwargs: dict[str, Any] | None = None):
+    """A detector for the paper's car, by registry name or import path."""
+    kwargs = dict(kwargs or {})
+    if name in BUILTIN:
+        kwargs.setdefault("plant", cruise_control())
+    return load_detector(name, **kwargs)
+
+
+def make_vector_env(config: TrainConfig, *, n_envs: int | None = None,
+                    autoreset_mode: str = "same_step") -> DelayAttackVectorEnv:
+    """The native DelayAttack vector env of a config, with its detector; seeded at the first reset."""
+    env_kwargs = dict(config.hyperparams.get("env_kwargs", {}))
+    return DelayAttackVectorEnv(num_envs=n_envs or int(config.hyperparams.get("n_envs", 8)),
+                                detector=make_detector(config.detector, config.detector_kwargs),
+                                autoreset_mode=autoreset_mode, **env_kwargs)

@@ -1,0 +1,85 @@
+"""Attackers: a tiny training run beats the random floor on an easy configuration; save/load; evaluation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from agents.config import TrainConfig, load_hyperparams, make_vector_env
+from agents.evaluate import load_model
+from agents.evaluate import main as evaluate_main
+from agents.policies import RandomAttacker, ScriptedAttacker
+from agents.rollout import evaluate_attacker
+from agents.train import train
+from delay_env import StepDelay
+
+# Easy: the IMM detector with a threshold so low it never alarms, so the largest delay is always safe and
+# the best return is 2.0 delay-seconds per step (20 steps of 0.1 s).
+EASY = dict(detector="imm", detector_kwargs={"threshold": 1e-12})
+
+
+def easy_config(timesteps: int, seed: int = 0) -> TrainConfig:
+    hp = load_hyperparams("ppo")
+    hp.update(n_envs=8, n_steps=64, batch_size=128, n_epochs=8, learning_rate=3e-3, ent_coef=0.0,
+              env_kwargs={"horizon": 50, "alarm_penalty": 10.0})
+    return TrainConfig(algo="ppo", timesteps=timesteps, seed=seed, hyperparams=hp, **EASY)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    path = train(easy_config(6000), out, progress_bar=False, eval_freq=3000, eval_episodes=4)
+    return path, out
+
+
+def test_tiny_training_improves_over_the_random_policy(trained):
+    path, _ = trained
+    model, config = load_model(path)
+    venv = make_vector_env(config, n_envs=8, autoreset_mode="next_step")
+    learned, _ = evaluate_attacker(model, venv, episodes=40, seed=123)
+    random, _ = evaluate_attacker(RandomAttacker(seed=1), make_vector_env(config, n_envs=8, autoreset_mode="next_step"),
+                                  episodes=40, seed=123)
+    # random averages 10 steps of delay (1.0 delay-s per step, 50 per episode)
+    assert random.mean_return == pytest.approx(50.0, abs=4 * random.return_se + 1)
+    assert learned.mean_return > random.mean_return + 4 * np.hypot(learned.return_se, random.return_se)
+    assert learned.mean_delay_steps > 14
+
+
+def test_save_load_round_trip_gives_the_same_actions(trained):
+    path, out = trained
+    model, config = load_model(path)
+    assert config.timesteps == 6000 and config.detector_kwargs == {"threshold": 1e-12}
+    assert (out / "config.yml").exists() and (out / "best" / "best_model.zip").exists()
+    obs = np.random.default_rng(0).normal(size=(16, 5)).astype(np.float32)
+    again, _ = load_model(path)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
+
+
+def test_evaluation_command_writes_its_report(trained, capsys):
+    path, out = trained
+    evaluate_main([str(path), "--episodes", "8", "--n-envs", "4"])
+    printed = capsys.readouterr().out
+    assert "stealthy damage" in printed and "command: python -m agents.evaluate" in printed
+    report = json.loads((out / "evaluation.json").read_text())
+    assert report["episodes"] == 8 and 0 <= report["detection_rate"] <= 1
+    assert (out / "schedule.png").stat().st_size > 1000
+
+
+def test_scripted_attacker_plays_its_schedule():
+    config = easy_config(1)
+    venv = make_vector_env(config, n_envs=3, autoreset_mode="next_step")
+    attacker = ScriptedAttacker(StepDelay(delay=7, start=10), horizon=50)
+    report, traces = evaluate_attacker(attacker, venv, episodes=6, seed=0, record=1)
+    np.testing.assert_array_equal(traces[0]["delay"], [0] * 10 + [7] * 40)
+    assert report.stealthy_damage == pytest.approx(40 * 0.7)
+    with pytest.raises(ValueError, match="max_attack_delay"):
+        ScriptedAttacker(StepDelay(delay=30, start=0), horizon=50)
+
+
+def test_bad_training_arguments():
+    with pytest.raises(ValueError, match="algo"):
+        load_hyperparams("sac")
+    from agents.train import main as train_main
+
+    with pytest.raises(ValueError, match="timesteps"):
+        train_main(["--timesteps", "0"])
