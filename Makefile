@@ -1,9 +1,9 @@
-# `make demo` and `make test` each create the virtual environment on first use.
+# `make leaderboard` (the main job) and `make test` each create the virtual environment on first use.
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: demo test lint bench clean
+.PHONY: leaderboard demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,6 +12,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e ".[dev,rl,plot]"
 	touch $@
+
+leaderboard: $(VENV)/.installed
+	$(PY) -m experiments.leaderboard
 
 demo: $(VENV)/.installed
 	$(PY) -m experiments.demo

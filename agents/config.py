@@ -11,7 +11,7 @@ import yaml
 
 from delay_env import cruise_control
 from delay_env.envs import DelayAttackVectorEnv
-from detectors.registry import BUILTIN, load_detector
+from detectors.registry import build_detector
 
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
 ALGOS = ("ppo", "a2c", "dqn")
@@ -66,10 +66,7 @@ class TrainConfig:
 
 def make_detector(name: str, kwargs: dict[str, Any] | None = None):
     """A detector for the paper's car, by registry name or import path."""
-    kwargs = dict(kwargs or {})
-    if name in BUILTIN:
-        kwargs.setdefault("plant", cruise_control())
-    return load_detector(name, **kwargs)
+    return build_detector(name, cruise_control(), kwargs)
 
 
 def make_vector_env(config: TrainConfig, *, n_envs: int | None = None,

@@ -8,6 +8,7 @@ that they get ``run()`` (and ``alarm_on_low``, default True) from the base class
 from __future__ import annotations
 
 import importlib
+import inspect
 
 from detectors.base import Detector
 from detectors.baselines import ChiSquareDetector, CUSUMDetector, MultipleHypothesisDetector, ShiryaevDelayDetector
@@ -43,25 +44,42 @@ class ProtocolAdapter(Detector):
         return f"ProtocolAdapter({self.inner!r})"
 
 
+def build_detector(spec: str, plant, kwargs: dict | None = None) -> Detector:
+    """:func:`load_detector` for a given plant: ``plant`` is passed if the constructor takes one."""
+    kwargs = dict(kwargs or {})
+    factory = _factory(spec)
+    try:
+        takes_plant = "plant" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        takes_plant = False
+    if takes_plant:
+        kwargs.setdefault("plant", plant)
+    return load_detector(spec, **kwargs)
+
+
+def _factory(spec: str):
+    if not isinstance(spec, str) or not spec:
+        raise ValueError(f"spec must be a detector name or 'package.module:Class', got {spec!r}")
+    if spec in BUILTIN:
+        return BUILTIN[spec]
+    if ":" not in spec:
+        raise ValueError(f"unknown detector {spec!r}; built-ins: {sorted(BUILTIN)}, or give 'package.module:Class'")
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ValueError(f"cannot import module {module_name!r} of detector spec {spec!r}: {err}") from None
+    factory = getattr(module, attr, None)
+    if factory is None:
+        raise ValueError(f"module {module_name!r} has no attribute {attr!r} (detector spec {spec!r})")
+    return factory
+
+
 def load_detector(spec: str, **kwargs) -> Detector:
     """Build a detector from a built-in name (``imm``, ``chi2``, ``cusum``, ``mht``, ``shiryaev``) or an
     import path ``package.module:Class``; ``kwargs`` go to its constructor (e.g. ``plant=``, ``threshold=``).
     """
-    if not isinstance(spec, str) or not spec:
-        raise ValueError(f"spec must be a detector name or 'package.module:Class', got {spec!r}")
-    if spec in BUILTIN:
-        factory = BUILTIN[spec]
-    elif ":" in spec:
-        module_name, _, attr = spec.partition(":")
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError as err:
-            raise ValueError(f"cannot import module {module_name!r} of detector spec {spec!r}: {err}") from None
-        factory = getattr(module, attr, None)
-        if factory is None:
-            raise ValueError(f"module {module_name!r} has no attribute {attr!r} (detector spec {spec!r})")
-    else:
-        raise ValueError(f"unknown detector {spec!r}; built-ins: {sorted(BUILTIN)}, or give 'package.module:Class'")
+    factory = _factory(spec)
     detector = factory(**kwargs)
     missing = [name for name in ("reset", "update", "threshold") if not hasattr(detector, name)]
     if missing:

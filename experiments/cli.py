@@ -6,6 +6,7 @@ import argparse
 import importlib
 
 COMMANDS = {
+    "leaderboard": ("experiments.leaderboard", "detector benchmark leaderboard (the main job)"),
     "demo": ("experiments.demo", "simulate clean and attacked runs and summarise the IMM detector"),
     "bench-detector": ("experiments.bench_detector", "IMM detector throughput benchmark"),
     "bench-envs": ("experiments.bench_envs", "environment throughput benchmark"),

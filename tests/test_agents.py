@@ -83,3 +83,17 @@ def test_bad_training_arguments():
 
     with pytest.raises(ValueError, match="timesteps"):
         train_main(["--timesteps", "0"])
+
+
+def test_a_learned_attack_is_a_leaderboard_scenario(trained):
+    from experiments.board.suite import Scenario
+    from experiments.board.work import Task, run_task
+
+    path, _ = trained
+    scenario = Scenario("learned", "tiny", None, 120, 5, learned_model=str(path))
+    u, y, onset, x0 = scenario.simulate(0, 3)
+    assert u.shape == y.shape == (3, 120) and np.all(onset == 0)  # it delays from the first step
+    again = scenario.simulate(1, 2)
+    np.testing.assert_array_equal(again[1], y[1:])  # run r is the same whatever the chunking
+    result = run_task(Task("cusum", "{}", scenario, 0, 3, (15.0,)))
+    assert result["status"] == "ok" and len(result["tau"][0]) == 3

@@ -330,3 +330,12 @@ def test_sb3_adapter_trains_on_the_native_vector_env():
     model.learn(256)
     with pytest.raises(ValueError, match="same_step"):
         SB3VecEnv(DelayAttackVectorEnv(num_envs=2))
+
+
+def test_vector_env_accepts_a_list_of_seeds():
+    venv = DelayAttackVectorEnv(num_envs=2)
+    obs_list, _ = venv.reset(seed=[7, 3])
+    single = [DelayAttackEnv().reset(seed=s)[0] for s in (7, 3)]
+    np.testing.assert_array_equal(obs_list, np.stack(single))
+    with pytest.raises(ValueError, match="seed"):
+        venv.reset(seed=[1, 2, 3])

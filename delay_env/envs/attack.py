@@ -273,7 +273,7 @@ class DelayAttackVectorEnv(VectorEnv):
             self.tracker.reset_runs(runs, self.logic.core.x[runs].copy())
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=seed if seed is None or isinstance(seed, int | np.integer) else None)
         self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
         self._restart(np.arange(self.num_envs))
         self._done[:] = False

@@ -332,7 +332,7 @@ class DelayDetectVectorEnv(VectorEnv):
         return self.tracker.observe(core.u, core.delivered, core.t, self.logic.onset)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=seed if seed is None or isinstance(seed, int | np.integer) else None)
         self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
         self._restart(np.arange(self.num_envs))
         if self.tracker is not None:

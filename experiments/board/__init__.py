@@ -1,0 +1,1 @@
+"""The detector benchmark leaderboard: scenario suite, chunked work, results cache, report."""
