@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from delay_env.envs import DelayAttackVectorEnv
-from detectors.metrics import wilson_interval
+from detectors.metrics import mean_se, wilson_interval
 
 
 @dataclass(frozen=True)
@@ -45,11 +45,6 @@ class AttackReport:
         return asdict(self)
 
 
-def _mean_se(values) -> tuple[float, float]:
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
-        return float("nan"), float("nan")
-    return float(values.mean()), float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
 
 
 def evaluate_attacker(policy, venv: DelayAttackVectorEnv, episodes: int, seed: int = 0,
@@ -101,7 +96,7 @@ def evaluate_attacker(policy, venv: DelayAttackVectorEnv, episodes: int, seed: i
     k = len(returns)
     det_low, det_high = wilson_interval(int(sum(detected)), k)
     fa_low, fa_high = wilson_interval(int(sum(false_alarms)), k)
-    report = AttackReport(k, *_mean_se(returns), *_mean_se(damages), float(np.mean(detected)), det_low, det_high,
-                          float(np.mean(false_alarms)), fa_low, fa_high, *_mean_se(adds),
+    report = AttackReport(k, *mean_se(returns), *mean_se(damages), float(np.mean(detected)), det_low, det_high,
+                          float(np.mean(false_alarms)), fa_low, fa_high, *mean_se(adds),
                           float(np.mean(mean_delays)))
     return report, traces

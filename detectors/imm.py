@@ -183,13 +183,13 @@ class IMMDelayDetector(Detector):
 
     def _numba_update(self, u_prev, y_t) -> np.ndarray:
         n = self._n_runs
-        y = np.asarray(y_t, dtype=float).reshape(n) if np.size(y_t) == n else as_step("y_t", y_t, n, 1)[:, 0]
+        y = _run_vector("y_t", y_t, n)
         if u_prev is None:
             if self._time.any():
                 raise ValueError(f"u_prev is required at t={int(self._time.max())} > 0")
             u = y
         else:
-            u = as_step("u_prev", u_prev, n, 1)[:, 0] if np.size(u_prev) != n else np.asarray(u_prev, float).reshape(n)
+            u = _run_vector("u_prev", u_prev, n)
         bad = imm_numba.run_stream(self._state, self._time, u, y, self._par, self.transition, self.structured,
                                    self.max_delay, self._scratch, self._log_out, self._out)
         if bad >= 0:
@@ -277,6 +277,15 @@ class IMMDelayDetector(Detector):
             t = int(t_before[run]) + k
             raise ValueError(f"{name} contains {value} at run {run}, time {t if name == 'y' else t - 1}")
         return log_stat, statistic
+
+
+def _run_vector(name: str, value, n: int) -> np.ndarray:
+    """One value per run as a float64 (n,) array; the common case (already such an array) costs nothing."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,):
+        return value
+    if np.size(value) == n:
+        return np.asarray(value, dtype=float).reshape(n)
+    return as_step(name, value, n, 1)[:, 0]
 
 
 def _as_scalar_series(name: str, value) -> np.ndarray:

@@ -39,7 +39,9 @@ def first_alarm(alarm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tau, ~fired
 
 
-def _mean_se(values: np.ndarray) -> tuple[float, float]:
+def mean_se(values) -> tuple[float, float]:
+    """Mean and its standard error (NaN when undefined)."""
+    values = np.asarray(values, dtype=float)
     if values.size == 0:
         return float("nan"), float("nan")
     se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
@@ -111,9 +113,9 @@ def evaluate(alarm: np.ndarray, onset: np.ndarray, dt: float, *, horizon: int | 
     attacked = onset < horizon
     uncensored = attacked & ~censored
     delay = np.maximum(0, tau - onset) * dt
-    add, add_se = _mean_se(delay[uncensored])
+    add, add_se = mean_se(delay[uncensored])
     true_detection = attacked & ~false & ~censored
-    cond, cond_se = _mean_se(((tau - onset) * dt)[true_detection])
+    cond, cond_se = mean_se(((tau - onset) * dt)[true_detection])
     steps = np.arange(n_steps)[None, :]
     before = (steps < np.minimum(onset, observed)[:, None]) & (steps >= counted_from)
     pre_steps = int(before.sum())

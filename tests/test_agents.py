@@ -97,3 +97,15 @@ def test_a_learned_attack_is_a_leaderboard_scenario(trained):
     np.testing.assert_array_equal(again[1], y[1:])  # run r is the same whatever the chunking
     result = run_task(Task("cusum", "{}", scenario, 0, 3, (15.0,)))
     assert result["status"] == "ok" and len(result["tau"][0]) == 3
+
+
+def test_training_is_deterministic_for_a_seed(tmp_path):
+    import torch
+
+    params = []
+    for k in range(2):
+        path = train(easy_config(512, seed=3), tmp_path / str(k), progress_bar=False, eval_freq=10_000,
+                     eval_episodes=1)
+        model, _ = load_model(path)
+        params.append(torch.cat([p.detach().flatten() for p in model.policy.parameters()]))
+    assert torch.equal(params[0], params[1])

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detectors.metrics import wilson_interval
+from detectors.metrics import mean_se, wilson_interval
 from experiments.common import pyplot, write_csv
 
 DT = 0.1
@@ -38,10 +38,6 @@ def calibrate(merged: dict, budget: float) -> float | None:
     return float(-level) if merged["alarm_on_low"] else float(level)
 
 
-def _mean_se(values: np.ndarray) -> tuple[float, float]:
-    if values.size == 0:
-        return float("nan"), float("nan")
-    return float(values.mean()), (float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan"))
 
 
 def metrics(merged: dict, index: int, clean: dict | None) -> dict:
@@ -51,11 +47,11 @@ def metrics(merged: dict, index: int, clean: dict | None) -> dict:
     false = tau < onset
     censored = attacked & (tau >= n_steps)
     delay = np.maximum(0, tau - onset) * DT
-    add, add_se = _mean_se(delay[attacked & ~censored])
+    add, add_se = mean_se(delay[attacked & ~censored])
     true = attacked & ~false & ~censored
     low, high = wilson_interval(int(false.sum()), onset.size)
     pre_steps = merged["pre_steps"].sum()
-    row = {"ADD_s": add, "ADD_se_s": add_se, "ADD_true_detections_s": _mean_se(((tau - onset) * DT)[true])[0],
+    row = {"ADD_s": add, "ADD_se_s": add_se, "ADD_true_detections_s": mean_se(((tau - onset) * DT)[true])[0],
            "PFA": float(false.mean()), "PFA_low": low, "PFA_high": high,
            "FA_per_step": float(merged["pre_alarms"][index].sum() / pre_steps) if pre_steps else float("nan"),
            "detection_rate": float(true.sum() / attacked.sum()) if attacked.any() else float("nan"),
@@ -118,15 +114,15 @@ def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
              f"Command: `{meta['command']}`.", ""]
     for scenario in scenarios:
         lines += [f"## {scenario}", "", f"{meta['descriptions'].get(scenario, '')}", "",
-                  "| detector | variant | threshold | ADD (Def. 2) [s] | delay of true detections [s] | PFA [95% CI] | "
-                  "FA/step | detection | censored | AUC | us/step |",
+                  "| detector | variant | threshold | ADD (Def. 2) +- 95% CI [s] | delay of true detections [s] | "
+                  "PFA [95% CI] | FA/step | detection | censored | AUC | us per run-step |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in (r for r in rows if r["scenario"] == scenario):
             if r["status"] != "ok":
                 lines.append(f"| {r['detector']} | {r['variant']} | -- | failed: {r.get('error', '')[:80]} "
                              "| | | | | | | |")
                 continue
-            add = f"{_fmt(r['ADD_s'], 2)} +- {_fmt(r['ADD_se_s'], 2)}"
+            add = f"{_fmt(r['ADD_s'], 2)} +- {_fmt(1.96 * r['ADD_se_s'], 2)}"
             threshold = "--" if np.isnan(r["threshold"]) else f"{r['threshold']:.4g}"
             lines.append(f"| {r['detector']} | {r['variant']} | {threshold} | {add} | "
                          f"{_fmt(r['ADD_true_detections_s'], 2)} | "
