@@ -190,8 +190,9 @@ class IMMDelayDetector(Detector):
             u = y
         else:
             u = _run_vector("u_prev", u_prev, n)
-        bad = imm_numba.run_stream(self._state, self._time, u, y, self._par, self.transition, self.structured,
-                                   self.max_delay, self._scratch, self._log_out, self._out)
+        kernel = imm_numba.run_stream_parallel if n >= imm_numba.PARALLEL_RUNS else imm_numba.run_stream
+        bad = kernel(self._state, self._time, u, y, self._par, self.transition, self.structured, self.max_delay,
+                     self._scratch, self._log_out, self._out)
         if bad >= 0:
             name, value = ("y_t", y[bad]) if not np.isfinite(y[bad]) else ("u_prev", u[bad])
             raise ValueError(f"{name} contains {value} at run {bad}, time {self._time[bad]}")
@@ -281,8 +282,8 @@ class IMMDelayDetector(Detector):
 
 def _run_vector(name: str, value, n: int) -> np.ndarray:
     """One value per run as a float64 (n,) array; the common case (already such an array) costs nothing."""
-    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,):
-        return value
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.size == n and value.ndim <= 2:
+        return value.reshape(n)
     if np.size(value) == n:
         return np.asarray(value, dtype=float).reshape(n)
     return as_step(name, value, n, 1)[:, 0]

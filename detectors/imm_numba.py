@@ -140,6 +140,25 @@ def run_stream(state, t_runs, u_prev, y, par, T, structured, n_delay, scratch, l
     return -1
 
 
+@njit(cache=True, parallel=True)
+def run_stream_parallel(state, t_runs, u_prev, y, par, T, structured, n_delay, scratch, log_out, out):
+    """:func:`run_stream` with the runs spread over threads (for many runs; same numbers)."""
+    n_runs = y.shape[0]
+    for r in range(n_runs):
+        if not np.isfinite(y[r]) or (t_runs[r] > 0 and not np.isfinite(u_prev[r])):
+            return r
+    for r in prange(n_runs):
+        row_scratch = np.empty(scratch.shape[0])
+        log_out[r] = _step(state[r], t_runs[r], u_prev[r], y[r], par, T, structured, n_delay, row_scratch)
+        out[r] = np.exp(log_out[r])
+        t_runs[r] += 1
+    return -1
+
+
+#: From this many runs on, streaming updates use threads.
+PARALLEL_RUNS = 256
+
+
 def pack_params(a, b, c, k, s_inv, p0, p1) -> np.ndarray:
     par = np.empty(N_PARAMS)
     par[[A, B, C, K, S_INV, P0, P1]] = a, b, c, k, s_inv, p0, p1

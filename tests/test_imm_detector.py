@@ -210,3 +210,15 @@ def test_step_many_in_chunks_equals_run(attacked, backend):
     bounds = [0, 5, 11, 12, 400, 800]
     parts = [det.step_many(u_prev[:, a:b], y[:, a:b]) for a, b in zip(bounds, bounds[1:], strict=False)]
     np.testing.assert_array_equal(np.concatenate(parts, axis=1), full)
+
+
+def test_parallel_streaming_kernel_equals_the_serial_one():
+    from detectors import imm_numba
+
+    traj = simulate(PLANT, ProportionalController(), StepDelay(delay=4, start=(50, 150)), 300, 200, seed=12)
+    assert traj.n_runs >= imm_numba.PARALLEL_RUNS
+    u, y = traj.u[..., 0], traj.y[..., 0]
+    det = IMMDelayDetector(PLANT)
+    det.reset(300)
+    parallel = np.stack([det.update(None if t == 0 else u[:, t - 1], y[:, t])[0] for t in range(200)], axis=1)
+    np.testing.assert_array_equal(parallel, det.run(u, y).statistic)

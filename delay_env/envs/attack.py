@@ -50,6 +50,7 @@ class _AttackLogic:
         self.observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(self.max_attack_delay + 1)
         self._obs = np.zeros((n_runs, low.size), dtype=np.float32)
+        self._offset = np.concatenate([self.ref, self.ref, np.zeros(p.n_u)])
         self._one = np.zeros(1, dtype=np.int64)
 
     def reset_runs(self, runs: np.ndarray, rngs) -> None:
@@ -60,9 +61,8 @@ class _AttackLogic:
     def observation(self) -> np.ndarray:
         """[y_true_t - ref, y_{t-1} - ref, u_{t-1}, delta_{t-1} / max, t / horizon] per run (float32)."""
         c, obs, n_y = self.core, self._obs, self.plant.n_y
-        obs[:, :n_y] = c.y_true - self.ref
-        obs[:, n_y : 2 * n_y] = c.delivered - self.ref
-        obs[:, 2 * n_y : -2] = c.u
+        # y_true, delivered and u are adjacent columns of the core's state matrix
+        obs[:, : 2 * n_y + self.plant.n_u] = c.state[:, self.plant.n_x :] - self._offset
         obs[:, -2] = self.delay / self.max_attack_delay
         obs[:, -1] = c.t / self.horizon
         return obs.copy()

@@ -55,15 +55,16 @@ class DetectionTracker:
         statistic, alarm = self.detector.update(u_prev, y)
         self.statistic = np.asarray(statistic, dtype=float).reshape(self.n_runs)
         self.alarm = np.asarray(alarm, dtype=bool).reshape(self.n_runs)
-        attacked = (onset >= 0) & (t >= onset)
         if self.alarm.any():
+            attacked = (onset >= 0) & (t >= onset)
             first = self.alarm & (self.detection_step < 0)
             self.detection_step[first] = t[first]
             delay = np.where(self.alarm & attacked, (t - onset) * self.dt, np.nan)
-        else:
-            delay = np.full(self.n_runs, np.nan)
+            false_alarm = self.alarm & ~attacked
+        else:  # the common step: nothing to book
+            delay, false_alarm = np.full(self.n_runs, np.nan), np.zeros(self.n_runs, dtype=bool)
         return {"statistic": self.statistic, "alarm": self.alarm, "detection_step": self.detection_step.copy(),
-                "detection_delay": delay, "false_alarm": self.alarm & ~attacked}
+                "detection_delay": delay, "false_alarm": false_alarm}
 
 
 class DetectorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
