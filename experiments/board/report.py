@@ -164,7 +164,8 @@ def _plots(plt, rows: list[dict], roc: dict, out: Path) -> list[Path]:
                         and r["scenario"] == s), np.nan) for s in attacked]
         ax.bar(np.arange(len(attacked)) + k * width, values, width, label=detector)
     ax.set_xticks(np.arange(len(attacked)) + 0.4 - width / 2, attacked, rotation=20)
-    ax.set(ylabel="detection delay of true detections [s]", title="Calibrated detectors (common false-alarm budget)")
+    ax.set(ylabel="delay of true detections [s]", yscale="log",
+           title="Calibrated detectors (common false-alarm budget); see the table for detection rates")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "add_bars.png", dpi=110)
