@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from delay_env import ProportionalController, cruise_control
-from delay_env.envs.core import NOISE_BLOCK, LoopCore
+from delay_env.core import NOISE_BLOCK, LoopCore
 
 
 @pytest.mark.parametrize("closed_loop_from", [None, 40])

@@ -10,7 +10,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from delay_env._checks import finite_float, integer
-from delay_env.envs.core import LoopCore
+from delay_env.core import LoopCore
 from delay_env.envs.detection import DetectionTracker
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
 

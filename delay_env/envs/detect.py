@@ -11,8 +11,8 @@ from gymnasium.vector.utils import batch_space
 
 from delay_env._checks import finite_float, integer, probability
 from delay_env.attacks import DelaySchedule, MixtureSchedule, NoAttack, StepDelay
+from delay_env.core import LoopCore
 from delay_env.envs.attack import MEASUREMENT_BOUND, check_autoreset_mode, default_detector, sub_env_generators
-from delay_env.envs.core import LoopCore
 from delay_env.envs.detection import DetectionTracker
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
 

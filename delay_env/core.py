@@ -1,9 +1,10 @@
-"""The environments' physics: plant + controller + attacked channel for n runs, one step at a time.
+"""The one batched physics core: plant + controller + attacked channel for n runs, one step at a time.
 
-The same numerical pieces as :func:`delay_env.simulate.simulate` (plant matrices, controller, channel),
-held as state so that an env is a view with ``n_runs = 1`` and a vector env the same code with
-``n_runs = num_envs``. Each run draws its noise from its own ``numpy.random.Generator`` in blocks of
-``NOISE_BLOCK`` steps (process noise, then measurement noise), so its numbers depend only on its generator.
+:func:`delay_env.simulate.simulate` runs it over whole horizons; an environment is a view with
+``n_runs = 1`` and a vector environment the same code with ``n_runs = num_envs``. Each run draws its
+noise in blocks of ``NOISE_BLOCK`` steps from its own generator(s): a pair ``(process, measurement)`` of
+generators (the simulator's streams), or one generator for both (an environment's ``np_random``: process
+noise block, then measurement noise block). A run's numbers depend only on its generators.
 
 Step t in two parts: :meth:`LoopCore.deliver` passes ``y_true_t`` through the channel with the delays
 ``delta_t`` (``y_t = y_true[t - delta_t]``); :meth:`LoopCore.move` applies ``u_t`` (from ``y_true_t`` or,
@@ -17,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from delay_env.channel import DelayChannel
-from delay_env.envs.core_numba import deliver_then_move, move_then_deliver
+from delay_env.core_numba import step_runs
 from delay_env.plant import LinearPlant, ProportionalController
 
 NOISE_BLOCK = 1024
@@ -42,10 +43,11 @@ class LoopCore:
         self.state = np.zeros((n_runs, n_x + 2 * n_y + n_u))
         self.clock = np.zeros((n_runs, 3), dtype=np.int64)  # step, channel clock, noise position
         self.channel = DelayChannel(n_runs, n_y, capacity)
-        self.rngs: list[np.random.Generator | None] = [None] * n_runs
-        # time-major noise blocks: one step of all runs is contiguous
-        self._w = np.zeros((NOISE_BLOCK, n_runs, n_x))
-        self._v = np.zeros((NOISE_BLOCK, n_runs, n_y))
+        self.rngs: list = [None] * n_runs
+        # run-major noise blocks: a refill writes one contiguous row; a step reads the next column, whose
+        # cache lines the previous step already brought in
+        self._w = np.zeros((n_runs, NOISE_BLOCK, n_x))
+        self._v = np.zeros((n_runs, NOISE_BLOCK, n_y))
         self._rows = np.arange(n_runs)
         scalar = n_x == n_y == n_u == 1 and controller.gain.ndim == 0 and controller.ref.size == 1
         self.compiled = scalar and backend == "auto"
@@ -78,8 +80,9 @@ class LoopCore:
         self.__dict__.update(state)
         self._bind()
 
-    def reset_runs(self, runs: np.ndarray, rngs: Sequence[np.random.Generator], x0: np.ndarray) -> None:
-        """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators; measures y_true_0.
+    def reset_runs(self, runs: np.ndarray, rngs: Sequence, x0: np.ndarray) -> None:
+        """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators (one Generator or a
+        ``(process, measurement)`` pair per run); measures y_true_0.
 
         A run restarted with the generator it already has continues its noise stream (no new draw);
         a new generator (a reseed) starts a fresh block.
@@ -97,12 +100,15 @@ class LoopCore:
 
     def _refill(self, r: int) -> None:
         rng, p = self.rngs[r], self.plant
-        self._w[:, r] = rng.standard_normal((NOISE_BLOCK, p.n_x)) @ p.Q_sqrt.T
-        self._v[:, r] = rng.standard_normal((NOISE_BLOCK, p.n_y)) @ p.R_sqrt.T
+        rng_w, rng_v = rng if isinstance(rng, tuple) else (rng, rng)
+        rng_w.standard_normal((NOISE_BLOCK, p.n_x), out=self._w[r])
+        rng_v.standard_normal((NOISE_BLOCK, p.n_y), out=self._v[r])
+        self._w[r] = self._w[r] @ p.Q_sqrt.T if p.n_x > 1 else self._w[r] * p.Q_sqrt[0, 0]
+        self._v[r] = self._v[r] @ p.R_sqrt.T if p.n_y > 1 else self._v[r] * p.R_sqrt[0, 0]
         self._pos[r] = 0
 
     def _measure(self, runs) -> None:
-        self.y_true[runs] = self.x[runs] @ self.plant.C.T + self._v[self._pos[runs], runs]
+        self.y_true[runs] = self.x[runs] @ self.plant.C.T + self._v[runs, self._pos[runs]]
 
     def deliver(self, delay: np.ndarray, runs: np.ndarray | None = None) -> None:
         """Pass ``y_true_t`` through the channel with integer delays (all runs, or the indices ``runs``)."""
@@ -116,7 +122,7 @@ class LoopCore:
         computed but draw no noise: they are about to be restarted."""
         p = self.plant
         self.u[:] = self.controller.act(self.y_true, self.delivered, self.t)
-        self.x[:] = self.x @ p.A.T + self.u @ p.B.T + self._w[self._pos, self._rows]
+        self.x[:] = self.x @ p.A.T + self.u @ p.B.T + self._w[self._rows, self._pos]
         self.t += 1
         self._pos += 1 if active is None else active
         for r in np.flatnonzero(self._pos == NOISE_BLOCK):
@@ -129,7 +135,7 @@ class LoopCore:
             self.deliver(delay)
             self.move(active)
             return
-        result = self._kernel(deliver_then_move, delay, active)
+        result = self._kernel(delay, active, deliver_first=True)
         if result < 0:
             self.deliver(delay)  # raises the channel's error naming the run
         if result > 0:
@@ -143,7 +149,7 @@ class LoopCore:
             self.move(active)
             self.deliver(delay)
             return
-        result = self._kernel(move_then_deliver, delay, active)
+        result = self._kernel(delay, active, deliver_first=False)
         if result < 0:
             self.deliver(delay)  # raises the channel's error naming the run
         if result > 0:
@@ -153,6 +159,7 @@ class LoopCore:
                 self._measure([r])
             self.deliver(delay[runs], runs=runs)
 
-    def _kernel(self, kernel, delay, active) -> int:
-        return kernel(np.asarray(delay, dtype=np.int64), self._all if active is None else active, self.state,
-                      self.clock, self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par)
+    def _kernel(self, delay, active, deliver_first: bool) -> int:
+        return step_runs(np.asarray(delay, dtype=np.int64), self._all if active is None else active, self.state,
+                         self.clock, self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par,
+                         deliver_first)
