@@ -339,3 +339,12 @@ def test_vector_env_accepts_a_list_of_seeds():
     np.testing.assert_array_equal(obs_list, np.stack(single))
     with pytest.raises(ValueError, match="seed"):
         venv.reset(seed=[1, 2, 3])
+
+
+def test_detectors_by_registry_name():
+    env = gym.make("DelayAttack-v0", detector="cusum")
+    assert isinstance(env.unwrapped, DelayAttackEnv) and isinstance(env.get_wrapper_attr("detector"), CUSUMDetector)
+    venv = DelayAttackVectorEnv(num_envs=2, detector="chi2")
+    assert isinstance(venv.tracker.detector, ChiSquareDetector)
+    with pytest.raises(ValueError, match="unknown detector"):
+        gym.make("DelayAttack-v0", detector="nope")

@@ -219,8 +219,8 @@ class DelayAttackVectorEnv(VectorEnv):
     gymnasium's next-step mode (the step after an episode ends resets that sub-env, ignoring its action,
     with reward 0). Infos are arrays over the sub-envs.
 """ + _DOC_COMMON + _DOC_ARGS + """    - ``num_envs``: number of sub-environments.
-    - ``detector``: "imm" (the paper's configuration, default), None, or any detector of the protocol with
-      ``reset_runs`` (built once for all sub-envs).
+    - ``detector``: "imm" (the paper's configuration, default), another registry name or import path,
+      None, or a detector object with ``reset_runs`` (one detector for all sub-envs).
     - ``alarm_penalty``, ``observe_statistic``: as in :class:`~delay_env.envs.DetectorWrapper`.
     - ``autoreset_mode``: "next_step" (default) or "same_step" (used by the SB3 adapter).
 
@@ -243,7 +243,7 @@ class DelayAttackVectorEnv(VectorEnv):
         self.logic = _AttackLogic(self.num_envs, plant, controller, max_attack_delay, horizon, closed_loop_from,
                                   reward, x0)
         self.tracker = None if detector is None else DetectionTracker(
-            default_detector(self.logic.plant) if detector == "imm" else detector, self.num_envs, self.logic.plant.dt)
+            resolve_detector(detector, self.logic.plant), self.num_envs, self.logic.plant.dt)
         self.alarm_penalty = finite_float("alarm_penalty", alarm_penalty)
         if self.alarm_penalty < 0:
             raise ValueError(f"alarm_penalty must be >= 0, got {alarm_penalty}")
@@ -323,11 +323,16 @@ def check_autoreset_mode(mode) -> AutoresetMode:
     return modes[mode]
 
 
-def default_detector(plant: LinearPlant):
-    """The paper's detector configuration (N = 10, p1 = 0.99, pi0 = 0.9, xi = 0.4)."""
-    from detectors import IMMDelayDetector
+def resolve_detector(detector, plant: LinearPlant):
+    """A detector object from ``detector``: "imm" is the paper's configuration (N = 10, p1 = 0.99,
+    pi0 = 0.9, xi = 0.4), another string a registry name or import path (built for ``plant``), anything
+    else is used as it is."""
+    if not isinstance(detector, str):
+        return detector
+    from detectors.registry import build_detector
 
-    return IMMDelayDetector(plant, max_delay=10, p1=0.99, pi0=0.9, threshold=0.4)
+    kwargs = {"max_delay": 10, "p1": 0.99, "pi0": 0.9, "threshold": 0.4} if detector == "imm" else {}
+    return build_detector(detector, plant, kwargs)
 
 
 def sub_env_generators(seed, num_envs: int, np_random: np.random.Generator, previous: list) -> list:
@@ -348,11 +353,12 @@ def sub_env_generators(seed, num_envs: int, np_random: np.random.Generator, prev
 
 def make_attack_env(detector="imm", alarm_penalty: float = 10.0, observe_statistic: bool = False, **kwargs):
     """Entry point of ``DelayAttack-v0``: :class:`DelayAttackEnv` in a :class:`DetectorWrapper` (the paper's
-    IMM detector by default; ``detector=None`` gives the bare env). ``kwargs`` are DelayAttackEnv's."""
+    IMM detector by default; a registry name such as "cusum", an import path or a detector object;
+    ``detector=None`` gives the bare env). ``kwargs`` are DelayAttackEnv's."""
     from delay_env.envs.detection import DetectorWrapper
 
     env = DelayAttackEnv(**kwargs)
     if detector is None:
         return env
-    det = default_detector(env.logic.plant) if detector == "imm" else detector
-    return DetectorWrapper(env, det, alarm_penalty=alarm_penalty, observe_statistic=observe_statistic)
+    return DetectorWrapper(env, resolve_detector(detector, env.logic.plant), alarm_penalty=alarm_penalty,
+                           observe_statistic=observe_statistic)

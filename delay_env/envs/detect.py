@@ -12,7 +12,7 @@ from gymnasium.vector.utils import batch_space
 from delay_env._checks import finite_float, integer, probability
 from delay_env.attacks import DelaySchedule, MixtureSchedule, NoAttack, StepDelay
 from delay_env.core import LoopCore
-from delay_env.envs.attack import MEASUREMENT_BOUND, check_autoreset_mode, default_detector, sub_env_generators
+from delay_env.envs.attack import MEASUREMENT_BOUND, check_autoreset_mode, resolve_detector, sub_env_generators
 from delay_env.envs.detection import DetectionTracker
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
 
@@ -209,7 +209,8 @@ class DetectorObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArg
     Parameters
     ----------
     env : a :class:`DelayDetectEnv`.
-    detector : any detector of the protocol; "imm" for the paper's configuration.
+    detector : any detector of the protocol, a registry name or import path; "imm" for the paper's
+        configuration.
     """
 
     def __init__(self, env: gym.Env, detector="imm") -> None:
@@ -218,7 +219,7 @@ class DetectorObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArg
         base = env.unwrapped
         if not isinstance(base, DelayDetectEnv):
             raise ValueError(f"DetectorObservation needs a DelayDetectEnv, got {base!r}")
-        self.detector = default_detector(base.logic.plant) if detector == "imm" else detector
+        self.detector = resolve_detector(detector, base.logic.plant)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(env.observation_space.shape[0] + 1,),
                                                 dtype=np.float32)
         self._statistic = 0.0
@@ -303,7 +304,7 @@ class DelayDetectVectorEnv(VectorEnv):
                                   false_alarm_cost, history, x0)
         det = detector_observation
         self.tracker = None if det is None else DetectionTracker(
-            default_detector(self.logic.plant) if det == "imm" else det, self.num_envs, self.logic.plant.dt)
+            resolve_detector(det, self.logic.plant), self.num_envs, self.logic.plant.dt)
         self.single_action_space = self.logic.action_space
         single = self.logic.observation_space
         if self.tracker is not None:
