@@ -56,6 +56,8 @@ class LoopCore:
             self._par = np.array([plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], float(controller.ref.reshape(-1)[0]),
                                   float(controller.gain), controller.u_max, clf, capacity], dtype=float)
             self._all = np.ones(n_runs, dtype=bool)
+            self._k_next = np.zeros(n_runs, dtype=np.int64)
+            self._no_record = np.empty((n_runs, 0))
         self._bind()
 
     _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "_ring", "_first")
@@ -135,13 +137,7 @@ class LoopCore:
             self.deliver(delay)
             self.move(active)
             return
-        result = self._kernel(delay, active, deliver_first=True)
-        if result < 0:
-            self.deliver(delay)  # raises the channel's error naming the run
-        if result > 0:
-            for r in np.flatnonzero(self._pos == NOISE_BLOCK):
-                self._refill(int(r))
-                self._measure([r])
+        self._compiled_steps(np.asarray(delay, dtype=np.int64).reshape(self.n_runs, 1), active, True, None)
 
     def move_and_deliver(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
         """:meth:`move`, then :meth:`deliver` the new measurement with ``delay``; compiled when possible."""
@@ -149,17 +145,45 @@ class LoopCore:
             self.move(active)
             self.deliver(delay)
             return
-        result = self._kernel(delay, active, deliver_first=False)
-        if result < 0:
-            self.deliver(delay)  # raises the channel's error naming the run
-        if result > 0:
+        self._compiled_steps(np.asarray(delay, dtype=np.int64).reshape(self.n_runs, 1), active, False, None)
+
+    def run(self, delay: np.ndarray) -> tuple[np.ndarray, ...]:
+        """:meth:`step` with every column of ``delay`` (n_runs, n); returns the records ``x``, ``y_true``
+        (before each step), ``y``, ``u`` (after it), each (n_runs, n, dim)."""
+        p, n = self.plant, delay.shape[1]
+        records = tuple(np.empty((self.n_runs, n, d)) for d in (p.n_x, p.n_y, p.n_y, p.n_u))
+        if self.compiled:
+            self._compiled_steps(np.asarray(delay, dtype=np.int64), None, True, [r[..., 0] for r in records])
+            return records
+        xs, ys_true, ys, us = records
+        for k in range(n):
+            xs[:, k], ys_true[:, k] = self.x, self.y_true
+            self.step(delay[:, k])
+            ys[:, k], us[:, k] = self.delivered, self.u
+        return records
+
+    def _compiled_steps(self, delay: np.ndarray, active, deliver_first: bool, records) -> None:
+        xs, ys_true, ys, us = records if records is not None else (self._no_record,) * 4
+        k_next = self._k_next
+        k_next[:] = 0
+        n = delay.shape[1]
+        while True:
+            result = step_runs(delay, k_next, self._all if active is None else active, self.state, self.clock,
+                               self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par, deliver_first,
+                               xs, ys_true, ys, us)
+            if result < 0:
+                r = -result - 1
+                self.channel.push(self.y_true[[r]], delay[[r], k_next[r]], runs=np.array([r]))  # raises, naming it
+            if result == 0:
+                return
             runs = np.flatnonzero(self._pos == NOISE_BLOCK)
-            for r in runs:
+            for r in runs:  # noise ran out: refill, measure (and deliver, after a move) those runs
                 self._refill(int(r))
                 self._measure([r])
-            self.deliver(delay[runs], runs=runs)
-
-    def _kernel(self, delay, active, deliver_first: bool) -> int:
-        return step_runs(np.asarray(delay, dtype=np.int64), self._all if active is None else active, self.state,
-                         self.clock, self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par,
-                         deliver_first)
+            if not deliver_first:
+                done = k_next[runs] - 1
+                self.deliver(delay[runs, done], runs=runs)
+                if records is not None:
+                    ys[runs, done] = self.delivered[runs, 0]
+            if (k_next >= n).all():
+                return

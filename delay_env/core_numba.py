@@ -12,58 +12,79 @@ from numba import njit
 
 
 @njit(cache=True)
-def step_runs(delay, active, state, clock, ring, first, w, v, par, deliver_first):
-    """One step of every run: deliver then move (``deliver_first``, the attack env and the simulator) or
-    move then deliver the new measurement (the detect env).
+def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliver_first, xs, ys_true, ys, us):
+    """Advance every run ``r`` through steps ``k_next[r] ... n_steps - 1`` with delays ``delay[r, k]``.
 
-    Moving applies u_t, advances x and measures y_true (unless the run's noise block ran out: then neither
-    the measurement nor, when delivering after the move, the delivery happens -- the caller refills,
-    measures and delivers). Rows outside ``active`` draw no noise. Returns -(r + 1) if run r's delay
-    exceeds the channel capacity (checked before anything changes), else the number of runs to refill.
+    Each step delivers then moves (``deliver_first``: the attack env and the simulator) or moves then
+    delivers the new measurement (the detect env). Moving applies u_t, advances x and measures y_true --
+    unless the run's noise block ran out: then the run stops there, without that measurement (nor, when
+    delivering after the move, that delivery); the caller refills, measures, delivers and calls again.
+    Rows outside ``active`` draw no noise. ``xs``, ``ys_true`` record x and y_true before each step, ``ys``,
+    ``us`` the delivered y and the input after it ((n_runs, n_steps) arrays, or (n_runs, 0) for none).
+    Runs are independent, so each is advanced through all its steps at once (cache friendly).
+
+    ``k_next`` is updated in place (``n_steps`` for a finished run). Returns the number of runs stopped
+    by their noise block, or -(r + 1) if run r's delay exceeds the channel capacity (run r then stops
+    before that step).
     """
     a, b, c, ref, gain, u_max, closed_from = par[0], par[1], par[2], par[3], par[4], par[5], par[6]
     capacity = int(par[7])
     slots = capacity + 1
     block = w.shape[1]
-    n_runs = state.shape[0]
+    n_runs, n_steps = delay.shape
+    record = xs.shape[1] > 0
+    stopped = 0
     for r in range(n_runs):
-        d = delay[r]
-        if d < 0 or (d > capacity and clock[r, 1] - d >= 0):
-            return -(r + 1)
-    refills = 0
-    for r in range(n_runs):
-        for phase in range(2):
-            if (phase == 0) == deliver_first:  # deliver y_true through the channel
-                if not deliver_first and clock[r, 2] == block:
-                    continue  # not measured yet: the caller delivers after refilling
-                tc = clock[r, 1]
-                y_true = state[r, 1]
-                if tc == 0:
-                    first[r] = y_true
-                ring[r, tc % slots] = y_true
-                src = tc - delay[r]
-                if src < 0:
-                    src = 0
-                state[r, 2] = first[r] if tc - src >= slots else ring[r, src % slots]
-                clock[r, 1] = tc + 1
-            else:  # move
-                t = clock[r, 0]
-                y_used = state[r, 2] if (closed_from >= 0 and t >= closed_from) else state[r, 1]
-                u = gain * (ref - y_used)
-                if u > u_max:
-                    u = u_max
-                elif u < -u_max:
-                    u = -u_max
-                state[r, 3] = u
-                pos = clock[r, 2]
-                x = state[r, 0] * a + u * b + w[r, pos]
-                state[r, 0] = x
-                clock[r, 0] = t + 1
-                if active[r]:
-                    pos += 1
-                    clock[r, 2] = pos
-                if pos == block:
-                    refills += 1
-                else:
-                    state[r, 1] = x * c + v[r, pos]
-    return refills
+        k = k_next[r]
+        while k < n_steps:
+            d = delay[r, k]
+            if d < 0 or (d > capacity and clock[r, 1] - d >= 0):
+                k_next[r] = k
+                return -(r + 1)
+            if record:
+                xs[r, k] = state[r, 0]
+                ys_true[r, k] = state[r, 1]
+            ran_out = False
+            for phase in range(2):
+                if (phase == 0) == deliver_first:  # deliver y_true through the channel
+                    if ran_out:
+                        continue  # not measured yet: the caller delivers after refilling
+                    tc = clock[r, 1]
+                    y_true = state[r, 1]
+                    if tc == 0:
+                        first[r] = y_true
+                    ring[r, tc % slots] = y_true
+                    src = tc - d
+                    if src < 0:
+                        src = 0
+                    state[r, 2] = first[r] if tc - src >= slots else ring[r, src % slots]
+                    clock[r, 1] = tc + 1
+                else:  # move
+                    t = clock[r, 0]
+                    y_used = state[r, 2] if (closed_from >= 0 and t >= closed_from) else state[r, 1]
+                    u = gain * (ref - y_used)
+                    if u > u_max:
+                        u = u_max
+                    elif u < -u_max:
+                        u = -u_max
+                    state[r, 3] = u
+                    pos = clock[r, 2]
+                    x = state[r, 0] * a + u * b + w[r, pos]
+                    state[r, 0] = x
+                    clock[r, 0] = t + 1
+                    if active[r]:
+                        pos += 1
+                        clock[r, 2] = pos
+                    if pos == block:
+                        ran_out = True
+                    else:
+                        state[r, 1] = x * c + v[r, pos]
+            if record:
+                ys[r, k] = state[r, 2]
+                us[r, k] = state[r, 3]
+            k += 1
+            if ran_out:
+                stopped += 1
+                break
+        k_next[r] = k
+    return stopped

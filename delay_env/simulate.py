@@ -98,11 +98,7 @@ def simulate_stream(
     for t0 in range(0, n_steps, chunk_steps):
         n = min(chunk_steps, n_steps - t0)
         delay = process.take(n)
-        xs, ys_true, ys, us = (np.empty((n_runs, n, d)) for d in (plant.n_x, plant.n_y, plant.n_y, plant.n_u))
-        for k in range(n):
-            xs[:, k], ys_true[:, k] = core.x, core.y_true
-            core.step(delay[:, k])
-            ys[:, k], us[:, k] = core.delivered, core.u
+        xs, ys_true, ys, us = core.run(delay)
         yield Trajectories(xs, ys_true, ys, us, delay, process.onset, t0=t0, dt=plant.dt)
 
 
