@@ -153,7 +153,34 @@ _DOC_ARGS = """
 """
 
 
-class DelayAttackEnv(gym.Env):
+class LogicEnv(gym.Env):
+    """A single environment as the ``n_runs = 1`` view of an array ``logic`` (shared with its vector twin);
+    exposes the ground truth (``core``, ``onset``) that wrappers read."""
+
+    metadata = {"render_modes": [], "render_fps": 10}
+
+    def _attach(self, logic, render_mode: str | None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        self.logic = logic
+        self.observation_space = logic.observation_space
+        self.action_space = logic.action_space
+        self.render_mode = render_mode
+
+    @property
+    def core(self) -> LoopCore:
+        return self.logic.core
+
+    @property
+    def onset(self) -> np.ndarray:
+        return self.logic.onset
+
+    def _restart(self, seed: int | None) -> None:
+        super().reset(seed=seed)
+        self.logic.reset_runs(np.arange(1), [self.np_random])
+
+
+class DelayAttackEnv(LogicEnv):
     __doc__ = ("""The adversary on the measurement path of the paper's cruise control is the agent.
 
     ## Description
@@ -170,35 +197,20 @@ class DelayAttackEnv(gym.Env):
     - v0: initial version.
 """)
 
-    metadata = {"render_modes": [], "render_fps": 10}
-
     def __init__(self, max_attack_delay: int = 20, horizon: int = 1000, closed_loop_from: int | None = None,
                  reward: str = "delay", plant: LinearPlant | None = None,
                  controller: ProportionalController | None = None, x0: float | None = None,
                  render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
-        self.logic = _AttackLogic(1, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0)
-        self.observation_space = self.logic.observation_space
-        self.action_space = self.logic.action_space
-        self.render_mode = render_mode
-
-    # ground truth read by DetectorWrapper
-    @property
-    def core(self) -> LoopCore:
-        return self.logic.core
-
-    @property
-    def onset(self) -> np.ndarray:
-        return self.logic.onset
+        self._attach(_AttackLogic(1, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0),
+                     render_mode)
 
     @property
     def u_before_delivery(self) -> np.ndarray:
+        """u_{t-1} of the measurement just delivered (ground truth read by DetectorWrapper)."""
         return self.logic.u_before_delivery
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        self.logic.reset_runs(np.arange(1), [self.np_random])
+        self._restart(seed)
         return self.logic.observation()[0], {"delay": 0, "onset": -1}
 
     def step(self, action):

@@ -12,7 +12,13 @@ from gymnasium.vector.utils import batch_space
 from delay_env._checks import finite_float, integer, probability
 from delay_env.attacks import DelaySchedule, MixtureSchedule, NoAttack, StepDelay
 from delay_env.core import LoopCore
-from delay_env.envs.attack import MEASUREMENT_BOUND, check_autoreset_mode, resolve_detector, sub_env_generators
+from delay_env.envs.attack import (
+    MEASUREMENT_BOUND,
+    LogicEnv,
+    check_autoreset_mode,
+    resolve_detector,
+    sub_env_generators,
+)
 from delay_env.envs.detection import DetectionTracker
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
 
@@ -150,7 +156,7 @@ _DOC_COMMON = """
 """
 
 
-class DelayDetectEnv(gym.Env):
+class DelayDetectEnv(LogicEnv):
     __doc__ = ("""The detector is the agent; the adversary is hidden in the environment.
 
     ## Description
@@ -164,31 +170,15 @@ class DelayDetectEnv(gym.Env):
     - v0: initial version.
 """)
 
-    metadata = {"render_modes": [], "render_fps": 10}
-
     def __init__(self, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2, horizon: int = 3520,
                  false_alarm_cost: float = 50.0, history: int = 1, plant: LinearPlant | None = None,
                  controller: ProportionalController | None = None, x0: float | None = None,
                  render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
-        self.logic = _DetectLogic(1, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
-                                  history, x0)
-        self.observation_space = self.logic.observation_space
-        self.action_space = self.logic.action_space
-        self.render_mode = render_mode
-
-    @property
-    def core(self) -> LoopCore:
-        return self.logic.core
-
-    @property
-    def onset(self) -> np.ndarray:
-        return self.logic.onset
+        self._attach(_DetectLogic(1, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
+                                  history, x0), render_mode)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        self.logic.reset_runs(np.arange(1), [self.np_random])
+        self._restart(seed)
         return self.logic.observation()[0], {"onset": int(self.logic.onset[0])}
 
     def step(self, action):
