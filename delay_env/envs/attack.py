@@ -220,7 +220,64 @@ class DelayAttackEnv(LogicEnv):
         return self.logic.observation()[0], float(reward[0]), False, bool(truncated[0]), info
 
 
-class DelayAttackVectorEnv(VectorEnv):
+class LogicVectorEnv(VectorEnv):
+    """A native vector env as the ``n_runs = num_envs`` view of an array ``logic``, with an optional
+    detector (``tracker``) whose statistic may be appended to the observation. Holds what both vector envs
+    share: spaces, per-sub-env generators, restarts, and the end of a step (done flags, same-step reset)."""
+
+    metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def _attach(self, logic, tracker: DetectionTracker | None, show_statistic: bool, autoreset_mode,
+                render_mode: str | None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        self.metadata = {**self.metadata, "autoreset_mode": check_autoreset_mode(autoreset_mode)}
+        self.logic, self.tracker, self._show_statistic = logic, tracker, show_statistic
+        self.single_action_space = logic.action_space
+        single = logic.observation_space
+        if show_statistic:
+            single = gym.spaces.Box(-np.inf, np.inf, shape=(single.shape[0] + 1,), dtype=np.float32)
+        self.single_observation_space = single
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.render_mode = render_mode
+        self._rngs: list[np.random.Generator] = []
+        self._done = np.zeros(self.num_envs, dtype=bool)
+
+    def _obs(self) -> np.ndarray:
+        obs = self.logic.observation()
+        if self._show_statistic:
+            obs = np.concatenate([obs, self.tracker.statistic[:, None].astype(np.float32)], axis=1)
+        return obs
+
+    def _restart(self, runs: np.ndarray) -> None:
+        self.logic.reset_runs(runs, [self._rngs[r] for r in runs])
+        if self.tracker is not None:
+            self.tracker.reset_runs(runs, self.logic.core.x[runs].copy())
+
+    def _reset_all(self, seed) -> None:
+        super().reset(seed=seed if seed is None or isinstance(seed, int | np.integer) else None)
+        self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
+        self._restart(np.arange(self.num_envs))
+        self._done[:] = False
+
+    def _check_started(self) -> None:
+        if not self._rngs:
+            raise ValueError("call reset() before step()")
+
+    def _finish_step(self, terminated: np.ndarray, truncated: np.ndarray, info: dict) -> np.ndarray:
+        """Record which sub-envs ended; in same-step mode restart them now (last observation in info)."""
+        self._done = terminated | truncated
+        obs = self._obs()
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and self._done.any():
+            info["final_obs"], info["_final_obs"] = obs.copy(), self._done.copy()
+            self._restart(np.flatnonzero(self._done))
+            self._done = np.zeros(self.num_envs, dtype=bool)
+            obs = self._obs()
+        return obs
+
+
+class DelayAttackVectorEnv(LogicVectorEnv):
     __doc__ = ("""Native vector version of ``DelayAttack-v0``: all sub-envs and the detector in one batched step.
 
     ## Description
@@ -241,59 +298,30 @@ class DelayAttackVectorEnv(VectorEnv):
     - v0: initial version.
 """)
 
-    metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
-
     def __init__(self, num_envs: int = 1, max_attack_delay: int = 20, horizon: int = 1000,
                  closed_loop_from: int | None = None, reward: str = "delay", plant: LinearPlant | None = None,
                  controller: ProportionalController | None = None, x0: float | None = None,
                  detector="imm", alarm_penalty: float = 10.0, observe_statistic: bool = False,
                  autoreset_mode: str = "next_step", render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
-        self.metadata = {**self.metadata, "autoreset_mode": check_autoreset_mode(autoreset_mode)}
         self.num_envs = integer("num_envs", num_envs, minimum=1)
-        self.logic = _AttackLogic(self.num_envs, plant, controller, max_attack_delay, horizon, closed_loop_from,
-                                  reward, x0)
-        self.tracker = None if detector is None else DetectionTracker(
-            resolve_detector(detector, self.logic.plant), self.num_envs, self.logic.plant.dt)
+        logic = _AttackLogic(self.num_envs, plant, controller, max_attack_delay, horizon, closed_loop_from, reward,
+                             x0)
+        tracker = None if detector is None else DetectionTracker(
+            resolve_detector(detector, logic.plant), self.num_envs, logic.plant.dt)
         self.alarm_penalty = finite_float("alarm_penalty", alarm_penalty)
         if self.alarm_penalty < 0:
             raise ValueError(f"alarm_penalty must be >= 0, got {alarm_penalty}")
         self.observe_statistic = bool(observe_statistic)
-        if self.observe_statistic and self.tracker is None:
+        if self.observe_statistic and tracker is None:
             raise ValueError("observe_statistic needs a detector")
-        self.single_action_space = self.logic.action_space
-        single_obs = self.logic.observation_space
-        if self.observe_statistic:
-            single_obs = gym.spaces.Box(-np.inf, np.inf, shape=(single_obs.shape[0] + 1,), dtype=np.float32)
-        self.single_observation_space = single_obs
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.render_mode = render_mode
-        self._rngs: list[np.random.Generator] = []
-        self._done = np.zeros(self.num_envs, dtype=bool)
-
-    def _obs(self) -> np.ndarray:
-        obs = self.logic.observation()
-        if self.observe_statistic:
-            obs = np.concatenate([obs, self.tracker.statistic[:, None].astype(np.float32)], axis=1)
-        return obs
-
-    def _restart(self, runs: np.ndarray) -> None:
-        self.logic.reset_runs(runs, [self._rngs[r] for r in runs])
-        if self.tracker is not None:
-            self.tracker.reset_runs(runs, self.logic.core.x[runs].copy())
+        self._attach(logic, tracker, self.observe_statistic, autoreset_mode, render_mode)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed if seed is None or isinstance(seed, int | np.integer) else None)
-        self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
-        self._restart(np.arange(self.num_envs))
-        self._done[:] = False
+        self._reset_all(seed)
         return self._obs(), {}
 
     def step(self, actions):
-        if not self._rngs:
-            raise ValueError("call reset() before step()")
+        self._check_started()
         actions = self.logic.check_actions(actions)
         done = self._done
         active = ~done
@@ -315,14 +343,7 @@ class DelayAttackVectorEnv(VectorEnv):
                 for key, value in (("statistic", self.tracker.initial_statistic), ("alarm", False),
                                    ("detection_step", -1), ("detection_delay", np.nan), ("false_alarm", False)):
                     info[key][runs] = value
-        self._done = terminated | truncated
-        obs = self._obs()
-        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and self._done.any():
-            info["final_obs"], info["_final_obs"] = obs.copy(), self._done.copy()
-            self._restart(np.flatnonzero(self._done))
-            self._done = np.zeros(self.num_envs, dtype=bool)
-            obs = self._obs()
-        return obs, reward, terminated, truncated, info
+        return self._finish_step(terminated, truncated, info), reward, terminated, truncated, info
 
 
 def check_autoreset_mode(mode) -> AutoresetMode:

@@ -6,8 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 
 from delay_env._checks import finite_float, integer, probability
 from delay_env.attacks import DelaySchedule, MixtureSchedule, NoAttack, StepDelay
@@ -15,9 +14,9 @@ from delay_env.core import LoopCore
 from delay_env.envs.attack import (
     MEASUREMENT_BOUND,
     LogicEnv,
+    LogicVectorEnv,
     check_autoreset_mode,
     resolve_detector,
-    sub_env_generators,
 )
 from delay_env.envs.detection import DetectionTracker
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control
@@ -257,7 +256,7 @@ class ThresholdPolicy:
         return self(observation), state
 
 
-class DelayDetectVectorEnv(VectorEnv):
+class DelayDetectVectorEnv(LogicVectorEnv):
     __doc__ = ("""Native vector version of ``DelayDetect-v0``: all sub-envs (and the optional detector) in one step.
 
     ## Description
@@ -276,46 +275,21 @@ class DelayDetectVectorEnv(VectorEnv):
     - v0: initial version.
 """)
 
-    metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
-
     def __init__(self, num_envs: int = 1, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2,
                  horizon: int = 3520, false_alarm_cost: float = 50.0, history: int = 1,
                  plant: LinearPlant | None = None, controller: ProportionalController | None = None,
                  x0: float | None = None, detector_observation=None, autoreset_mode: str = "next_step",
                  render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
-        self.metadata = {**self.metadata, "autoreset_mode": check_autoreset_mode(autoreset_mode)}
-        if detector_observation is not None and self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+        if detector_observation is not None and check_autoreset_mode(autoreset_mode) == AutoresetMode.SAME_STEP:
             raise ValueError("autoreset_mode='same_step' is not available with detector_observation: a restarted "
                              "sub-env's first measurement would have to reach the detector alone")
         self.num_envs = integer("num_envs", num_envs, minimum=1)
-        self.logic = _DetectLogic(self.num_envs, plant, controller, scenario, no_attack_share, horizon,
-                                  false_alarm_cost, history, x0)
+        logic = _DetectLogic(self.num_envs, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
+                             history, x0)
         det = detector_observation
-        self.tracker = None if det is None else DetectionTracker(
-            resolve_detector(det, self.logic.plant), self.num_envs, self.logic.plant.dt)
-        self.single_action_space = self.logic.action_space
-        single = self.logic.observation_space
-        if self.tracker is not None:
-            single = gym.spaces.Box(-np.inf, np.inf, shape=(single.shape[0] + 1,), dtype=np.float32)
-        self.single_observation_space = single
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.render_mode = render_mode
-        self._rngs: list[np.random.Generator] = []
-        self._done = np.zeros(self.num_envs, dtype=bool)
-
-    def _obs(self) -> np.ndarray:
-        obs = self.logic.observation()
-        if self.tracker is not None:
-            obs = np.concatenate([obs, self.tracker.statistic[:, None].astype(np.float32)], axis=1)
-        return obs
-
-    def _restart(self, runs: np.ndarray) -> None:
-        self.logic.reset_runs(runs, [self._rngs[r] for r in runs])
-        if self.tracker is not None:
-            self.tracker.reset_runs(runs, self.logic.core.x[runs].copy())
+        tracker = None if det is None else DetectionTracker(resolve_detector(det, logic.plant), self.num_envs,
+                                                            logic.plant.dt)
+        self._attach(logic, tracker, tracker is not None, autoreset_mode, render_mode)
 
     def _observe(self) -> dict[str, np.ndarray]:
         """Feed every run's (u_{t-1}, y_t) to the detector (restarted runs: their y_0)."""
@@ -323,17 +297,13 @@ class DelayDetectVectorEnv(VectorEnv):
         return self.tracker.observe(core.u, core.delivered, core.t, self.logic.onset)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed if seed is None or isinstance(seed, int | np.integer) else None)
-        self._rngs = sub_env_generators(seed, self.num_envs, self.np_random, self._rngs)
-        self._restart(np.arange(self.num_envs))
+        self._reset_all(seed)
         if self.tracker is not None:
             self._observe()
-        self._done[:] = False
         return self._obs(), {"onset": self.logic.onset.copy()}
 
     def step(self, actions):
-        if not self._rngs:
-            raise ValueError("call reset() before step()")
+        self._check_started()
         actions = self.logic.check_actions(actions)
         done = self._done
         reward, terminated, truncated, info = self.logic.step(actions, ~done)
@@ -346,11 +316,4 @@ class DelayDetectVectorEnv(VectorEnv):
             info["onset"][runs] = self.logic.onset[runs]
         if self.tracker is not None:
             info["statistic"] = self._observe()["statistic"]
-        self._done = terminated | truncated
-        obs = self._obs()
-        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and self._done.any():
-            info["final_obs"], info["_final_obs"] = obs.copy(), self._done.copy()
-            self._restart(np.flatnonzero(self._done))
-            self._done = np.zeros(self.num_envs, dtype=bool)
-            obs = self._obs()
-        return obs, reward, terminated, truncated, info
+        return self._finish_step(terminated, truncated, info), reward, terminated, truncated, info
