@@ -42,7 +42,7 @@ def format_report(name: str, r: AttackReport) -> str:
 
 def plot_schedule(traces: list[dict], path: Path, title: str, dt: float = 0.1, threshold: float | None = None):
     """Delays of recorded episodes against the detector statistic."""
-    from experiments.common import pyplot
+    from experiments.common import pyplot, save_figure
 
     plt = pyplot()
     if plt is None or not traces:
@@ -59,10 +59,7 @@ def plot_schedule(traces: list[dict], path: Path, title: str, dt: float = 0.1, t
         twin.set_ylabel("statistic")
     axes[0, 0].set_title(title)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(plt, fig, path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:

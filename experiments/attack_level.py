@@ -16,7 +16,7 @@ import numpy as np
 
 from delay_env import StepDelay
 from detectors.markov import stationary_distribution, threshold_interval
-from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, save_figure, write_csv
 
 ONSET_STEP = 2500
 
@@ -62,10 +62,7 @@ def main(argv: list[str] | None = None) -> None:
         ax.axvline(0.28, color="gray", ls="--", label="paper 99th pct 0.28")
         ax.set(xlabel=r"mean $\pi^0_t$ after the onset", ylabel="runs", title=f"Attack level ({args.reading})")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        outputs.append(path)
+        outputs.append(save_figure(plt, fig, path))
     footer("attack_level", argv, outputs)
 
 

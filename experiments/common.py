@@ -55,6 +55,14 @@ def pyplot():
     return plt
 
 
+def save_figure(plt, fig, path: Path, dpi: int = 120) -> Path:
+    """Lay out, write and close a matplotlib figure; returns its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def reading_of(args) -> Reading:
     return reading_from_name(args.reading)
 

@@ -9,7 +9,7 @@ reparametrised matrix (p0 = 0 too), the regime of Proposition 2. Writes ``p1_swe
 from __future__ import annotations
 
 from delay_env import StepDelay
-from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, save_figure, write_csv
 
 P1_GRID = (0.0, 0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 ONSET_STEP = 2500  # 250 s
@@ -49,10 +49,7 @@ def main(argv: list[str] | None = None) -> None:
         for ax in (ax1, ax2):
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        outputs.append(path)
+        outputs.append(save_figure(plt, fig, path))
     footer("p1_sweep", argv, outputs)
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from delay_env import StepDelay
 from detectors.metrics import evaluate
-from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, save_figure, write_csv
 
 THRESHOLDS = tuple(np.round(np.linspace(0.01, 0.99, 15), 3))
 ONSET_STEP = 200  # 20 s
@@ -54,10 +54,7 @@ def main(argv: list[str] | None = None) -> None:
                title=f"Fig. 5: ROC ({args.reading})")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        outputs.append(path)
+        outputs.append(save_figure(plt, fig, path))
     footer("roc", argv, outputs)
 
 

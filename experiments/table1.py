@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 
 from delay_env import StepDelay
-from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, run_scenario, save_figure, write_csv
 
 #: Table I of the paper: delay [s] -> (ADD [s], PFA).
 PAPER = {0.1: (92.9, 0.0055), 0.2: (3.16, 0.0052), 0.3: (3.13, 0.0052), 0.4: (3.17, 0.0050),
@@ -78,10 +78,7 @@ def _plot(plt, rows, path, reading):
     for ax in (ax1, ax2):
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(plt, fig, path)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from delay_env import StepDelay, simulate
-from experiments.common import footer, parser_with_common_args, pyplot, reading_of, write_csv
+from experiments.common import footer, parser_with_common_args, pyplot, reading_of, save_figure, write_csv
 
 ONSET_STEP = 2000  # 200 s
 PAPER_BAND = (0.28, 0.9)
@@ -46,10 +46,7 @@ def main(argv: list[str] | None = None) -> None:
         ax.set(xlabel="time [s]", ylabel="nominal probability", ylim=(0, 1),
                title=f"Fig. 6: single trajectory, 0.2 s delay from 200 s ({args.reading}); band (0.28, 0.9)")
         ax.legend(fontsize=8, loc="lower left")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        outputs.append(path)
+        outputs.append(save_figure(plt, fig, path))
     footer("trajectory", argv, outputs)
 
 

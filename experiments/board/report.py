@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from detectors.metrics import mean_se, wilson_interval
-from experiments.common import pyplot, write_csv
+from experiments.common import pyplot, save_figure, write_csv
 
 DT = 0.1
 
@@ -151,9 +151,7 @@ def _plots(plt, rows: list[dict], roc: dict, out: Path) -> list[Path]:
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "roc.png", dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, out / "roc.png", dpi=110)
     calibrated = [r for r in rows if r["variant"].startswith("calibrated") and r["status"] == "ok"
                   and r["scenario"] in attacked]
     detectors = list(dict.fromkeys(r["detector"] for r in calibrated))
@@ -167,7 +165,5 @@ def _plots(plt, rows: list[dict], roc: dict, out: Path) -> list[Path]:
     ax.set(ylabel="delay of true detections [s]", yscale="log",
            title="Calibrated detectors (common false-alarm budget); see the table for detection rates")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "add_bars.png", dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, out / "add_bars.png", dpi=110)
     return [out / "roc.png", out / "add_bars.png"]
