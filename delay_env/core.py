@@ -43,16 +43,19 @@ class LoopCore:
 
     Attributes ((n_runs, dim) views into one state matrix): ``y_true`` = y_true_t, ``delivered`` = y_t once
     delivered, ``u`` = the last input (u_{t-1} before :meth:`move`, u_t after), ``x`` = x_t; ``t``
-    (n_runs,) the step; ``perceived`` (n_runs, n_y) the human driver's perception ``z_t`` (zeros for the
-    paper's controller). For scalar plants with a scalar controller, :meth:`step` runs a compiled kernel
-    (``backend="auto"``); ``backend="numpy"`` keeps the readable path (the two are tested equal).
+    (n_runs,) the step; ``closes_at`` (n_runs,) int64 each run's closing step, the first step at which
+    the controller acts on the delivered measurement (-1: never; the controller's ``closed_loop_from``
+    unless :meth:`reset_runs` gave another); ``perceived`` (n_runs, n_y) the human driver's perception
+    ``z_t`` (zeros for the paper's controller). For scalar plants with a scalar controller, :meth:`step`
+    runs a compiled kernel (``backend="auto"``); ``backend="numpy"`` keeps the readable path (the two are
+    tested equal).
 
     Parameters
     ----------
     plant : the plant.
     controller : a :class:`~delay_env.plant.ProportionalController` (acts on ``y_true_t``) or a
         :class:`~delay_env.plant.HumanDriver` (acts on its perception ``z_t``); both switch to ``y_t`` from
-        ``closed_loop_from``.
+        ``closed_loop_from`` (the default of every run's ``closes_at``).
     n_runs : number of runs.
     capacity : largest delay the channel serves.
     backend : "auto" (compiled when possible) or "numpy".
@@ -72,7 +75,14 @@ class LoopCore:
         self.human = isinstance(controller, HumanDriver)
         n_x, n_y, n_u = plant.n_x, plant.n_y, plant.n_u
         self.state = np.zeros((n_runs, n_x + 2 * n_y + n_u))
-        self.clock = np.zeros((n_runs, 3), dtype=np.int64)  # step, channel clock, noise position
+        # step, channel clock, noise position, closing step (-1: never)
+        self.clock = np.zeros((n_runs, 4), dtype=np.int64)
+        closed_from = getattr(controller, "closed_loop_from", None)
+        self._default_close = -1 if closed_from is None else int(closed_from)
+        self.clock[:, 3] = self._default_close
+        # the numpy path tells the controller which runs are closed (per-run closing steps); a duck-typed
+        # controller without that keyword follows its own closed_loop_from
+        self._mask_controller = isinstance(controller, ProportionalController)
         self.channel = DelayChannel(n_runs, n_y, capacity)
         self.rngs: list = [None] * n_runs
         # run-major noise blocks: a refill writes one contiguous row; a step reads the next column, whose
@@ -94,7 +104,7 @@ class LoopCore:
             scalar = scalar and np.ndim(controller.cruise_gain) == 0
         self.compiled = scalar and backend == "auto"
         if self.compiled:
-            clf = -1 if controller.closed_loop_from is None else controller.closed_loop_from
+            clf = self._default_close  # par[6]: the controller's own; the kernel reads clock[:, 3]
             gain = float(np.asarray(controller.gain))
             ref = float(np.asarray(controller.ref).reshape(-1)[0])
             if isinstance(controller, HumanDriver):
@@ -110,7 +120,7 @@ class LoopCore:
             self._no_record = np.empty((n_runs, 0))
         self._bind()
 
-    _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "_ring", "_first")
+    _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "closes_at", "_ring", "_first")
 
     def _bind(self) -> None:
         """(Re)create the views into ``state``, ``clock`` and the channel (also after unpickling)."""
@@ -121,6 +131,7 @@ class LoopCore:
         self.u = self.state[:, n_x + 2 * n_y :]
         self.t = self.clock[:, 0]
         self._pos = self.clock[:, 2]
+        self.closes_at = self.clock[:, 3]
         self.channel.t = self.clock[:, 1]
         self._ring = self.channel.buffer[:, :, 0]
         self._first = self.channel.first[:, 0]
@@ -132,23 +143,41 @@ class LoopCore:
         self.__dict__.update(state)
         self._bind()
 
-    def reset_runs(self, runs: np.ndarray, rngs: Sequence, x0: np.ndarray) -> None:
+    def reset_runs(self, runs: np.ndarray, rngs: Sequence, x0: np.ndarray, closes_at=None) -> None:
         """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators (one Generator or a
         ``(process, measurement)`` pair per run); measures y_true_0.
 
-        A run restarted with the generator it already has continues its noise stream (no new draw);
-        a new generator (a reseed) starts a fresh block.
+        ``closes_at``: each run's closing step (array-like of len(runs), integers >= -1; -1 = never), the
+        first step at which the controller acts on the delivered measurement; None = the controller's own
+        ``closed_loop_from``. A run restarted with the generator it already has continues its noise stream
+        (no new draw); a new generator (a reseed) starts a fresh block.
         """
+        closes = self._check_closes_at(runs, closes_at)
         for r, rng in zip(runs, rngs, strict=True):
             if rng is not self.rngs[r]:
                 self.rngs[r] = rng
                 self._refill(r)
         self.x[runs] = x0
         self.t[runs] = 0
+        self.closes_at[runs] = closes
         self.u[runs] = 0.0
         self.channel.reset_runs(runs)
         self._measure(runs)
         self.delivered[runs] = self.y_true[runs]  # placeholder until y_0 is delivered
+
+    def _check_closes_at(self, runs, closes_at) -> np.ndarray | int:
+        if closes_at is None:
+            return self._default_close
+        raw = np.asarray(closes_at)
+        if raw.shape != (np.size(runs),) or (raw.size and raw.dtype.kind not in "iu"):
+            raise ValueError(f"closes_at must be None or {np.size(runs)} integers (one per run; -1 = never), "
+                             f"got {closes_at!r}")
+        if (raw < -1).any():
+            raise ValueError(f"closes_at must be >= -1 (-1 = never), got {closes_at!r}")
+        if not self._mask_controller and (raw != self._default_close).any():
+            raise ValueError(f"closes_at other than the controller's closed_loop_from needs a "
+                             f"ProportionalController or HumanDriver, got {self.controller!r}")
+        return raw.astype(np.int64)
 
     def _refill(self, r: int) -> None:
         rng, p = self.rngs[r], self.plant
@@ -203,7 +232,11 @@ class LoopCore:
         computed but draw no noise: they are about to be restarted."""
         p = self.plant
         seen = self.perceived if self.human else self.y_true
-        self.u[:] = self.controller.act(seen, self.delivered, self.t)
+        if self._mask_controller:
+            closes = self.closes_at
+            self.u[:] = self.controller.act(seen, self.delivered, self.t, delayed=(closes >= 0) & (self.t >= closes))
+        else:
+            self.u[:] = self.controller.act(seen, self.delivered, self.t)
         self.x[:] = self.x @ p.A.T + self.u @ p.B.T + self._w[self._rows, self._pos]
         self.t += 1
         self._pos += 1 if active is None else active

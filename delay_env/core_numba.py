@@ -1,10 +1,12 @@
 """Compiled step of :class:`delay_env.core.LoopCore` for scalar plants; tested equal to the numpy path.
 
-Layout: ``state[:, 0:4]`` = x, y_true, delivered, u; ``clock[:, 0:3]`` = step t, channel clock, noise
-position; ``ring`` (n, capacity + 1) and ``first`` (n,) the channel; ``par`` = a, b, c, ref, gain, u_max,
-closed_loop_from (-1: never), capacity, cruise gain (the gain on the delivered measurement), noise after
-the channel (0/1), human driver (0/1), lag, AR(1) coefficient of the driver's estimation error, its
-stationary std, its innovation std, the std of his observation noise; noise ``w``, ``v`` run-major
+Layout: ``state[:, 0:4]`` = x, y_true, delivered, u; ``clock[:, 0:4]`` = step t, channel clock, noise
+position, the run's closing step (the first step on the delivered measurement; -1: never); ``ring``
+(n, capacity + 1) and ``first`` (n,) the channel; ``par`` = a, b, c, ref, gain, u_max, the controller's
+closed_loop_from (-1: never; unused here, each run's closing step is ``clock[r, 3]``), capacity, cruise
+gain (the gain on the delivered measurement), noise after the channel (0/1), human driver (0/1), lag,
+AR(1) coefficient of the driver's estimation error, its stationary std, its innovation std, the std of
+his observation noise; noise ``w``, ``v`` run-major
 (n, block). ``clean`` (n,) holds the noise-free output C x_t; the human driver's ``hist`` (n, lag + 1)
 the last outputs, ``bias`` (n,) his estimation error b_t, ``perceived`` (n,) his perception z_t, ``pb``,
 ``pe`` (n, block) the standard normals of b and of the observation noise (unused for the paper's
@@ -34,7 +36,7 @@ def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliv
     by their noise block, or -(r + 1) if run r's delay exceeds the channel capacity (run r then stops
     before that step).
     """
-    a, b, c, ref, gain, u_max, closed_from = par[0], par[1], par[2], par[3], par[4], par[5], par[6]
+    a, b, c, ref, gain, u_max = par[0], par[1], par[2], par[3], par[4], par[5]  # par[6]: see clock[r, 3]
     capacity = int(par[7])
     cruise_gain = par[8]
     noise_after = par[9] != 0.0
@@ -49,6 +51,7 @@ def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliv
     stopped = 0
     for r in range(n_runs):
         k = k_next[r]
+        closed_from = clock[r, 3]
         while k < n_steps:
             d = delay[r, k]
             if d < 0 or (d > capacity and clock[r, 1] - d >= 0):

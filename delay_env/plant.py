@@ -183,9 +183,13 @@ class ProportionalController:
             return np.zeros(np.shape(t), dtype=bool) if np.ndim(t) else False
         return np.asarray(t) >= self.closed_loop_from if np.ndim(t) else t >= self.closed_loop_from
 
-    def act(self, y_true: np.ndarray, y_delayed: np.ndarray, t) -> np.ndarray:
-        """Control input for step ``t`` (int, or one step per run) from measurements (n_runs, n_y)."""
-        delayed = self.uses_delayed(t)
+    def act(self, y_true: np.ndarray, y_delayed: np.ndarray, t, *, delayed: np.ndarray | None = None) -> np.ndarray:
+        """Control input for step ``t`` (int, or one step per run) from measurements (n_runs, n_y).
+
+        ``delayed``: a per-run bool mask (n_runs,) of the runs that act on ``y_delayed`` (per-run closing
+        steps, :class:`delay_env.core.LoopCore`), overriding :meth:`uses_delayed`; None: ``uses_delayed(t)``.
+        """
+        delayed = self.uses_delayed(t) if delayed is None else _run_mask(delayed, y_true.shape[0])
         y = np.where(delayed[:, None], y_delayed, y_true) if np.ndim(delayed) else (y_delayed if delayed else y_true)
         error = self.ref - y
         gain = np.asarray(self.gain)  # an array since __post_init__
@@ -270,10 +274,12 @@ class HumanDriver(ProportionalController):
         if cruise.ndim == 2 and cruise.shape != (plant.n_u, plant.n_y):
             raise ValueError(f"cruise_gain has shape {cruise.shape}, expected {(plant.n_u, plant.n_y)}")
 
-    def act(self, perceived: np.ndarray, y_delayed: np.ndarray, t) -> np.ndarray:
+    def act(self, perceived: np.ndarray, y_delayed: np.ndarray, t, *,
+            delayed: np.ndarray | None = None) -> np.ndarray:
         """Input for step ``t`` (int, or one step per run) from the driver's perception ``z_t`` and the
-        delivered measurement ``y_t``, both (n_runs, n_y)."""
-        delayed = self.uses_delayed(t)
+        delivered measurement ``y_t``, both (n_runs, n_y); ``delayed`` a per-run bool mask of the runs the
+        cruise controller drives, overriding :meth:`uses_delayed` (None: ``uses_delayed(t)``)."""
+        delayed = self.uses_delayed(t) if delayed is None else _run_mask(delayed, perceived.shape[0])
         u_driver = _gain_times(self.gain, self.ref - perceived)
         if np.ndim(delayed) or delayed:
             u_cruise = _gain_times(self.cruise_gain, self.ref - y_delayed)
@@ -304,6 +310,14 @@ def family_loop(family: str, controller: ProportionalController | None = None,
     elif closed_loop_from is not None:
         raise ValueError("give closed_loop_from either directly or inside controller, not both")
     return controller, family == "realistic"
+
+
+def _run_mask(delayed, n_runs: int) -> np.ndarray:
+    """``delayed`` as a bool array of one flag per run."""
+    mask = np.asarray(delayed)
+    if mask.dtype != bool or mask.shape != (n_runs,):
+        raise ValueError(f"delayed must be a bool array of shape ({n_runs},) (one flag per run), got {delayed!r}")
+    return mask
 
 
 def _gain_times(gain, error: np.ndarray) -> np.ndarray:

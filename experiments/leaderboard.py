@@ -50,10 +50,11 @@ from detectors.registry import BUILTIN
 from experiments.board.cache import ResultCache
 from experiments.board.calibration import CONFIDENCE
 from experiments.board.compute import leaderboard
-from experiments.board.report import display_name, write_reports
-from experiments.board.scheduling import DEFAULT_TASK_TIMEOUT_S, dask_cluster, in_process, process_pool
+from experiments.board.report import attach_adaptive, display_name, write_reports
+from experiments.board.scheduling import DEFAULT_TASK_TIMEOUT_S, backend, dask_cluster, in_process, process_pool
 from experiments.board.suite import FAMILIES, SUITE_VERSION, default_suite
 from experiments.board.work import code_hash
+from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
@@ -128,6 +129,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="path of a trained agents model.zip: adds a 'learned' attack scenario")
     parser.add_argument("--out", type=Path, default=Path("results/leaderboard"),
                         help="output folder (its previous board is replaced; the cache is kept)")
+    parser.add_argument("--stress-test", type=Path, default=None,
+                        help="stress-test JSON whose strongest attacks fill the adaptive-stealth column (default: "
+                             + " or ".join(str(p) for p in STRESS_RESULTS) + ", the first that exists and was "
+                             "computed by this code at this budget)")
     parser.add_argument("--no-cache", action="store_true", help="compute everything afresh, store nothing")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = parser.parse_args(argv)
@@ -154,14 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     command = provenance("experiments.leaderboard", argv)
     cache = None if args.no_cache else ResultCache(args.out / "cache")
-    client = None
-    if args.scheduler:
-        from distributed import Client
-
-        client = Client(args.scheduler)
-        submit = dask_cluster(client, args.task_timeout)
-    else:
-        submit = process_pool(args.workers, args.task_timeout)
+    submit, client = backend(args.scheduler, args.workers, args.task_timeout)
     start = time.perf_counter()
     families = tuple(dict.fromkeys(args.family or FAMILIES))
     suite = default_suite(None if args.learned is None else str(args.learned), families=families)
@@ -178,13 +176,16 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         if client is not None:
             client.close()
+    found, stress_notes = adaptive_stealth([args.stress_test] if args.stress_test else STRESS_RESULTS,
+                                           {f: args.fa_budget for f in families})
+    attach_adaptive(rows, found)
     failed = sorted({display_name(r) for r in rows if r["status"] != "ok"})
     meta = {"suite_version": SUITE_VERSION, "runs": args.runs, "calibration_runs": args.calibration_runs,
             "fa_budget": args.fa_budget, "families": sorted({s.family for s in suite}), "command": command,
             "task_timeout_s": args.task_timeout, "code_hash": code_hash(),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
             "failed": failed, "descriptions": {f"{s.family}/{s.name}": s.description for s in suite}, "curves": curves,
-            "seconds": time.perf_counter() - start}
+            "stress_test": stress_notes, "seconds": time.perf_counter() - start}
     outputs = write_reports(rows, args.out, meta)
     print(summary(rows))
     if any("INFEASIBLE" in (r["note"] or "") for r in rows):

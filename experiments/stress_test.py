@@ -1,119 +1,210 @@
-"""Adversarial stress test: learned (PPO) delay attacks against the IMM detector and a baseline, versus
-scripted attacks and a random policy.
+"""Adversarial stress test: every detector at the board's calibrated operating point against an attacker
+suite (scripted schedules, a white-box greedy attacker, CMA-ES search, PPO, recurrent PPO and white-box
+PPO, several seeds each), scored by stealth with common random numbers.
 
-    python -m experiments.stress_test [--timesteps 200000] [--episodes 200] [--detectors imm cusum] [--seed 0]
+    python -m experiments.stress_test [--detectors imm chi2 cusum mht shiryaev glr] [--family realistic]
+                                      [--objectives delay damage] [--seeds 3] [--episodes 500]
+                                      [--workers 2] [--scheduler tcp://HOST:PORT] [--quick] [--out results/stress_test]
 
-For each detector: trains ``python -m agents.train``'s PPO attacker on DelayAttack-v0 (horizon 100 s,
-alarm penalty 10), evaluates it and the baselines on the same seeds, and reports stealthy damage (injected
-delay-seconds before the alarm), detection rate, ADD and PFA with 95 % intervals. The learned attack "beats"
-the best scripted one if its stealthy damage is higher by more than twice the standard error of the
-difference. Writes ``stress_test_max<D>.csv/.json`` and ``stress_test_<detector>_max<D>.png`` under ``--out``.
+Operating point: per detector, the threshold whose false-alarm probability per 100 s episode without
+attack is within ``--fa-budget`` with 95 % confidence (the board's calibration scenario of ``--family``,
+``--calibration-runs`` runs); the held-out rate is measured on every evaluation's no-attack runs. Stealth:
+each episode runs with and without the attack on the same noise; an alarm is a detection only if it comes
+before the no-attack run's, and damage accrues until the earlier of the two (objectives: ``delay``, the
+time integral of the injected delay in s^2, loop open; ``damage``, the excess squared tracking error of the
+true speed in (km/h)^2 s once the cruise controller takes over at a random time in 10 ... 90 s). Attackers
+inject up to ``--max-attack-delay`` steps (2 s, beyond the IMM's N = 10); the cheap ones (scripted,
+greedy, CMA-ES) also within the IMM's hypotheses (``--within-delay``, 1 s). Each attacker is chosen (best
+snapshot, strongest of the suite) on selection episodes and reported on disjoint evaluation episodes.
+
+Work runs as tasks on isolated local worker processes (or a Dask cluster), cached under ``<out>/cache``
+(an interrupted run resumes). Writes ``stress_test.json`` (strict JSON: ``meta``, ``rows`` with
+``detector, family, threshold, objective, attacker, white_box, stealth, stealth_se, episodes, seed``,
+``summary``, ``curves``), ``stress_test.csv``, ``stress_test.md`` and ``learning_curves.png`` into ``--out``;
+the leaderboard merges the summary into its "adaptive stealth" column when it finds that JSON.
+``--quick`` (CI): two detectors, small budgets, one seed; a smoke test, not a result.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from agents.config import TrainConfig, load_hyperparams, make_vector_env
-from agents.evaluate import format_report, plot_schedule
-from agents.policies import RandomAttacker, ScriptedAttacker
-from agents.rollout import evaluate_attacker
-from agents.train import detector_problem, train
-from delay_env import IntermittentDelay, RampDelay, RandomDelay, StepDelay
-from delay_env.arguments import command_parser, non_negative_int, positive_int, run_command
-from delay_env.plant import CAR_DT
+from agents.train import detector_problem
+from delay_env.arguments import (
+    command_parser,
+    non_negative_int,
+    open_unit_float,
+    positive_float,
+    positive_int,
+    provenance,
+    run_command,
+)
+from delay_env.plant import FAMILIES
 from delay_env.results import strict_json, write_atomic
 from detectors.registry import BUILTIN
-from experiments.common import NOTHING_WRITTEN, footer, write_csv
+from experiments.board.cache import ResultCache
+from experiments.board.scheduling import backend, execute
+from experiments.common import write_csv
+from experiments.stress.learned import LEARNED
+from experiments.stress.report import markdown, plot_curves, summarise
+from experiments.stress.setting import HORIZON, OBJECTIVES, Setting
+from experiments.stress.tasks import SUITE, AttackTask, CalibrationTask, run_attack, run_calibration, stress_code_hash
+
+DETECTORS = tuple(d for d in BUILTIN if not d.startswith("sentinel"))
+#: Budgets of the full run and of --quick: training steps (PPO, recurrent PPO), CMA-ES generations,
+#: evaluation (and selection) episodes, calibration runs, seeds.
+FULL = {"timesteps": 150_000, "recurrent_timesteps": 40_000, "generations": 12, "episodes": 300,
+        "calibration_runs": 2000, "seeds": 3}
+QUICK = {"timesteps": 2048, "recurrent_timesteps": 1024, "generations": 1, "episodes": 40,
+         "calibration_runs": 500, "seeds": 1}
+QUICK_DETECTORS = ("cusum", "imm")
+PRELOAD = ("experiments.stress.tasks", "experiments.stress.learned", "stable_baselines3")
 
 
-def scripted_attackers(horizon: int, max_delay: int, seed: int, dt: float = CAR_DT) -> dict:
-    """The schedules of :mod:`delay_env.attacks` as attacker policies (all from t = 0), up to ``max_delay``;
-    ``dt`` (the plant's step, s) only names them."""
-    top = max_delay * dt
-    attackers = {f"constant {d * dt:.1f} s": StepDelay(delay=d, start=0)
-                 for d in sorted({1, 2, 5, 10, 15, 20, max_delay}) if d <= max_delay}
-    attackers[f"ramp {dt:.1f} -> {top:.1f} s"] = RampDelay(initial=1, final=max_delay, steps_per_increment=10, start=0)
-    attackers[f"intermittent {top:.1f} / {dt:.1f} s"] = IntermittentDelay(delay=max_delay, base_delay=1, on_steps=10,
-                                                                     off_steps=10, start=0)
-    attackers[f"random {top / 2:.1f} ... {top:.1f} s, Markov"] = RandomDelay(low=max(1, max_delay // 2),
-                                                                            high=max_delay, switch_prob=0.1, start=0)
-    return {name: ScriptedAttacker(s, horizon, max_delay, seed=seed) for name, s in attackers.items()}
+def parse_args(argv, prog: str | None = None):
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.stress_test")
+    parser.add_argument("--detectors", nargs="+", default=None, metavar="DETECTOR",
+                        help=f"registry names ({', '.join(BUILTIN)}) or package.module:Class (default: "
+                             f"{' '.join(DETECTORS)}; with --quick: {' '.join(QUICK_DETECTORS)})")
+    parser.add_argument("--family", choices=FAMILIES, default="realistic", help="scenario family")
+    parser.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=list(OBJECTIVES),
+                        help="what the attacker maximises (see above)")
+    parser.add_argument("--attackers", nargs="+", choices=SUITE, default=list(SUITE), help="members of the suite")
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help=f"seeds per learned attacker (default {FULL['seeds']}; CMA-ES runs one)")
+    parser.add_argument("--timesteps", type=positive_int, default=None,
+                        help=f"training decisions of PPO and white-box PPO (default {FULL['timesteps']}; environment "
+                             "steps for the delay objective, 10 times as many for damage, whose agents decide "
+                             "every 1 s)")
+    parser.add_argument("--recurrent-timesteps", type=positive_int, default=None,
+                        help=f"training decisions of recurrent PPO (default {FULL['recurrent_timesteps']})")
+    parser.add_argument("--generations", type=positive_int, default=None,
+                        help=f"CMA-ES generations, population 8 (default {FULL['generations']})")
+    parser.add_argument("--episodes", type=positive_int, default=None,
+                        help=f"evaluation episodes, and as many selection episodes (default {FULL['episodes']})")
+    parser.add_argument("--max-attack-delay", type=positive_int, default=20,
+                        help="largest delay of every attacker, steps of 0.1 s")
+    parser.add_argument("--within-delay", type=non_negative_int, default=10,
+                        help="also run the scripted, greedy and CMA-ES attackers with this largest delay (the "
+                             "IMM's N = 10); 0: not")
+    parser.add_argument("--fa-budget", type=open_unit_float, default=0.01,
+                        help="false-alarm probability per episode of the operating point")
+    parser.add_argument("--calibration-runs", type=positive_int, default=None,
+                        help=f"no-attack runs of the calibration (default {FULL['calibration_runs']})")
+    parser.add_argument("--quick", action="store_true", help="CI smoke run: " + ", ".join(
+        f"{k} {v}" for k, v in QUICK.items()) + f"; detectors {' '.join(QUICK_DETECTORS)}")
+    parser.add_argument("--workers", type=positive_int, default=2, help="local worker processes")
+    parser.add_argument("--scheduler", default=None, help="Dask scheduler address (instead of local workers)")
+    parser.add_argument("--task-timeout", type=positive_float, default=1800.0, help="seconds per task before it fails")
+    parser.add_argument("--out", type=Path, default=Path("results/stress_test"),
+                        help="output folder; a rerun replaces its reports (finished tasks stay in <out>/cache, "
+                             "keyed by the code and every parameter)")
+    parser.add_argument("--no-cache", action="store_true", help="compute everything afresh, store nothing")
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    args = parser.parse_args(argv)
+    budget = QUICK if args.quick else FULL
+    for key, value in budget.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    args.detectors = args.detectors or list(QUICK_DETECTORS if args.quick else DETECTORS)
+    for spec in args.detectors:  # a typo is a usage error now, not after the first task
+        if (problem := detector_problem(spec)) is not None:
+            parser.error(f"argument --detectors: {problem[1]}")
+    if args.within_delay >= args.max_attack_delay:
+        parser.error(f"argument --within-delay: must be below --max-attack-delay ({args.max_attack_delay}), got "
+                     f"{args.within_delay}")
+    return args
+
+
+def attack_tasks(args, calibrated: dict) -> list[AttackTask]:
+    """Every task of the run, the longest first (they finish together on the workers)."""
+    budget = {"ppo": args.timesteps, "ppo-whitebox": args.timesteps, "recurrent-ppo": args.recurrent_timesteps,
+              "cma-es": args.generations, "scripted": 0}
+    order = {"recurrent-ppo": 0, "ppo-whitebox": 1, "ppo": 2, "cma-es": 3, "scripted": 4}
+    caps = [args.max_attack_delay] + ([args.within_delay] if args.within_delay else [])
+    tasks = []
+    for attacker in sorted(args.attackers, key=order.__getitem__):
+        for detector, c in calibrated.items():
+            for objective in args.objectives:
+                for cap in caps:
+                    if cap != args.max_attack_delay and attacker not in ("scripted", "cma-es"):
+                        continue
+                    seeds = args.seeds if attacker in LEARNED else 1  # scripted: deterministic; search: one
+                    setting = Setting(family=args.family, objective=objective, max_attack_delay=cap)
+                    tasks += [AttackTask(detector, setting, attacker, seed, c["threshold"], c["alarm_on_low"],
+                                         budget[attacker], args.episodes) for seed in range(seeds)]
+    if "scripted" in args.attackers:  # the labelled extra: the detectors' raw defaults (the paper's xi = 0.4)
+        tasks += [AttackTask(detector, Setting(family=args.family, objective=objective,
+                                               max_attack_delay=args.max_attack_delay),
+                             "scripted", 0, c["default_threshold"], c["alarm_on_low"], 0, args.episodes)
+                  for detector, c in calibrated.items() for objective in args.objectives
+                  if c["default_threshold"] != c["threshold"]]
+    return tasks
 
 
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     """Run the command with ``argv`` (default ``sys.argv[1:]``); ``prog`` names it in usage lines."""
-    parser = command_parser(__doc__, prog=prog or "python -m experiments.stress_test")
-    parser.add_argument("--timesteps", type=positive_int, default=200_000,
-                        help="PPO training steps per detector, >= 1")
-    parser.add_argument("--episodes", type=positive_int, default=200, help="evaluation episodes per attacker, >= 1")
-    parser.add_argument("--detectors", nargs="+", default=["imm", "cusum"], metavar="DETECTOR",
-                        help=f"detectors to attack: registry names ({', '.join(BUILTIN)}) or package.module:Class")
-    parser.add_argument("--seed", type=non_negative_int, default=0,
-                        help="training seed, >= 0; the evaluation uses seed + 1")
-    parser.add_argument("--max-attack-delay", type=positive_int, default=20,
-                        help=f"largest delay the attacker may inject, in steps of {CAR_DT} s, >= 1")
-    parser.add_argument("--out", type=Path, default=Path("results"),
-                        help="output folder; writes stress_test_max<D>.csv/.json, stress_test_<detector>_max<D>.png "
-                             "and the models stress_models/ppo_<detector>_max<D>_seed<seed>/ there (D = "
-                             "--max-attack-delay); a rerun with other --timesteps, --episodes or --detectors "
-                             "replaces them (the files and the printed 'command:' line record the values used)")
-    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    args = parser.parse_args(argv)
-    for detector in args.detectors:  # a typo is a usage error now, not after the first training
-        if (problem := detector_problem(detector)) is not None:
-            parser.error(f"argument --detectors: {problem[1]}")
-    rows, summary, figures = [], {}, []
+    args = parse_args(argv, prog)
+    command = provenance("experiments.stress_test", argv)
+    cache = None if args.no_cache else ResultCache(args.out / "cache")
+    submit, client = backend(args.scheduler, args.workers, args.task_timeout, preload=PRELOAD)
     start = time.perf_counter()
-    for detector in args.detectors:
-        hyperparams = load_hyperparams("ppo")
-        hyperparams["env_kwargs"]["max_attack_delay"] = args.max_attack_delay
-        config = TrainConfig(algo="ppo", detector=detector, timesteps=args.timesteps, seed=args.seed,
-                             hyperparams=hyperparams)
-        horizon = config.hyperparams["env_kwargs"]["horizon"]
-        tag = f"{detector.replace(':', '_')}_max{args.max_attack_delay}"  # no ':' in file names
-        model_path = train(config, args.out / "stress_models" / f"ppo_{tag}_seed{args.seed}",
-                           progress_bar=not args.no_progress, eval_freq=max(args.timesteps // 5, 1000))
-        from agents.evaluate import load_model
-
-        model, _ = load_model(model_path)
-        attackers = {"learned (PPO)": model, **scripted_attackers(horizon, args.max_attack_delay, args.seed),
-                     "random delays": RandomAttacker(args.max_attack_delay, seed=args.seed)}
-        print(f"\nagainst {detector} ({args.episodes} episodes each, evaluation seed {args.seed + 1}):")
-        reports = {}
-        for name, policy in attackers.items():
-            venv = make_vector_env(config, n_envs=min(16, args.episodes), autoreset_mode="next_step")
-            report, traces = evaluate_attacker(policy, venv, args.episodes, seed=args.seed + 1,
-                                               record=3 if name == "learned (PPO)" else 0)
-            reports[name] = report
-            rows.append(dict(detector=detector, max_attack_delay=args.max_attack_delay, attacker=name,
-                             **report.as_dict()))
-            print(format_report(name, report))
-            if traces:
-                threshold = getattr(venv.tracker.detector, "threshold", None)
-                png = plot_schedule(traces, args.out / f"stress_test_{tag}.png",
-                                    f"PPO attack against {detector}: delays and detector statistic",
-                                    venv.logic.plant.dt, threshold)
-                figures += [png] if png is not None else []
-        scripted = {k: v for k, v in reports.items() if k not in ("learned (PPO)", "random delays")}
-        best = max(scripted, key=lambda k: scripted[k].stealthy_damage)
-        learned, top = reports["learned (PPO)"], scripted[best]
-        diff = learned.stealthy_damage - top.stealthy_damage
-        se = float(np.hypot(learned.stealthy_damage_se, top.stealthy_damage_se))
-        verdict = "beats" if diff > 2 * se else ("loses to" if diff < -2 * se else "ties with")
-        summary[tag] = dict(best_scripted=best, learned_damage=learned.stealthy_damage,
-                                 best_scripted_damage=top.stealthy_damage, difference=diff, difference_se=se,
-                                 verdict=verdict)
-        print(f"=> the learned attack {verdict} the best scripted one ({best}): {diff:+.2f} ± {se:.2f} delay-s")
-    name = f"stress_test_max{args.max_attack_delay}"
-    write_csv(args.out / f"{name}.csv", rows)
-    write_atomic(args.out / f"{name}.json", strict_json({"rows": rows, "summary": summary}))
-    print(f"\n{time.perf_counter() - start:.0f} s")
-    footer("stress_test", argv, [args.out / f"{name}.csv", args.out / f"{name}.json", *figures])
+    progress = not args.no_progress
+    try:
+        calibrations = [CalibrationTask(d, args.family, HORIZON, args.fa_budget, args.calibration_runs)
+                        for d in args.detectors]
+        done = execute(run_calibration, calibrations, cache, submit, progress, "calibration")
+        calibrated = {t.detector: done[t] for t in calibrations if done[t]["status"] == "ok"}
+        failed = {t.detector: done[t]["error"] for t in calibrations if done[t]["status"] != "ok"}
+        tasks = attack_tasks(args, calibrated)
+        results = execute(run_attack, tasks, cache, submit, progress, "attackers")
+    except KeyboardInterrupt:
+        where = "nothing is cached (--no-cache)" if cache is None else f"finished tasks are cached in {cache.root}"
+        print(f"\ninterrupted: {where}; rerun the same command to resume", file=sys.stderr)
+        raise SystemExit(130) from None
+    finally:
+        if client is not None:
+            client.close()
+    rows, curves = [], []
+    for task in tasks:
+        result = results[task]
+        if result["status"] != "ok":
+            failed[f"{task.label}"] = result["error"]
+            continue
+        calibrated_point = task.threshold == calibrated[task.detector]["threshold"]
+        rows += [{**r, "operating_point": "calibrated" if calibrated_point else "default"} for r in result["rows"]]
+        if result["curve"] and calibrated_point:
+            curves.append({"detector": task.detector, "objective": task.setting.objective,
+                           "max_attack_delay": task.setting.max_attack_delay, "attacker": task.attacker,
+                           "seed": task.seed, "points": result["curve"]})
+    summary = summarise([r for r in rows if r["operating_point"] == "calibrated"])
+    rows = [{k: v for k, v in r.items() if k != "scores"} for r in rows]  # per-episode scores: the cache keeps them
+    meta = {"command": command, "family": args.family, "fa_budget": args.fa_budget, "horizon": HORIZON,
+            "episodes": args.episodes, "seeds": args.seeds, "timesteps": args.timesteps,
+            "recurrent_timesteps": args.recurrent_timesteps, "generations": args.generations,
+            "calibration_runs": args.calibration_runs, "quick": args.quick, "code_hash": stress_code_hash(),
+            "calibration": calibrated, "failed": failed, "seconds": time.perf_counter() - start}
+    args.out.mkdir(parents=True, exist_ok=True)
+    outputs = [args.out / "stress_test.json", args.out / "stress_test.csv", args.out / "stress_test.md"]
+    write_atomic(outputs[0], strict_json({"meta": meta, "rows": rows, "summary": summary, "curves": curves}))
+    columns = list(dict.fromkeys(k for r in rows for k in r if k != "training_curve"))
+    write_csv(outputs[1], [{k: r.get(k) for k in columns} for r in rows])
+    write_atomic(outputs[2], markdown(summary, rows, meta))
+    figure = plot_curves([c for c in curves if c["max_attack_delay"] == args.max_attack_delay],
+                         args.out / "learning_curves.png", f"stress test, {args.family} family: learning curves",
+                         summary)
+    outputs += [figure] if figure is not None else []
+    for s in summary:
+        print(f"{s['detector']:>9} {s['objective']:<6} max {s['max_attack_delay'] / 10:.1f} s: strongest "
+              f"{s['strongest']} {s['stealth']:.1f} +- {s['stealth_se']:.1f}; best scripted {s['best_scripted']} "
+              f"{s['best_scripted_stealth'] or 0:.1f}: {s['verdict']}")
+    for what, error in failed.items():
+        print(f"FAILED {what}: {error}")
+    print(f"{meta['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in outputs))
+    print(f"command: {command}")
 
 
 if __name__ == "__main__":
-    run_command(main, note=NOTHING_WRITTEN + " (models trained so far are kept under <out>/stress_models)")
+    run_command(main)

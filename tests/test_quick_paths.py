@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -33,23 +31,28 @@ def damage_episode(closed_loop: bool, delay: int, n_steps: int = 400, seed: int 
 
 
 def test_damage_reward_is_the_true_squared_tracking_error():
-    for closed_loop in (True, False):
-        rewards, truth = damage_episode(closed_loop, delay=12)
-        assert rewards.shape == (400,)
-        np.testing.assert_allclose(rewards, truth, rtol=1e-12, atol=0)
-        assert (rewards >= 0).all()
+    rewards, truth = damage_episode(True, delay=12)
+    assert rewards.shape == (400,)
+    np.testing.assert_allclose(rewards, truth, rtol=1e-12, atol=0)
+    assert (rewards >= 0).all()
+    # a loop that never closes: the tracking error is the driver's, never the attack's, so no damage counts
+    rewards, truth = damage_episode(False, delay=12)
+    assert rewards.shape == (400,) and (rewards == 0).all() and truth.mean() > 0
 
 
 def test_damage_reward_closed_versus_open_loop():
-    clean, _ = damage_episode(closed_loop=True, delay=0)
-    open_loop, _ = damage_episode(closed_loop=False, delay=12)
+    clean, clean_truth = damage_episode(closed_loop=True, delay=0)
+    open_loop, open_truth = damage_episode(closed_loop=False, delay=12)
     closed, _ = damage_episode(closed_loop=True, delay=12)
-    # open loop: the controller acts on the undelayed measurement, so the delay does no damage at all
-    np.testing.assert_array_equal(open_loop, clean)
+    # open loop: the controller acts on the undelayed measurement, so the delay does no damage at all (the
+    # trajectory is that of the clean closed loop) and the reward counts none
+    np.testing.assert_array_equal(open_truth, clean_truth)
+    np.testing.assert_allclose(clean, clean_truth, rtol=1e-12, atol=0)
+    assert (open_loop == 0).all()
     # closed loop: a 1.2 s delay destabilises the loop; the mean damage differs by far more than its noise
-    diff = closed - open_loop
+    diff = closed - clean
     se = diff.std(ddof=1) / np.sqrt(diff.size)
-    assert diff.mean() > 10 * se and closed.mean() > 100 * open_loop.mean()
+    assert diff.mean() > 10 * se and closed.mean() > 100 * clean.mean()
 
 
 def test_demo_table_matches_the_metrics_module(capsys):
@@ -81,26 +84,3 @@ def test_demo_table_matches_the_metrics_module(capsys):
     # the attacked scenario has true detections: the table's Def. 2 ADD and delay of true detections are numbers
     assert rows["attacked"][4] != "n/a" and rows["attacked"][5] != "n/a"
 
-
-def _refuse(constant: str):
-    raise ValueError(f"not strict JSON: {constant}")
-
-
-def test_stress_test_quick_path_writes_strict_json(tmp_path, capsys):
-    from experiments import stress_test
-
-    stress_test.main(["--timesteps", "64", "--episodes", "2", "--detectors", "cusum", "--max-attack-delay", "5",
-                      "--out", str(tmp_path), "--no-progress"])
-    out = capsys.readouterr().out
-    assert "the learned attack" in out and "command: python -m experiments.stress_test" in out
-    data = json.loads((tmp_path / "stress_test_max5.json").read_text(), parse_constant=_refuse)
-    rows = data["rows"]
-    assert {r["attacker"] for r in rows} >= {"learned (PPO)", "random delays", "constant 0.5 s"}
-    for row in rows:
-        assert row["detector"] == "cusum" and row["episodes"] == 2
-        assert 0 <= row["detection_rate"] <= 1 and 0 <= row["false_alarm_rate"] <= 1
-        assert {"add", "add_se", "delay_true_detections", "stealthy_damage"} <= set(row)
-    assert set(data["summary"]) == {"cusum_max5"}
-    assert data["summary"]["cusum_max5"]["verdict"] in ("beats", "ties with", "loses to")
-    with pytest.raises(ValueError, match="not strict JSON"):  # the check itself can fail
-        json.loads('{"x": NaN}', parse_constant=_refuse)

@@ -34,6 +34,27 @@ def initial_state(x0, plant: LinearPlant, ref: np.ndarray) -> np.ndarray:
     return x
 
 
+def closing_time(value) -> int | tuple[int, int] | None:
+    """The envs' ``closed_loop_from``: None (never closed), an int >= 0 (the closing step), or a pair
+    ``(first, last)`` of ints, ``0 <= first <= last`` (a list from JSON too): each episode draws its closing
+    step uniformly from ``first ... last`` inclusive. Returns None, the int, or the pair as a tuple."""
+    def is_int(v) -> bool:
+        return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+    if value is None:
+        return None
+    if is_int(value):
+        if value < 0:
+            raise ValueError(f"closed_loop_from must be >= 0 (a step), got {value!r}")
+        return int(value)
+    if isinstance(value, tuple | list | np.ndarray) and len(value) == 2 and all(is_int(v) for v in value):
+        first, last = int(value[0]), int(value[1])
+        if 0 <= first <= last:
+            return first, last
+    raise ValueError(f"closed_loop_from must be None, an integer step >= 0 or a pair (first, last) of integer "
+                     f"steps with 0 <= first <= last (a closing step drawn uniformly per episode), got {value!r}")
+
+
 class _AttackLogic:
     """Everything of DelayAttack that is arrays over runs (shared by the env and the vector env)."""
 
@@ -42,7 +63,14 @@ class _AttackLogic:
         self.plant = cruise_control() if plant is None else plant
         if not isinstance(self.plant, LinearPlant):
             raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
-        controller, noise_after_channel = family_loop(family, controller, closed_loop_from)
+        closed_loop_from = closing_time(closed_loop_from)
+        #: (first, last): each episode draws its closing step from first ... last; None: the controller's own
+        self.closing_range = closed_loop_from if isinstance(closed_loop_from, tuple) else None
+        if self.closing_range is not None and controller is not None:
+            raise ValueError(f"give closed_loop_from either directly or inside controller, not both; got "
+                             f"closed_loop_from={self.closing_range!r} and controller={controller!r}")
+        fixed = None if self.closing_range is not None else closed_loop_from
+        controller, noise_after_channel = family_loop(family, controller, fixed)
         self.controller, self.family = controller, family
         self.max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
         self.horizon = integer("horizon", horizon, minimum=1)
@@ -66,8 +94,18 @@ class _AttackLogic:
         self._offset = np.concatenate([self.ref, self.ref, np.zeros(p.n_u)])
         self._one = np.zeros(1, dtype=np.int64)
 
+    @property
+    def closes_at(self) -> np.ndarray:
+        """(n_runs,) int64: each run's closing step this episode (-1: never), ground truth for evaluators."""
+        return self.core.closes_at
+
     def reset_runs(self, runs: np.ndarray, rngs) -> None:
+        """Restart ``runs`` with their generators; with a ``closing_range``, each then draws its closing
+        step (after the core's noise block of a reseed, so the first block is that of a fixed closing step)."""
         self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
+        if self.closing_range is not None:
+            first, last = self.closing_range
+            self.core.closes_at[runs] = [int(rng.integers(first, last + 1)) for rng in rngs]
         self.onset[runs] = -1
         self.delay[runs] = 0
 
@@ -106,12 +144,15 @@ class _AttackLogic:
         if starting.any():
             self.onset[starting] = c.t[starting]
         self.u_before_delivery = c.u.copy()
+        if self.reward == "damage":
+            closed = (c.closes_at >= 0) & (c.t >= c.closes_at)  # step t acts on the delivered measurement
         c.step(actions, active)
         self.delay = actions.copy()
         if self.reward == "delay":
             reward = actions * self.plant.dt
-        else:  # squared tracking error of the true speed after this step
-            reward = ((c.x @ self.plant.C.T - self.ref) ** 2).sum(axis=1) * self.plant.dt
+        else:  # squared tracking error of the true speed after this step, once the loop is closed
+            error = ((c.x @ self.plant.C.T - self.ref) ** 2).sum(axis=1) * self.plant.dt
+            reward = np.where(closed, error, 0.0)
         return reward, c.t >= self.horizon
 
 
@@ -133,14 +174,17 @@ _DOC_COMMON = """
     ## Rewards
 
     The attack value of the step: ``reward="delay"`` the injected delay in seconds (``delta_t dt``);
-    ``reward="damage"`` the squared tracking error of the true speed ``(C x_{t+1} - ref)^2 dt``, which the
-    attack only affects once the loop is closed (``closed_loop_from``). With a detector (default: the
+    ``reward="damage"`` the squared tracking error of the true speed ``(C x_{t+1} - ref)^2 dt`` once the
+    loop is closed (steps ``t >= closes_at``; 0 before, and 0 in every step when the loop never closes): only
+    then does the attack affect it, before that the error is the driver's. With a detector (default: the
     paper's IMM), ``alarm_penalty`` is subtracted at the alarm step and the episode terminates there: the
     return is the stealthy damage.
 
     ## Starting State
 
-    ``x_0 = 60`` km/h (paper Sec. VI-A), channel empty, no attack yet.
+    ``x_0 = 60`` km/h (paper Sec. VI-A), channel empty, no attack yet. With ``closed_loop_from=(first,
+    last)`` the episode's closing step is drawn uniformly from ``first ... last`` with the env's generator
+    (the same seed gives the same step); the agent does not observe it.
 
     ## Episode End
 
@@ -148,7 +192,8 @@ _DOC_COMMON = """
 
     ## Info
 
-    ``delay`` and ``onset`` (first step with a delay > 0, -1 before) from the ground truth; with a detector
+    ``delay``, ``onset`` (first step with a delay > 0, -1 before) and ``closes_at`` (the episode's closing
+    step, -1: never) from the ground truth; with a detector
     also ``statistic``, ``alarm``, ``detection_step``, ``detection_delay`` (s after the onset; None -- NaN
     in the vector env -- unless detected now) and ``false_alarm`` (alarm before any delay was injected).
 """
@@ -159,8 +204,12 @@ _DOC_ARGS = """
     - ``max_attack_delay``: largest delay the agent may inject, steps (default 20).
     - ``horizon``: episode length in steps (default 1000, i.e. 100 s).
     - ``closed_loop_from``: step from which the controller acts on the delayed measurement (Fig. 1 of the
-      paper), or None (open loop w.r.t. the attack, the paper's detection setting).
-    - ``reward``: "delay" or "damage".
+      paper: the cruise controller engages; with family "realistic" the human driver hands over to it), or
+      None (open loop w.r.t. the attack, the paper's detection setting), or a pair ``(first, last)``
+      (``0 <= first <= last``; a JSON list too): each episode draws its closing step uniformly from
+      ``first ... last`` inclusive, unknown to the attacker (``info["closes_at"]`` has it); not together with
+      an explicit ``controller`` (which then carries its own ``closed_loop_from``).
+    - ``reward``: "delay" or "damage" (counted from the closing step on).
     - ``plant``: a :class:`~delay_env.plant.LinearPlant` (default the paper's car).
     - ``controller``: a :class:`~delay_env.plant.ProportionalController` (default the paper's driver).
     - ``x0``: initial true state (default 60 km/h); its measurement must lie within +-1e6 of the reference.
@@ -290,14 +339,16 @@ class DelayAttackEnv(LogicEnv):
 
     - v0: initial version (render modes "rgb_array" and "human", detectors given by registry strings plus
       ``detector_kwargs``, and ``family`` (default "paper") added without changing the default dynamics,
-      spaces or rewards).
+      spaces or rewards; later a random closing time per episode, ``closed_loop_from=(first, last)``, with
+      ``info["closes_at"]``, and the "damage" reward counting only once the loop is closed).
 """)
 
     TITLE = "DelayAttack-v0"
 
-    def __init__(self, max_attack_delay: int = 20, horizon: int = 1000, closed_loop_from: int | None = None,
-                 reward: str = "delay", plant: LinearPlant | None = None,
-                 controller: ProportionalController | None = None, x0: float | None = None,
+    def __init__(self, max_attack_delay: int = 20, horizon: int = 1000,
+                 closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
+                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 x0: float | None = None,
                  render_mode: str | None = None, family: str = "paper") -> None:
         self._attach(_AttackLogic(1, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0,
                                   family), render_mode)
@@ -311,7 +362,7 @@ class DelayAttackEnv(LogicEnv):
         self._restart(seed)
         obs = self.logic.observation()[0]
         self._shown()
-        return obs, {"delay": 0, "onset": -1}
+        return obs, {"delay": 0, "onset": -1, "closes_at": int(self.logic.closes_at[0])}
 
     def step(self, action):
         actions = self.logic.check_actions(action)
@@ -319,7 +370,8 @@ class DelayAttackEnv(LogicEnv):
         if log is not None:
             row = (int(core.t[0]), float(core.y_true[0, 0]))
         reward, truncated = self.logic.step(actions)
-        info = {"delay": int(actions[0]), "onset": int(self.logic.onset[0])}
+        info = {"delay": int(actions[0]), "onset": int(self.logic.onset[0]),
+                "closes_at": int(self.logic.closes_at[0])}
         obs = self.logic.observation()[0]
         if log is not None:
             log.append((*row, float(core.delivered[0, 0]), float(actions[0])))
@@ -448,14 +500,16 @@ class DelayAttackVectorEnv(LogicVectorEnv):
     ## Version History
 
     - v0: initial version (render modes, ``detector_kwargs`` and ``family`` added without changing the
-      default dynamics).
+      default dynamics; later a random closing time per episode, ``closed_loop_from=(first, last)``, with
+      ``info["closes_at"]``, and the "damage" reward counting only once the loop is closed).
 """)
 
     TITLE = "DelayAttack-v0"
 
     def __init__(self, num_envs: int = 1, max_attack_delay: int = 20, horizon: int = 1000,
-                 closed_loop_from: int | None = None, reward: str = "delay", plant: LinearPlant | None = None,
-                 controller: ProportionalController | None = None, x0: float | None = None,
+                 closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
+                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 x0: float | None = None,
                  detector="imm", alarm_penalty: float = 10.0, observe_statistic: bool = False,
                  autoreset_mode: str = "next_step", render_mode: str | None = None,
                  detector_kwargs: dict[str, Any] | None = None, family: str = "paper") -> None:
@@ -479,7 +533,7 @@ class DelayAttackVectorEnv(LogicVectorEnv):
         self._reset_all(seed)
         if self.render_mode == "human":
             self.render()
-        return self._obs(), {}
+        return self._obs(), {"closes_at": self.logic.closes_at.copy()}
 
     def step(self, actions):
         self._check_started()
@@ -512,6 +566,7 @@ class DelayAttackVectorEnv(LogicVectorEnv):
                 for key, value in (("statistic", self.tracker.initial_statistic), ("alarm", False),
                                    ("detection_step", -1), ("detection_delay", np.nan), ("false_alarm", False)):
                     info[key][runs] = value
+        info["closes_at"] = self.logic.closes_at.copy()  # of the episodes restarted here: their new one
         return self._finish_step(terminated, truncated, info), reward, terminated, truncated, info
 
 
@@ -543,8 +598,9 @@ def sub_env_generators(seed, num_envs: int, np_random: np.random.Generator, prev
 
 def make_attack_env(detector="imm", detector_kwargs: dict[str, Any] | None = None, alarm_penalty: float = 10.0,
                     observe_statistic: bool = False, max_attack_delay: int = 20, horizon: int = 1000,
-                    closed_loop_from: int | None = None, reward: str = "delay", plant: LinearPlant | None = None,
-                    controller: ProportionalController | None = None, x0: float | None = None,
+                    closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
+                    plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                    x0: float | None = None,
                     render_mode: str | None = None, family: str = "paper") -> gym.Env:
     """Entry point of ``DelayAttack-v0``: :class:`DelayAttackEnv` in a :class:`DetectorWrapper` running
     ``detector`` (the paper's IMM by default; a registry name such as "cusum" or an import path, with

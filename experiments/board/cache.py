@@ -39,7 +39,8 @@ class ResultCache:
 
     def path(self, task) -> Path:
         digest = hashlib.sha256(_canonical(task.key()).encode()).hexdigest()[:32]
-        return self.root / f"{task.scenario.name}-{digest}.json"
+        name = getattr(task, "cache_name", None) or task.scenario.name
+        return self.root / f"{name}-{digest}.json"
 
     def get(self, task) -> dict | None:
         path = self.path(task)

@@ -23,7 +23,8 @@ from detectors import metrics as m
 ROW_FIELDS = ("detector", "detector_kwargs", "variant", "family", "scenario", "status", "error", "threshold",
               "add_s", "add_se_s", "add_is_lower_bound", "delay_true_detections_s", "detection_rate", "pfa",
               "pfa_low", "pfa_high", "arl_s", "arl_low_s", "arl_high_s", "fa_per_step", "censored", "runs",
-              "attacked_runs", "us_per_step", "note")
+              "attacked_runs", "us_per_step", "note", "adaptive_stealth_s2", "adaptive_stealth_se_s2",
+              "adaptive_attacker")
 
 
 def row(**fields) -> dict:
@@ -130,7 +131,8 @@ def _cell(value, digits: int = 3) -> str:
 COLUMNS = (("detector", "detector"), ("variant", "variant"), ("threshold", "threshold"),
            ("add", "ADD (Def. 2) +- 95% [s]"), ("delay_true_detections_s", "delay of true detections [s]"),
            ("detection_rate", "detection rate"), ("pfa", "PFA [95% CI]"), ("arl", "ARL [95% CI] [s]"),
-           ("fa_per_step", "FA/step"), ("censored", "censored"), ("us_per_step", "us per run-step"))
+           ("fa_per_step", "FA/step"), ("censored", "censored"), ("us_per_step", "us per run-step"),
+           ("adaptive", "adaptive stealth [s^2] (attacker)"))
 
 
 def display_name(r: dict) -> str:
@@ -154,7 +156,9 @@ def table_cells(r: dict) -> list[str]:
              "arl": f"{_cell(r['arl_s'], 0)} [{_cell(r['arl_low_s'], 0)}, {_cell(r['arl_high_s'], 0)}]",
              "fa_per_step": _cell(r["fa_per_step"], 2),
              "censored": "--" if r["censored"] is None else f"{r['censored']} / {r['attacked_runs']}",
-             "us_per_step": _cell(r["us_per_step"], 2)}
+             "us_per_step": _cell(r["us_per_step"], 2),
+             "adaptive": "--" if r.get("adaptive_stealth_s2") is None else
+             f"{r['adaptive_stealth_s2']:.1f} +- {r['adaptive_stealth_se_s2']:.1f} ({r['adaptive_attacker']})"}
     if r["note"] and r["variant"] == "reference":
         cells["detector"] = f"{display_name(r)} ({r['note']})"
     elif is_sentinel(r):
@@ -208,6 +212,17 @@ def _csv(rows: list[dict]) -> str:
     return buffer.getvalue()
 
 
+def attach_adaptive(rows: list[dict], found: dict) -> None:
+    """Fill the adaptive-stealth fields of every ok calibrated row whose (detector, family) the stress test
+    covered (``found`` from :func:`experiments.stress.report.adaptive_stealth`; default kwargs only)."""
+    for r in rows:
+        s = found.get((r["detector"], r["family"]))
+        default_kwargs = r["detector_kwargs"] in ("{}", None)
+        if s is not None and r["status"] == "ok" and r["variant"] == "calibrated" and default_kwargs:
+            r.update(adaptive_stealth_s2=s["stealth"], adaptive_stealth_se_s2=s["stealth_se"],
+                     adaptive_attacker=s["strongest"])
+
+
 def _summary_lines(meta: dict) -> list[str]:
     lines = [f"{meta['runs']} runs per scenario, {meta['calibration_runs']} no-attack calibration runs per family; "
              f"seeds fixed per scenario. calibrated = per scenario, the threshold whose false-alarm probability "
@@ -215,7 +230,12 @@ def _summary_lines(meta: dict) -> list[str]:
              "confidence (Clopper-Pearson); the held-out PFA beside it is measured on the scenario's own runs. "
              "Calibrated detectors are ranked by ADD; sentinels (cheats that exploit artefacts of the "
              "simulation) and reference rows are not ranked.",
-             f"Command: `{meta['command']}`."]
+             f"Command: `{meta['command']}`.",
+             "Adaptive stealth: the strongest attack of the stress test (`python -m experiments.stress_test`) on the "
+             "detector calibrated to the same budget for its 100 s episodes (its own threshold), time integral of "
+             "the injected delay before detection relative to the same noise without attack (s^2; ceiling 200), "
+             "with the attacker that reached it; "
+             + "; ".join(meta.get("stress_test", []) or ["no stress-test results found"]) + "."]
     if meta.get("failed"):
         lines.append(f"**{len(meta['failed'])} detector(s) failed somewhere; see the FAILED rows.**")
     if not meta.get("succeeded"):

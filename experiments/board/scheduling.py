@@ -31,9 +31,11 @@ def in_process() -> Submit:
     return submit
 
 
-def process_pool(workers: int, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Submit:
-    """Run tasks on ``workers`` isolated processes (:class:`~experiments.board.pool.IsolatedPool`)."""
-    pool = IsolatedPool(workers, timeout, preload=("experiments.board.work",))
+def process_pool(workers: int, timeout: float | None = DEFAULT_TASK_TIMEOUT_S,
+                 preload: tuple[str, ...] = ("experiments.board.work",)) -> Submit:
+    """Run tasks on ``workers`` isolated processes (:class:`~experiments.board.pool.IsolatedPool`) started
+    from a forkserver that imported ``preload``."""
+    pool = IsolatedPool(workers, timeout, preload=preload)
     return pool.map_unordered
 
 
@@ -84,6 +86,18 @@ def dask_cluster(client, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Subm
                         yield futures[future], TaskFailure(f"timed out after {timeout:g} s (--task-timeout); "
                                                            "its worker was restarted")
     return submit
+
+
+def backend(scheduler: str | None, workers: int, timeout: float | None,
+            preload: tuple[str, ...] = ("experiments.board.work",)):
+    """``(submit, client)`` of a command: a Dask client on ``scheduler`` (close it when done), or ``workers``
+    local isolated processes (client None)."""
+    if scheduler:
+        from distributed import Client
+
+        client = Client(scheduler)
+        return dask_cluster(client, timeout), client
+    return process_pool(workers, timeout, preload), None
 
 
 def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress: bool, description: str) -> dict:

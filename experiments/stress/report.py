@@ -1,0 +1,188 @@
+"""The stress test's summary (strongest attacker vs the best scripted schedule, per detector and objective),
+its tables and its learning-curve figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from delay_env.plotting import pyplot, save_figure
+
+#: Two-sided 95 % normal quantile: a margin "beats" when it exceeds this many standard errors.
+Z95 = 1.96
+UNITS = {"delay": "s^2", "damage": "(km/h)^2 s"}
+
+
+def paired_se(a: dict, b: dict) -> float:
+    """Standard error of ``a["stealth"] - b["stealth"]``: from the per-episode differences when both rows
+    carry their evaluation ``scores`` (the same episodes, common random numbers), else as if independent."""
+    if a.get("scores") is not None and b.get("scores") is not None:
+        diff = np.asarray(a["scores"]) - np.asarray(b["scores"])
+        return float(diff.std(ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else 0.0
+    return float(np.hypot(a["stealth_se"], b["stealth_se"]))
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per (detector, family, objective, max_attack_delay): the best scripted schedule and the strongest
+    attacker of the suite, both chosen on the selection episodes and reported on the evaluation episodes,
+    the margin with its standard error (paired over the evaluation episodes), and the verdict."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        key = (row["detector"], row["family"], row["objective"], row["max_attack_delay"])
+        groups.setdefault(key, []).append(row)
+    out = []
+    for (detector, family, objective, top), group in groups.items():
+        scripted = [r for r in group if r["kind"] == "scripted"]
+        strongest = max(group, key=lambda r: r["selection_stealth"])
+        best = max(scripted, key=lambda r: r["selection_stealth"]) if scripted else None
+        entry = {"detector": detector, "family": family, "objective": objective, "max_attack_delay": top,
+                 "threshold": group[0]["threshold"], "strongest": strongest["attacker"],
+                 "strongest_kind": strongest["kind"], "strongest_seed": strongest["seed"],
+                 "white_box": strongest["white_box"], "stealth": strongest["stealth"],
+                 "stealth_se": strongest["stealth_se"], "ceiling": strongest.get("ceiling"),
+                 "no_attack_alarm_rate": strongest["no_attack_alarm_rate"],
+                 "no_attack_alarm_high": strongest["no_attack_alarm_high"], "attackers": len(group),
+                 "best_scripted": None, "best_scripted_stealth": None, "best_scripted_se": None,
+                 "margin": None, "margin_se": None, "verdict": "no scripted attacker ran"}
+        if best is not None:
+            margin = strongest["stealth"] - best["stealth"]
+            se = paired_se(strongest, best)
+            ceiling = entry["ceiling"]
+            if margin > Z95 * se:
+                verdict = "beats the best scripted"
+            elif ceiling is not None and best["stealth"] + Z95 * best["stealth_se"] >= ceiling:
+                verdict = "scripted at the ceiling: no attack can beat it by more than its CI"
+            else:
+                verdict = "does not beat the best scripted"
+            entry.update(best_scripted=best["attacker"], best_scripted_stealth=best["stealth"],
+                         best_scripted_se=best["stealth_se"], margin=margin, margin_se=se, verdict=verdict)
+        out.append(entry)
+    return out
+
+
+def _num(x: float) -> str:
+    """One decimal, two where the value is below 1 (a standard error of 0.04 is not 0.0)."""
+    return f"{x:.1f}" if abs(x) >= 1 or x == 0 else f"{x:.2f}"
+
+
+def _pm(value, se) -> str:
+    return "--" if value is None else f"{_num(value)} +- {_num(se)}"
+
+
+def markdown(summary: list[dict], rows: list[dict], meta: dict) -> str:
+    """The summary table, then per detector and objective every attacker's row."""
+    lines = [f"# Stress test ({meta['family']} family, false-alarm budget {meta['fa_budget']:g} per episode)", "",
+             f"`{meta['command']}`", "",
+             "Stealth = damage before detection, relative to the same detector on the same noise without attack "
+             "(an alarm counts as a detection only before the no-attack run's alarm). Selection and evaluation "
+             "episodes are disjoint; values are evaluation means +- standard error.", "",
+             "| detector | objective | max delay [s] | threshold | strongest attacker | stealth | best scripted | "
+             "stealth | margin | ceiling | verdict |", "|" + " --- |" * 11]
+    for s in summary:
+        unit = UNITS[s["objective"]]
+        ceiling = "--" if s["ceiling"] is None else f"{s['ceiling']:.1f}"
+        margin = "--" if s["margin"] is None else f"{'+' if s['margin'] >= 0 else ''}{_pm(s['margin'], s['margin_se'])}"
+        lines.append(f"| {s['detector']} | {s['objective']} [{unit}] | {s['max_attack_delay'] / 10:.1f} | "
+                     f"{s['threshold']:.4g} | {s['strongest']} | {_pm(s['stealth'], s['stealth_se'])} | "
+                     f"{s['best_scripted']} | {_pm(s['best_scripted_stealth'], s['best_scripted_se'])} | {margin} | "
+                     f"{ceiling} | {s['verdict']} |")
+    for point, title in (("calibrated", "Every attacker at the calibrated threshold"),
+                         ("default", "Labelled extra: scripted attackers at the detectors' raw default thresholds "
+                                     "(e.g. the paper's xi = 0.4; not a common operating point)")):
+        lines += ["", f"## {title}", "",
+                  "| detector | objective | max delay [s] | threshold | attacker | seed | white-box | stealth | "
+                  "detected | no-attack alarms [95% CI] | undetected [s] |", "|" + " --- |" * 11]
+        chosen = [r for r in rows if r.get("operating_point", "calibrated") == point]
+        for r in sorted(chosen, key=lambda r: (r["detector"], r["objective"], r["max_attack_delay"], -r["stealth"])):
+            lines.append(
+                f"| {r['detector']} | {r['objective']} | {r['max_attack_delay'] / 10:.1f} | {r['threshold']:.4g} | "
+                f"{r['attacker']} | {r['seed']} | {'yes' if r['white_box'] else 'no'} | "
+                f"{_pm(r['stealth'], r['stealth_se'])} | {r['detection_rate']:.3f} | "
+                f"{r['no_attack_alarm_rate']:.3f} [{r['no_attack_alarm_low']:.3f}, {r['no_attack_alarm_high']:.3f}] | "
+                f"{r['undetected_s']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(curves: list[dict], path: Path, title: str, summary: list[dict] = ()) -> Path | None:
+    """Learning curves: evaluation stealth of each learned attacker's snapshots (one line per seed, 95 %
+    bars), and CMA-ES's best score per generation on its training episodes, one panel per detector and
+    objective; dashed lines: the best scripted schedule and the strongest attacker of ``summary``."""
+    plt = pyplot()
+    panels = sorted({(c["detector"], c["objective"]) for c in curves})
+    if plt is None or not panels:
+        return None
+    cols = 2
+    rows_n = (len(panels) + 1) // cols
+    fig, axes = plt.subplots(rows_n, cols, figsize=(11, 2.8 * rows_n), squeeze=False)
+    colors = {"ppo": "C0", "recurrent-ppo": "C1", "ppo-whitebox": "C3", "cma-es": "C2"}
+    for ax, (detector, objective) in zip(axes.flat, panels, strict=False):
+        for c in curves:
+            if (c["detector"], c["objective"]) != (detector, objective) or not c["points"]:
+                continue
+            steps = [p["steps"] for p in c["points"]]
+            if c["attacker"] == "cma-es":
+                values, errors = [p["best"] for p in c["points"]], None
+            else:
+                values, errors = [p["stealth"] for p in c["points"]], [Z95 * p["stealth_se"] for p in c["points"]]
+            label = "cma-es (training episodes)" if c["attacker"] == "cma-es" else c["attacker"]
+            ax.errorbar(steps, values, yerr=errors, color=colors.get(c["attacker"], "k"), marker="o", ms=3,
+                        label=label if c["seed"] == 0 else None, alpha=0.8)
+        top = max((c["max_attack_delay"] for c in curves), default=None)
+        for s in summary:
+            if (s["detector"], s["objective"], s["max_attack_delay"]) == (detector, objective, top):
+                if s["best_scripted_stealth"] is not None:
+                    ax.axhline(s["best_scripted_stealth"], color="0.4", ls="--", lw=1,
+                               label=f"best scripted ({s['best_scripted']})")
+                ax.axhline(s["stealth"], color="k", ls=":", lw=1, label=f"strongest ({s['strongest']})")
+        ax.set_xscale("log")
+        ax.set_title(f"{detector}, {objective}", fontsize=9)
+        ax.set_ylabel(f"stealth [{UNITS[objective]}]", fontsize=8)
+        ax.legend(fontsize=7)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("environment steps of training / search")
+    fig.suptitle(title, fontsize=10)
+    return save_figure(plt, fig, path)
+
+
+#: Where the leaderboard looks for stress-test results: the default output first, then the committed run.
+STRESS_RESULTS = (Path("results/stress_test/stress_test.json"), Path("docs/data/stress_test.json"))
+
+
+def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list[str]]:
+    """The board's "adaptive stealth" per ``(detector, family)``: the strongest attacker of the first usable
+    stress-test JSON among ``paths`` (delay objective, its largest attack delay), and notes on what was not
+    used and why (missing, a --quick smoke run, another false-alarm budget, computed by other code).
+
+    ``family_budget`` maps each family of the board to its false-alarm budget."""
+    import json
+
+    from experiments.stress.tasks import stress_code_hash
+
+    notes = []
+    for path in paths:
+        path = Path(path)
+        if not path.is_file():
+            continue
+        try:
+            data = json.loads(path.read_text())
+            meta, summary = data["meta"], data["summary"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            notes.append(f"stress test {path} not used: unreadable ({type(err).__name__}: {err})")
+            continue
+        if meta.get("quick"):
+            notes.append(f"stress test {path} not used: a --quick smoke run")
+        elif meta.get("code_hash") != stress_code_hash():
+            notes.append(f"stress test {path} not used: computed by other code (stale); rerun "
+                         f"python -m experiments.stress_test")
+        elif family_budget.get(meta.get("family")) != meta.get("fa_budget"):
+            notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
+                         f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
+        else:
+            top = max((s["max_attack_delay"] for s in summary), default=None)
+            found = {(s["detector"], s["family"]): s for s in summary
+                     if s["objective"] == "delay" and s["max_attack_delay"] == top}
+            return found, notes + [f"adaptive stealth from {path} ({meta.get('command')})"]
+    return {}, notes

@@ -1,0 +1,215 @@
+"""Units of stress-test work (cached, run on isolated worker processes like the board's chunks).
+
+- :class:`CalibrationTask`: a detector's calibrated threshold for a stress episode of one family: the
+  board's calibration scenario (no attack, its own seed), each run's largest alarm score over the first
+  ``horizon`` steps, the most permissive level whose false-alarm probability per episode is within the
+  budget with 95 % confidence (:mod:`experiments.board.calibration`).
+- :class:`AttackTask`: one member of the attacker suite against a detector at that threshold: scripted
+  schedules (with the random floor and the white-box greedy attacker), CMA-ES search, or a learned attacker
+  for one seed; each scored on selection episodes (to choose among snapshots and attackers) and on disjoint
+  evaluation episodes (what is reported), both with common random numbers.
+
+Neither raises for a detector's or an attacker's fault: the result has ``status = "failed"`` and the error.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from experiments.board import calibration as cal
+from experiments.board.suite import family_suite
+from experiments.board.work import failure, probe, run_task
+from experiments.stress.setting import Setting
+
+#: Bump when the layout of a cached result changes.
+RESULT_FORMAT = 1
+#: First seeds of the episode sets (disjoint from each other and from every training seed, which are below
+#: 10 000 000): evaluation (reported), selection (choosing snapshots and the strongest attacker), search.
+EVAL_SEED, SELECTION_SEED, SEARCH_SEED = 10_000_000, 20_000_000, 30_000_000
+#: Steps the second white-box greedy attacker checks ahead (1 is myopic; 5 measured best of 1, 5, 20
+#: against the IMM; 20 is too cautious).
+LOOKAHEAD = 5
+#: Training episodes of CMA-ES (fewer than the evaluation's: each generation scores 8 schedules on them).
+SEARCH_EPISODES = 128
+SUITE = ("scripted", "cma-es", "ppo", "recurrent-ppo", "ppo-whitebox")
+WHITE_BOX = {"ppo-whitebox": True, "white-box greedy": True}
+
+
+#: The source files that decide a task's numbers (the reports and the CLI do not).
+NUMBER_SOURCES = ("experiments/board/calibration.py", "experiments/board/suite.py", "experiments/board/work.py",
+                  "experiments/stress/setting.py", "experiments/stress/stealth.py", "experiments/stress/attackers.py",
+                  "experiments/stress/search.py", "experiments/stress/learned.py", "experiments/stress/tasks.py",
+                  "agents/policies.py")
+
+
+@functools.cache
+def stress_code_hash() -> str:
+    """SHA-256 over the simulation and detectors (``delay_env/``, ``detectors/``) and :data:`NUMBER_SOURCES`."""
+    root = Path(__file__).resolve().parents[2]
+    digest = hashlib.sha256()
+    paths = [p for package in ("delay_env", "detectors") for p in sorted((root / package).rglob("*.py"))]
+    for path in [*paths, *(root / name for name in NUMBER_SOURCES)]:
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class CalibrationTask:
+    detector: str
+    family: str
+    horizon: int
+    fa_budget: float
+    runs: int
+
+    def key(self) -> dict:
+        return {"format": RESULT_FORMAT, "code": stress_code_hash(), **asdict(self)}
+
+    @property
+    def cache_name(self) -> str:
+        return f"calibration-{self.detector.replace(':', '_')}-{self.family}"
+
+    @property
+    def label(self) -> str:
+        return f"calibration of {self.detector} ({self.family})"
+
+
+def run_calibration(task: CalibrationTask) -> dict:
+    """The calibrated threshold (see the module docstring), or the failure."""
+    from experiments.board.work import Task
+
+    probed = probe((task.detector, "{}"))
+    if probed["status"] != "ok":
+        return probed
+    scenario = family_suite(task.family)[0]
+    if task.horizon > scenario.n_steps:
+        return failure(f"horizon {task.horizon} exceeds the calibration runs' {scenario.n_steps} steps")
+    records = []
+    for first in range(0, task.runs, 500):
+        done = run_task(Task(task.detector, "{}", scenario, first, min(500, task.runs - first),
+                             (probed["threshold"],), probed["source"]))
+        if done["status"] != "ok":
+            return done
+        records += done["pre_records"]
+    c = cal.calibrate(cal.window_maxima(records, task.horizon), task.fa_budget)
+    low = probed["alarm_on_low"]
+    return {"status": "ok", "error": None, "threshold": -c.level if low else c.level, "alarm_on_low": low,
+            "default_threshold": probed["threshold"], "allowed": c.allowed, "runs": c.runs, "upper": c.upper,
+            "feasible": c.feasible}
+
+
+@dataclass(frozen=True)
+class AttackTask:
+    """``attacker`` (one of :data:`SUITE`) against ``detector`` at ``threshold`` in ``setting``.
+
+    ``budget``: training steps of a learned attacker, generations of CMA-ES (unused for "scripted");
+    ``episodes``: evaluation and selection episodes each; ``seed``: the attacker's seed."""
+
+    detector: str
+    setting: Setting
+    attacker: str
+    seed: int
+    threshold: float
+    alarm_on_low: bool
+    budget: int
+    episodes: int
+
+    def key(self) -> dict:
+        fields = asdict(self)
+        fields["setting"] = asdict(self.setting)
+        return {"format": RESULT_FORMAT, "code": stress_code_hash(), **fields}
+
+    @property
+    def cache_name(self) -> str:
+        s = self.setting
+        return f"{self.attacker}-{self.detector.replace(':', '_')}-{s.family}-{s.objective}-max{s.max_attack_delay}"
+
+    @property
+    def label(self) -> str:
+        return f"{self.attacker} (seed {self.seed}) vs {self.detector}, {self.setting.objective}"
+
+
+class _Scorer:
+    """Scores attackers of a task on its selection and evaluation episodes (no-attack arms computed once)."""
+
+    def __init__(self, task: AttackTask) -> None:
+        from experiments.stress.stealth import NoAttack, rollout
+
+        self.task = task
+        self.clean = {name: rollout(NoAttack(), task.setting, task.detector, task.threshold,
+                                    range(first, first + task.episodes))
+                      for name, first in (("selection", SELECTION_SEED), ("evaluation", EVAL_SEED))}
+
+    def score(self, policy, *, white_box_obs: bool = False) -> dict:
+        from experiments.stress.stealth import episode_scores, rollout, summarise
+
+        t = self.task
+        out = {}
+        for name, first in (("selection", SELECTION_SEED), ("evaluation", EVAL_SEED)):
+            attacked = rollout(policy, t.setting, t.detector, t.threshold, range(first, first + t.episodes),
+                               observe_statistic=white_box_obs)
+            out[name] = summarise(attacked, self.clean[name], t.setting).as_dict()
+        out["scores"] = episode_scores(attacked, self.clean["evaluation"], t.setting).tolist()
+        return out
+
+    def row(self, attacker: str, kind: str, scores: dict, **extra) -> dict:
+        t = self.task
+        evaluation = scores["evaluation"]
+        return {"detector": t.detector, "family": t.setting.family, "threshold": t.threshold,
+                "objective": t.setting.objective, "attacker": attacker, "white_box": WHITE_BOX.get(kind, False),
+                "stealth": evaluation["stealth"], "stealth_se": evaluation["stealth_se"],
+                "episodes": evaluation["episodes"], "seed": t.seed, "kind": kind,
+                "max_attack_delay": t.setting.max_attack_delay,
+                "selection_stealth": scores["selection"]["stealth"], "scores": scores["scores"],
+                **{k: v for k, v in evaluation.items() if k not in ("stealth", "stealth_se", "episodes")}, **extra}
+
+
+def run_attack(task: AttackTask) -> dict:
+    """Rows (one per attacker; a learned one at its best snapshot on the selection episodes) and curves."""
+    try:
+        return _run_attack(task)
+    except Exception as err:  # noqa: BLE001 - a broken detector or attacker is reported, the others go on
+        return failure(err)
+
+
+def _run_attack(task: AttackTask) -> dict:
+    from experiments.stress.attackers import GreedyWhiteBox, scripted_suite
+
+    scorer = _Scorer(task)
+    s = task.setting
+    rows, curve = [], []
+    start = time.perf_counter()
+    if task.attacker == "scripted":
+        attackers = {**scripted_suite(s, task.seed), "white-box greedy": GreedyWhiteBox(s.max_attack_delay),
+                     f"white-box greedy, {LOOKAHEAD}-step look-ahead": GreedyWhiteBox(s.max_attack_delay, LOOKAHEAD)}
+        for name, policy in attackers.items():
+            kind = "white-box greedy" if name.startswith("white-box") else "scripted"
+            rows.append(scorer.row(name, kind, scorer.score(policy)))
+    elif task.attacker == "cma-es":
+        from experiments.stress.search import search_schedule
+
+        policy, curve = search_schedule(s, task.detector, task.threshold, seed=task.seed, generations=task.budget,
+                                        popsize=8, episodes=min(SEARCH_EPISODES, task.episodes),
+                                        first_seed=SEARCH_SEED + 10_000 * task.seed)
+        seconds = time.perf_counter() - start
+        rows.append(scorer.row("CMA-ES schedule", "cma-es", scorer.score(policy), train_s=seconds,
+                               steps=curve[-1]["steps"], description=policy.describe()))
+    else:
+        from experiments.stress.learned import train_attacker
+
+        snapshots, training, seconds = train_attacker(task.attacker, s, task.detector, task.threshold,
+                                                      task.alarm_on_low, timesteps=task.budget, seed=task.seed)
+        white_box = task.attacker == "ppo-whitebox"
+        scored = [(steps, scorer.score(policy, white_box_obs=white_box)) for steps, policy in snapshots]
+        curve = [{"steps": steps, "selection": sc["selection"]["stealth"], "stealth": sc["evaluation"]["stealth"],
+                  "stealth_se": sc["evaluation"]["stealth_se"]} for steps, sc in scored]
+        steps, best = max(scored, key=lambda item: item[1]["selection"]["stealth"])
+        rows.append(scorer.row(task.attacker, task.attacker, best, train_s=seconds, steps=steps,
+                               training_curve=training))
+    return {"status": "ok", "error": None, "rows": rows, "curve": curve,
+            "seconds": time.perf_counter() - start}
+

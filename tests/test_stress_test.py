@@ -1,0 +1,207 @@
+"""Stress test: common-random-numbers stealth (hand cases and the real loop), the attackers, the summary's
+verdicts, the CLI's strict JSON and the leaderboard's adaptive-stealth column."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.policies import ScriptedAttacker
+from delay_env import StepDelay
+from experiments.board.report import ROW_FIELDS, attach_adaptive, table_cells
+from experiments.stress.attackers import GreedyWhiteBox, PiecewiseSchedule
+from experiments.stress.report import adaptive_stealth, summarise
+from experiments.stress.setting import Setting
+from experiments.stress.stealth import NoAttack, Rollout, episode_scores, evaluate, rollout
+from experiments.stress.stealth import summarise as stealth_of
+from experiments.stress.tasks import stress_code_hash
+
+ROOT = Path(__file__).resolve().parents[1]
+ROW_KEYS = {"detector", "family", "threshold", "objective", "attacker", "white_box", "stealth", "stealth_se",
+            "episodes", "seed"}
+
+
+def arm(alarm, delay, error=None, closes_at=None):
+    delay = np.asarray(delay, dtype=np.int64)
+    n = delay.shape[0]
+    return Rollout(np.asarray(alarm, dtype=np.int64), delay,
+                   np.zeros(delay.shape) if error is None else np.asarray(error, dtype=float),
+                   np.full(n, -1, dtype=np.int64) if closes_at is None else np.asarray(closes_at, dtype=np.int64))
+
+
+def test_a_false_alarm_is_never_a_detection_and_damage_stops_at_the_earlier_alarm():
+    s = Setting(objective="delay", max_attack_delay=2, horizon=6)
+    delay = [[2, 2, 2, 2, 2, 2]] * 3
+    attacked = arm([3, 5, 6], delay)  # alarms at steps 3, 5, none
+    clean = arm([6, 2, 6], [[0] * 6] * 3)  # the second episode's noise alarms at step 2 without attack
+    scores = episode_scores(attacked, clean, s)
+    # 2 steps of delay x 0.1 s per step x 0.1 s: steps before min(tau_a, tau_0)
+    np.testing.assert_allclose(scores, np.array([3, 2, 6]) * 0.2 * 0.1)
+    result = stealth_of(attacked, clean, s)
+    assert result.detection_rate == pytest.approx(1 / 3)  # only the first: the second alarmed after tau_0
+    assert result.no_attack_alarm_rate == pytest.approx(1 / 3)
+    assert result.ceiling == pytest.approx(np.mean([6, 2, 6]) * 0.2 * 0.1)
+
+
+def test_damage_is_the_excess_error_after_closing_until_detection():
+    s = Setting(objective="damage", horizon=5)
+    error_a = [[1.0, 1.0, 5.0, 9.0, 9.0]]
+    error_0 = [[1.0, 1.0, 1.0, 1.0, 1.0]]
+    attacked = arm([4], [[0, 0, 3, 3, 3]], error_a, closes_at=[2])
+    clean = arm([5], [[0] * 5], error_0, closes_at=[2])
+    # steps 2 and 3 (closed, before the alarm at 4): (5 - 1) + (9 - 1), times dt
+    np.testing.assert_allclose(episode_scores(attacked, clean, s), [12 * 0.1])
+    with pytest.raises(ValueError, match="share their seeds"):
+        stealth_of(attacked, arm([5], [[0] * 5], error_0, closes_at=[3]), s)
+
+
+def test_common_random_numbers_on_the_real_loop():
+    s = Setting(objective="delay", horizon=300)
+    seeds = range(7, 19)
+    clean = rollout(NoAttack(), s, "cusum", None, seeds)
+    again = rollout(NoAttack(), s, "cusum", None, seeds)
+    result, _ = evaluate(NoAttack(), s, "cusum", None, len(seeds), 7, clean=clean)
+    assert result.stealth == 0 and result.detection_rate == 0  # no attack, nothing detected
+    np.testing.assert_array_equal(clean.alarm, again.alarm)
+    # the same episodes in other batches give the same numbers
+    halves = [rollout(NoAttack(), s, "cusum", None, part) for part in (range(7, 12), range(12, 19))]
+    np.testing.assert_array_equal(np.concatenate([h.alarm for h in halves]), clean.alarm)
+    np.testing.assert_array_equal(np.vstack([h.error for h in halves]), clean.error)
+    # an attack from step 100 on leaves the first 100 steps of the open loop exactly as without it
+    late = rollout(ScriptedAttacker(StepDelay(delay=10, start=100), 300, 20), s, "cusum", None, seeds)
+    np.testing.assert_array_equal(late.error[:, :100], clean.error[:, :100])
+    assert (late.delay[:, :100] == 0).all() and (late.delay[late.alarm > 100, 100] == 10).all()
+
+
+def test_damage_objective_closes_the_loop_at_random_steps_unknown_to_the_attacker():
+    s = Setting(objective="damage", horizon=1000)
+    clean = rollout(NoAttack(), s, "cusum", 1e9, range(20))
+    assert ((clean.closes_at >= 100) & (clean.closes_at <= 900)).all() and np.unique(clean.closes_at).size > 10
+    result, _ = evaluate(ScriptedAttacker(StepDelay(delay=5, start=0), 1000, 20), s, "cusum", 1e9, 20, 0,
+                         clean=clean)
+    assert result.stealth > 0 and result.detection_rate == 0  # an unreachable threshold never alarms
+
+
+def test_greedy_white_box_beats_the_constant_delay_it_starts_from():
+    # CUSUM at a tight threshold catches the constant 2 s delay; the greedy attacker keeps below it longer
+    s = Setting(objective="delay", horizon=400)
+    seeds = range(3, 43)
+    clean = rollout(NoAttack(), s, "cusum", 8.0, seeds)
+    constant = rollout(ScriptedAttacker(StepDelay(delay=20, start=0), 400, 20), s, "cusum", 8.0, seeds)
+    greedy = rollout(GreedyWhiteBox(20), s, "cusum", 8.0, seeds)
+    assert (constant.alarm < clean.alarm).mean() > 0.5
+    gain = episode_scores(greedy, clean, s) - episode_scores(constant, clean, s)  # paired: same noise
+    assert gain.mean() > 2 * gain.std(ddof=1) / np.sqrt(gain.size)
+
+
+def test_piecewise_schedule_moves_one_step_at_its_rate_towards_each_level():
+    s = Setting(max_attack_delay=10, horizon=200)  # segments of 40 steps
+    policy = PiecewiseSchedule.decode([0.5, 0.5, 0.0, 0.0, 1.0, 2 / 49], s)  # levels 5 5 0 0 10, every 3 steps
+    assert policy.levels.tolist() == [5, 5, 0, 0, 10] and policy.every == 3
+    delays = rollout(policy, s, "cusum", 1e9, [0]).delay[0]
+    assert (np.abs(np.diff(delays)) <= 1).all() and delays[:4].tolist() == [1, 1, 1, 2]
+    assert delays[40] == 5 and delays[110] == 0 and delays[-1] == 10 and delays[:160].max() == 5
+
+
+def row(attacker, kind, stealth, se, selection=None, **extra):
+    return {"detector": "d", "family": "realistic", "objective": "delay", "max_attack_delay": 20,
+            "threshold": 1.0, "attacker": attacker, "kind": kind, "white_box": kind == "white-box greedy",
+            "stealth": stealth, "stealth_se": se, "selection_stealth": stealth if selection is None else selection,
+            "seed": 0, "ceiling": 200.0, "no_attack_alarm_rate": 0.01, "no_attack_alarm_high": 0.02, **extra}
+
+
+def test_summary_verdicts():
+    beats = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])[0]
+    assert beats["strongest"] == "greedy" and beats["margin"] == 20 and beats["verdict"].startswith("beats")
+    close = summarise([row("constant", "scripted", 100, 5), row("ppo", "ppo", 104, 5)])[0]
+    assert close["verdict"].startswith("does not beat")
+    ceiling = summarise([row("constant", "scripted", 198, 1.5), row("ppo", "ppo", 199, 1)])[0]
+    assert "ceiling" in ceiling["verdict"]
+    # on the same episodes (common random numbers) the margin's error is that of the paired differences
+    base = np.linspace(0, 200, 50)
+    paired = summarise([row("constant", "scripted", base.mean(), base.std(ddof=1) / np.sqrt(50), scores=base),
+                        row("ppo", "ppo", base.mean() + 1, base.std(ddof=1) / np.sqrt(50), scores=base + 1)])[0]
+    assert paired["margin"] == pytest.approx(1) and paired["margin_se"] == 0
+    assert paired["verdict"].startswith("beats")  # independent errors (8.3 each) would call 1 a tie
+    # the strongest is chosen on the selection episodes, not on the reported ones
+    chosen = summarise([row("a", "scripted", 100, 1, selection=90), row("b", "ppo", 95, 1, selection=99)])[0]
+    assert chosen["strongest"] == "b" and chosen["margin"] == -5
+
+
+def test_leaderboard_merges_fresh_results_only(tmp_path):
+    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
+    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "code_hash": stress_code_hash(), "command": "c"}
+    fresh, stale, quick = tmp_path / "fresh.json", tmp_path / "stale.json", tmp_path / "quick.json"
+    fresh.write_text(json.dumps({"meta": meta, "summary": summary}))
+    stale.write_text(json.dumps({"meta": {**meta, "code_hash": "old"}, "summary": summary}))
+    quick.write_text(json.dumps({"meta": {**meta, "quick": True}, "summary": summary}))
+    found, notes = adaptive_stealth([tmp_path / "missing.json", stale, quick, fresh], {"realistic": 0.01})
+    assert set(found) == {("d", "realistic")} and found[("d", "realistic")]["strongest"] == "greedy"
+    assert any("stale" in n for n in notes) and any("--quick" in n for n in notes)
+    assert adaptive_stealth([fresh], {"realistic": 0.05})[0] == {}  # another budget is another operating point
+    board = [{name: None for name in ROW_FIELDS} | {"detector": "d", "detector_kwargs": "{}", "family": "realistic",
+              "variant": v, "status": "ok", "scenario": "table1"} for v in ("calibrated", "default")]
+    attach_adaptive(board, found)
+    assert board[0]["adaptive_stealth_s2"] == 120 and board[0]["adaptive_attacker"] == "greedy"
+    assert board[1]["adaptive_stealth_s2"] is None  # a raw default threshold is not the stress test's
+    assert "120.0 +- 3.0 (greedy)" in table_cells(board[0])
+
+
+def _refuse(constant: str):
+    raise ValueError(f"not strict JSON: {constant}")
+
+
+def test_quick_command_writes_strict_json_and_resumes(tmp_path):
+    command = [sys.executable, "-m", "experiments.stress_test", "--quick", "--out", str(tmp_path), "--no-progress"]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    data = json.loads((tmp_path / "stress_test.json").read_text(), parse_constant=_refuse)
+    rows = data["rows"]
+    assert rows and all(ROW_KEYS <= set(r) for r in rows)
+    assert {r["detector"] for r in rows} == {"imm", "cusum"} and {r["objective"] for r in rows} == {"delay", "damage"}
+    assert {r["kind"] for r in rows} == {"scripted", "white-box greedy", "cma-es", "ppo", "recurrent-ppo",
+                                         "ppo-whitebox"}
+    assert all(r["white_box"] == (r["kind"] in ("white-box greedy", "ppo-whitebox")) for r in rows)
+    for r in rows:  # the operating point is the calibrated one (raw defaults a labelled extra), with its held-out rate
+        c = data["meta"]["calibration"][r["detector"]]
+        assert r["threshold"] == c["threshold" if r["operating_point"] == "calibrated" else "default_threshold"]
+        assert 0 <= r["no_attack_alarm_rate"] <= r["no_attack_alarm_high"] <= 1
+    assert {r["operating_point"] for r in rows} == {"calibrated", "default"}
+    assert {r["kind"] for r in rows if r["operating_point"] == "default"} == {"scripted", "white-box greedy"}
+    assert {(s["detector"], s["objective"], s["max_attack_delay"]) for s in data["summary"]} == {
+        (d, o, m) for d in ("imm", "cusum") for o in ("delay", "damage") for m in (10, 20)}
+    assert "command: python -m experiments.stress_test --quick" in done.stdout
+    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0
+    assert json.loads((tmp_path / "stress_test.json").read_text())["rows"] == rows  # served from the cache
+    with pytest.raises(ValueError, match="not strict JSON"):  # the strictness check itself can fail
+        json.loads('{"x": NaN}', parse_constant=_refuse)
+
+
+def test_white_box_margin_is_negative_below_the_alarm_and_zero_at_it():
+    from experiments.stress.learned import statistic_margin
+
+    high = statistic_margin(np.array([0.0, 5.0, 23.0, 40.0]), 23.0, alarm_on_low=False)  # CUSUM-like
+    low = statistic_margin(np.array([0.9, 1e-3, 4e-7, 1e-9]), 4e-7, alarm_on_low=True)  # IMM-like
+    for margin in (high, low):
+        assert (np.diff(margin) > 0).all() and margin[2] == pytest.approx(0) and margin[1] < 0 < margin[3]
+
+
+def test_repeated_policy_holds_each_decision():
+    from experiments.stress.learned import Repeated
+
+    class Counter:
+        calls = 0
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            self.calls += 1
+            return np.full(2, self.calls), state
+
+    policy = Repeated(Counter(), 3)
+    obs = np.zeros((2, 5), dtype=np.float32)
+    actions = [policy.predict(obs, episode_start=np.array([k == 0] * 2))[0][0] for k in range(7)]
+    assert actions == [1, 1, 1, 2, 2, 2, 3]
+    assert policy.predict(obs, episode_start=np.ones(2, dtype=bool))[0][0] == 4  # a new batch decides at once
