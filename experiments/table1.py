@@ -24,6 +24,7 @@ from experiments.common import (
     run_scenario,
     write_csv,
 )
+from experiments.fit_score import table1_score
 
 
 def table1_rows(reading, *, n_runs: int, seed: int, delays=paper.TABLE1_DELAYS, progress: bool = True) -> list[dict]:
@@ -63,6 +64,10 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     outputs = [csv_path]
     if (plt := pyplot()) is not None:
         outputs.append(_plot(plt, rows, args.out / f"table1_{args.reading}.png", args.reading))
+    fit = table1_score(rows)
+    worst = fit["worst"]
+    print(f"distance to Table I (experiments/fit_score.py; ~1 = within Monte Carlo and rounding error): "
+          f"{fit['score']:.3g}, worst cell {worst['cell']} at {worst['delay_s']:.1f} s ({worst['term']:.3g})")
     print(f"{len(rows) * args.runs} runs in {elapsed:.1f} s")
     footer("table1", argv, outputs)
 

@@ -1,0 +1,36 @@
+"""The Table I fit score: hand cases of its parts, and that it ranks a near match above the literal reading."""
+
+import math
+
+import pytest
+
+from delay_env import paper
+from experiments.fit_score import pfa_relative_se, stated_precision, table1_score, term
+
+
+def test_stated_precision_is_half_the_last_printed_digit():
+    assert stated_precision(92.9, 3) == pytest.approx(0.05 / 92.9)
+    assert stated_precision(3.16, 3) == pytest.approx(0.005 / 3.16)
+    assert stated_precision(0.0050, 2) == pytest.approx(0.00005 / 0.005)  # 0.0050, not 0.005
+    with pytest.raises(ValueError, match="value"):
+        stated_precision(0.0, 2)
+
+
+def test_term_and_pfa_error_by_hand():
+    assert term(2.0, 0.3, 1.0, 0.4) == pytest.approx((math.log(2.0) / 0.5) ** 2)
+    p, se = pfa_relative_se(0.0, 100)  # no false alarm: finite
+    assert p == pytest.approx(0.5 / 101) and se == pytest.approx(math.sqrt((1 - p) / (100 * p)))
+
+
+def rows_like_paper(factor_add: float, pfa: float, runs: int = 5000, se: float = 0.01) -> list[dict]:
+    return [{"delay_s": d, "add_s": a * factor_add, "add_se_s": se * a, "paper_add_s": a, "censored": 0,
+             "pfa": pfa, "paper_pfa": f, "runs": runs} for d, (a, f) in paper.TABLE1.items()]
+
+
+def test_score_is_small_for_the_paper_and_large_for_the_literal_reading():
+    exact = table1_score([{**r, "pfa": r["paper_pfa"]} for r in rows_like_paper(1.0, 0.0)])
+    assert exact["score"] < 1.5  # within Monte Carlo and rounding error
+    literal = table1_score(rows_like_paper(1.0, 0.985))  # measured literal PFA (docs/reproduction.md)
+    assert literal["score"] > 100 * exact["score"] and literal["worst"]["cell"] == "PFA"
+    slow = table1_score([{**r, "pfa": r["paper_pfa"]} for r in rows_like_paper(2.0, 0.0)])
+    assert slow["worst"]["cell"] == "ADD" and slow["score"] > 10
