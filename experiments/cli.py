@@ -22,6 +22,7 @@ COMMANDS = {
     "trajectory": ("experiments.trajectory", "paper Fig. 6: one trajectory of the nominal probability"),
     "attack-level": ("experiments.attack_level", "nominal probability after the attack, threshold interval"),
     "readings": ("experiments.readings_report", "what each reading of Sec. VI gives"),
+    "fit-readings": ("experiments.fit_readings", "search over combinations of readings for Table I"),
     "fa-bound": ("experiments.fa_bound", "the IMM's per-step false-alarm bound given xi, against Monte Carlo"),
     "stress-test": ("experiments.stress_test", "adaptive attacks on every detector at the calibrated operating point"),
     "bench-training": ("experiments.bench_training", "PPO training throughput"),

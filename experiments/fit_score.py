@@ -11,15 +11,27 @@ binomial ``sqrt((1 - p) / (n p))`` with ``p = (k + 0.5) / (n + 1)``, finite at z
 ``precision_paper`` the relative half unit of the last digit the paper prints: Table I gives ADDs to three
 significant figures (92.9, 3.16) and PFAs to two (0.0055). A reading that reproduces a cell within both
 errors scores about 1 there; the table's score is the mean over cells. An ADD that is a lower bound
-(censored runs) is scored as it is and flagged.
+(censored runs) is scored as it is and flagged; an ADD below half a step counts as half a step.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import itertools
 import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from delay_env.results import strict
+from experiments.board.work import failure
+from experiments.readings import Reading
 
 #: Significant figures of Table I's cells.
 ADD_FIGURES, PFA_FIGURES = 3, 2
+#: Smallest ADD scored (s): half a step of the car, so that an ADD of 0 (every attacked run alarmed at its
+#: onset or before) has a finite, large term.
+ADD_FLOOR_S = 0.05
 
 
 def stated_precision(value: float, figures: int) -> float:
@@ -49,10 +61,10 @@ def table1_score(rows: list[dict]) -> dict:
     ``terms`` per cell (``{"delay_s", "cell", "term", "lower_bound"}``), and the ``worst`` cell."""
     terms = []
     for r in rows:
-        add_se = r["add_se_s"] / r["add_s"] if r["add_s"] > 0 else math.inf
+        add = max(r["add_s"], ADD_FLOOR_S)
         terms.append({"delay_s": r["delay_s"], "cell": "ADD", "lower_bound": r["censored"] > 0,
-                      "term": term(r["add_s"], add_se, r["paper_add_s"], stated_precision(r["paper_add_s"],
-                                                                                           ADD_FIGURES))})
+                      "term": term(add, r["add_se_s"] / add, r["paper_add_s"],
+                                   stated_precision(r["paper_add_s"], ADD_FIGURES))})
         p, p_se = pfa_relative_se(r["pfa"], r["runs"])
         terms.append({"delay_s": r["delay_s"], "cell": "PFA", "lower_bound": False,
                       "term": term(p, p_se, r["paper_pfa"], stated_precision(r["paper_pfa"], PFA_FIGURES))})
@@ -60,3 +72,64 @@ def table1_score(rows: list[dict]) -> dict:
         raise ValueError("rows must hold at least one row of Table I")
     return {"score": sum(t["term"] for t in terms) / len(terms), "terms": terms,
             "worst": max(terms, key=lambda t: t["term"])}
+
+
+# ---------------------------------------------------------------- the search's tasks (experiments.fit_readings)
+#: The open points searched and the values tried (the literal reading's first).
+GRID = {"controller_measurement": ("undelayed", "delayed"), "delayed_modes": ("uniform", "sticky"),
+        "p1_meaning": ("return", "stay"), "initial_estimate": ("true", "least_squares"),
+        "controller_gain": (1.0, 0.1), "filter_q": (1.0, 10.0), "sim_r": (0.01, 1e-4)}
+SOURCES = ("experiments/readings.py", "experiments/table1.py", "experiments/fit_score.py", "experiments/common.py",
+           "experiments/engine.py")
+
+
+@functools.cache
+def source_hash() -> str:
+    """SHA-256 over delay_env/, detectors/ and the experiment modules a candidate's numbers come from."""
+    root = Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    paths = [p for package in ("delay_env", "detectors") for p in sorted((root / package).rglob("*.py"))]
+    for path in [*paths, *(root / name for name in SOURCES)]:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One combination of readings (the fields of :data:`GRID`) at ``runs`` runs per row."""
+
+    fields: tuple[tuple[str, object], ...]
+    runs: int
+    seed: int
+
+    def key(self) -> dict:
+        return {"code": source_hash(), "fields": [list(f) for f in self.fields], "runs": self.runs, "seed": self.seed}
+
+    @property
+    def cache_name(self) -> str:
+        return f"candidate-{self.runs}"
+
+    @property
+    def label(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.fields)
+
+    def reading(self) -> Reading:
+        return Reading(**dict(self.fields))
+
+
+def run_candidate(candidate: Candidate) -> dict:
+    """Table I of the candidate and its fit score, or the failure."""
+    from experiments.table1 import table1_rows
+
+    try:
+        rows = table1_rows(candidate.reading(), n_runs=candidate.runs, seed=candidate.seed, progress=False)
+        fit = table1_score(rows)
+    except Exception as err:  # noqa: BLE001 - a reading that cannot run is reported, the others go on
+        return failure(err)
+    return strict({"status": "ok", "error": None, "score": fit["score"], "worst": fit["worst"], "rows": rows})
+
+
+def candidates(runs: int, seed: int, grid: dict = GRID) -> list[Candidate]:
+    names = list(grid)
+    return [Candidate(tuple(zip(names, values, strict=True)), runs, seed)
+            for values in itertools.product(*(grid[n] for n in names))]

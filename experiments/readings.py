@@ -4,7 +4,8 @@ The defaults (``READINGS["literal"]``) implement the text as written: proportion
 undelayed measurement, w ~ N(0, 1) and v ~ N(0, 0.01) both in the simulation and in the filter, the
 parsimonious Markov model with uniform transitions among delayed modes, p1 = P(no delay | delay), the
 filters started at the true state, first IMM update at t = N + 1 (``docs/design.md``). The other
-entries change one point each; ``python -m experiments.readings`` reports what each gives.
+entries change one point each (``python -m experiments.readings_report`` reports what each gives), except
+``paper-fit``, the combination closest to Table I found by ``python -m experiments.fit_readings``.
 """
 
 from __future__ import annotations
@@ -97,6 +98,8 @@ READINGS: dict[str, Reading] = {
     "least-squares-x0": Reading(initial_estimate="least_squares"),
     "burn-in-10s": Reading(alarm_from_s=10.0),
     "closed-loop": Reading(controller_measurement="delayed"),
+    # the best combination of `python -m experiments.fit_readings` (four points changed at once; not the text)
+    "paper-fit": Reading(controller_measurement="delayed", delayed_modes="sticky", filter_q=10.0, sim_r=1e-4),
 }
 
 

@@ -34,3 +34,20 @@ def test_score_is_small_for_the_paper_and_large_for_the_literal_reading():
     assert literal["score"] > 100 * exact["score"] and literal["worst"]["cell"] == "PFA"
     slow = table1_score([{**r, "pfa": r["paper_pfa"]} for r in rows_like_paper(2.0, 0.0)])
     assert slow["worst"]["cell"] == "ADD" and slow["score"] > 10
+
+
+def test_search_candidates_cover_the_grid_and_run_cached(tmp_path, monkeypatch):
+    from experiments import fit_score
+    from experiments.board.cache import ResultCache
+    from experiments.board.scheduling import execute, in_process
+
+    assert len(fit_score.candidates(10, 0)) == math.prod(len(v) for v in fit_score.GRID.values())
+    small = {"controller_measurement": ("undelayed", "delayed"), "filter_q": (1.0,)}
+    grid = fit_score.candidates(5, 0, small)
+    assert [c.reading().controller_measurement for c in grid] == ["undelayed", "delayed"]
+    cache = ResultCache(tmp_path)
+    first = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
+    assert all(r["status"] == "ok" and r["score"] > 0 and len(r["rows"]) == 12 for r in first.values())
+    monkeypatch.setattr(fit_score, "run_candidate", lambda c: pytest.fail("recomputed a cached candidate"))
+    again = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
+    assert again == first

@@ -43,7 +43,8 @@ BASELINES = (ChiSquareDetector, CUSUMDetector, MultipleHypothesisDetector, Shiry
 COMMANDS = ("experiments.table1", "experiments.p1_sweep", "experiments.roc", "experiments.trajectory",
             "experiments.attack_level", "experiments.readings_report", "experiments.demo",
             "experiments.stress_test", "experiments.bench_detector", "experiments.bench_envs",
-            "experiments.bench_training", "experiments.fa_bound", "agents.train", "agents.evaluate")
+            "experiments.bench_training", "experiments.fa_bound", "experiments.fit_readings", "agents.train",
+            "agents.evaluate")
 
 
 def usage_error(capsys, module: str, argv: list[str]) -> str:
