@@ -15,14 +15,13 @@ points (gains, noise scales) are sampled at two values each, not optimised.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
 from delay_env.results import strict_json, write_atomic
 from experiments.board.cache import ResultCache
-from experiments.board.scheduling import backend, execute
+from experiments.board.scheduling import backend, execute, stop_interrupted
 from experiments.common import write_csv
 from experiments.fit_score import GRID, Candidate, candidates, run_candidate
 
@@ -51,9 +50,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         best = [Candidate(c.fields, args.confirm_runs, args.seed) for c in ranked[: args.top]]
         confirmed = execute(run_candidate, best, cache, submit, not args.no_progress, "confirmation")
     except KeyboardInterrupt:
-        where = "nothing is cached (--no-cache)" if cache is None else f"finished candidates are cached in {cache.root}"
-        print(f"\ninterrupted: {where}; rerun the same command to resume", file=sys.stderr)
-        raise SystemExit(130) from None
+        stop_interrupted(cache, "candidates")
     rows = [{**dict(c.fields), "runs": c.runs, "status": r["status"], "error": r["error"],
              "score": r.get("score"), "worst_cell": f"{r['worst']['cell']} {r['worst']['delay_s']} s"
              if r["status"] == "ok" else None}

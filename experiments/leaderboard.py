@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -51,7 +50,14 @@ from experiments.board.cache import ResultCache
 from experiments.board.calibration import CONFIDENCE
 from experiments.board.compute import leaderboard
 from experiments.board.report import attach_adaptive, display_name, write_reports
-from experiments.board.scheduling import DEFAULT_TASK_TIMEOUT_S, backend, dask_cluster, in_process, process_pool
+from experiments.board.scheduling import (
+    DEFAULT_TASK_TIMEOUT_S,
+    backend,
+    dask_cluster,
+    in_process,
+    process_pool,
+    stop_interrupted,
+)
 from experiments.board.suite import FAMILIES, SUITE_VERSION, default_suite
 from experiments.board.work import code_hash
 from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
@@ -170,9 +176,7 @@ def main(argv: list[str] | None = None) -> None:
                                 chunk_runs=args.chunk_runs, fa_budget=args.fa_budget, submit=submit, cache=cache,
                                 progress=not args.no_progress)
     except KeyboardInterrupt:
-        where = "nothing is cached (--no-cache)" if cache is None else f"finished chunks are cached in {cache.root}"
-        print(f"\ninterrupted: {where}; rerun the same command to resume", file=sys.stderr)
-        raise SystemExit(130) from None
+        stop_interrupted(cache, "chunks")
     finally:
         if client is not None:
             client.close()

@@ -27,7 +27,6 @@ the leaderboard merges the summary into its "adaptive stealth" column when it fi
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -45,7 +44,7 @@ from delay_env.plant import FAMILIES
 from delay_env.results import strict_json, write_atomic
 from detectors.registry import BUILTIN
 from experiments.board.cache import ResultCache
-from experiments.board.scheduling import backend, execute
+from experiments.board.scheduling import backend, execute, stop_interrupted
 from experiments.common import write_csv
 from experiments.stress.learned import LEARNED
 from experiments.stress.report import markdown, plot_curves, summarise
@@ -161,9 +160,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         tasks = attack_tasks(args, calibrated)
         results = execute(run_attack, tasks, cache, submit, progress, "attackers")
     except KeyboardInterrupt:
-        where = "nothing is cached (--no-cache)" if cache is None else f"finished tasks are cached in {cache.root}"
-        print(f"\ninterrupted: {where}; rerun the same command to resume", file=sys.stderr)
-        raise SystemExit(130) from None
+        stop_interrupted(cache, "tasks")
     finally:
         if client is not None:
             client.close()

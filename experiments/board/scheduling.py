@@ -7,8 +7,10 @@ A backend is a ``submit(fn, args)`` that yields ``(arg, fn(arg))`` as each task 
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
+from typing import NoReturn
 
 from tqdm.auto import tqdm
 
@@ -98,6 +100,13 @@ def backend(scheduler: str | None, workers: int, timeout: float | None,
         client = Client(scheduler)
         return dask_cluster(client, timeout), client
     return process_pool(workers, timeout, preload), None
+
+
+def stop_interrupted(cache: ResultCache | None, what: str) -> NoReturn:
+    """After Ctrl-C: say where the finished ``what`` (chunks, tasks, ...) are kept and exit with status 130."""
+    where = "nothing is cached (--no-cache)" if cache is None else f"finished {what} are cached in {cache.root}"
+    print(f"\ninterrupted: {where}; rerun the same command to resume", file=sys.stderr)
+    raise SystemExit(130)
 
 
 def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress: bool, description: str) -> dict:

@@ -3,6 +3,7 @@ its tables and its learning-curve figure."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,8 @@ def markdown(summary: list[dict], rows: list[dict], meta: dict) -> str:
              "Stealth = damage before detection, relative to the same detector on the same noise without attack "
              "(an alarm counts as a detection only before the no-attack run's alarm). Selection and evaluation "
              "episodes are disjoint; values are evaluation means +- standard error.", "",
+             *([f"**FAILED** {what}: {error}" for what, error in meta.get("failed", {}).items()] + [""]
+               if meta.get("failed") else []),
              "| detector | objective | max delay [s] | threshold | strongest attacker | stealth | best scripted | "
              "stealth | margin | ceiling | verdict |", "|" + " --- |" * 11]
     for s in summary:
@@ -157,8 +160,6 @@ def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list
     used and why (missing, a --quick smoke run, another false-alarm budget, computed by other code).
 
     ``family_budget`` maps each family of the board to its false-alarm budget."""
-    import json
-
     from experiments.stress.tasks import stress_code_hash
 
     notes = []
