@@ -20,6 +20,7 @@ nav:
   - Reports:
       - Reproduction of the paper: reproduction.md
       - Adversarial stress test: stress_test.md
+      - Learned detectors: learned_detectors.md
   - API reference:
       - delay_env: api/delay_env.md
       - delay_env.envs: api/envs.md

@@ -1,4 +1,5 @@
-"""Delay-attack detectors behind one protocol: the paper's IMM detector, baselines, Markov analysis."""
+"""Delay-attack detectors behind one protocol: the paper's IMM detector, baselines, learned detectors, Markov
+analysis."""
 
 from delay_env._version import __version__  # one version for the whole distribution
 from detectors.base import DetectionResult, Detector
@@ -17,6 +18,8 @@ from detectors.markov import (
     stationary_distribution,
     threshold_interval,
 )
+from detectors.neural import NeuralDelayDetector
+from detectors.sb3 import SB3PolicyDetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
 __all__ = [
@@ -27,6 +30,8 @@ __all__ = [
     "GLRDelayDetector",
     "InputInversionSentinel",
     "MultipleHypothesisDetector",
+    "NeuralDelayDetector",
+    "SB3PolicyDetector",
     "ShiryaevDelayDetector",
     "DetectionResult",
     "Detector",

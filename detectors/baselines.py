@@ -105,10 +105,11 @@ def _log_ratios(q: np.ndarray, ready: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- numpy banks
-class _NominalInnovations:
-    """Stationary Kalman filter on the delivered measurements; yields the normalised innovation squared.
+class NominalInnovations:
+    """Stationary Kalman filter on the delivered measurements; yields the innovations ``e_t`` or the
+    normalised innovation squared ``q(e_t)``.
 
-    At a run's first step the filter is initialised (``x0`` or least squares from ``y_0``) and the NIS is 0.
+    At a run's first step the filter is initialised (``x0`` or least squares from ``y_0``) and ``e`` is 0.
     """
 
     def __init__(self, plant: LinearPlant) -> None:
@@ -122,18 +123,22 @@ class _NominalInnovations:
     def reset_runs(self, runs: np.ndarray, x0) -> None:
         self.x0[runs] = np.nan if x0 is None else x0
 
-    def nis(self, u, y, t) -> np.ndarray:
+    def innovation(self, u, y, t) -> np.ndarray:
+        """``e_t = y_t - C (A x_{t-1} + B u_{t-1})`` (n_runs, n_y), 0 at a run's first step; updates the filter."""
         p = self.plant
         fresh = t == 0
-        nis = np.zeros(t.size)
+        e = np.zeros((t.size, p.n_y))
         if u is not None:
             x_pred, _ = kalman.predict(self.x, None, p.A, p.B, u, p.Q)
-            e = kalman.innovation(x_pred, y, p.C)
+            e = np.where(fresh[:, None], 0.0, kalman.innovation(x_pred, y, p.C))
             self.x = np.where(fresh[:, None], self.x, x_pred + e @ self.kf.K.T)
-            nis = np.where(fresh, 0.0, _quadratic(e, self.kf.S_inv))
         if fresh.any():
             self.x[fresh] = _initial_states(p, self.x0[fresh], y[fresh])
-        return nis
+        return e
+
+    def nis(self, u, y, t) -> np.ndarray:
+        """``q(e_t)`` (n_runs,), 0 at a run's first step."""
+        return _quadratic(self.innovation(u, y, t), self.kf.S_inv)
 
 
 class _ShiftedBank:
@@ -364,7 +369,7 @@ class ChiSquareDetector(_PlantDetector):
             threshold = float(scipy.stats.chi2.isf(self.false_alarm_rate, self.window * plant.n_y))
         self.threshold = positive_float("threshold", threshold)
         self._set_backend(backend, _is_scalar(plant))
-        self._filter = _NominalInnovations(plant)
+        self._filter = NominalInnovations(plant)
         self._kind, self._n = nb.CHI2, self.window
         if self.backend == "numba":
             self._par = self._filter_params(plant)
@@ -405,7 +410,7 @@ class CUSUMDetector(_PlantDetector):
             raise ValueError(f"drift must be >= 0, got {drift}")
         self.threshold = positive_float("threshold", threshold)
         self._set_backend(backend, _is_scalar(plant))
-        self._filter = _NominalInnovations(plant)
+        self._filter = NominalInnovations(plant)
         self._kind = nb.CUSUM
         if self.backend == "numba":
             self._par = self._filter_params(plant, p5=plant.n_y + self.drift)

@@ -1,4 +1,5 @@
-"""Detector registry: built-ins by name, any user detector by import path ``package.module:Class``.
+"""Detector registry: built-ins by name, trained models by ``neural:PATH`` / ``sb3:PATH``, any user detector
+by import path ``package.module:Class``.
 
 A detector is any object with ``reset(n_runs, x0=None)``, ``update(u_prev, y_t) -> (statistic, alarm)``
 and a ``threshold`` attribute. Objects that do not derive from :class:`detectors.Detector` are wrapped so
@@ -7,6 +8,7 @@ that they get ``run()`` (and ``alarm_on_low``, default True) from the base class
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 
@@ -19,6 +21,8 @@ from detectors.baselines import (
     ShiryaevDelayDetector,
 )
 from detectors.imm import IMMDelayDetector
+from detectors.neural import NeuralDelayDetector
+from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
 BUILTIN = {
@@ -28,6 +32,9 @@ BUILTIN = {
     "mht": MultipleHypothesisDetector,
     "shiryaev": ShiryaevDelayDetector,
     "glr": GLRDelayDetector,
+    # learned: the shipped GRU (detectors/models/neural_gru.npz) and PPO policy (needs stable-baselines3)
+    "neural": NeuralDelayDetector,
+    "ppo-detector": ShippedPPODetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,
@@ -63,11 +70,29 @@ class ProtocolAdapter(Detector):
         return f"ProtocolAdapter({self.inner!r})"
 
 
+#: Spec prefixes of trained models: ``neural:PATH`` (an ``.npz`` of ``agents.train_detector``) and
+#: ``sb3:PATH`` (a ``model.zip`` of ``agents.train_rl_detector``).
+MODEL_PREFIXES = ("neural", "sb3")
+
+
+def model_file(spec: str) -> str | None:
+    """The model path of a ``neural:PATH`` or ``sb3:PATH`` spec, else None."""
+    prefix, sep, path = spec.partition(":")
+    return path if sep and prefix in MODEL_PREFIXES else None
+
+
 def _factory(spec: str):
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"spec must be a detector name or 'package.module:Class', got {spec!r}")
     if spec in BUILTIN:
         return BUILTIN[spec]
+    path = model_file(spec)
+    if path is not None:
+        if not path:
+            raise ValueError(f"detector spec {spec!r} names no model file (give {spec}path/to/model)")
+        if spec.startswith("sb3:"):
+            return functools.partial(SB3PolicyDetector, model=path)
+        return functools.partial(NeuralDelayDetector, model=path)
     if ":" not in spec:
         raise ValueError(f"unknown detector {spec!r}; built-ins: {sorted(BUILTIN)}, or give 'package.module:Class'")
     module_name, _, attr = spec.partition(":")
@@ -94,8 +119,10 @@ def load_detector(spec: str, *, plant=None, **kwargs) -> Detector:
 
     Parameters
     ----------
-    spec : a built-in name (``imm``, ``chi2``, ``cusum``, ``mht``, ``shiryaev``, ``glr``, and the cheats
-        ``sentinel-input``, ``sentinel-repeat``) or an import path ``package.module:Class`` (any callable).
+    spec : a built-in name (``imm``, ``chi2``, ``cusum``, ``mht``, ``shiryaev``, ``glr``, the shipped learned
+        detectors ``neural`` and ``ppo-detector``, the cheats ``sentinel-input`` and ``sentinel-repeat``), a
+        trained model ``neural:path/model.npz`` or ``sb3:path/model.zip``, or an import path
+        ``package.module:Class`` (any callable).
     plant : the plant (:class:`delay_env.plant.LinearPlant`); passed to the constructor only if it takes a
         ``plant`` argument (or ``**kwargs``), so a plant-free plugin may be built with the same call.
     **kwargs : the constructor's other arguments (e.g. ``threshold=``). ``"imm"`` without arguments is the

@@ -11,6 +11,7 @@ and numpy reference), the cost that the leaderboard's ``us per run-step`` column
 
 from __future__ import annotations
 
+import inspect
 import time
 
 import numpy as np
@@ -84,7 +85,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             compiled = load_detector(name, plant=plant)
             compiled.run(u[:2, :50], y[:2, :50])  # compile / load cache
             t_c = best_time(lambda det=compiled: det.run(u, y), args.repeats)
-            numpy_ref = load_detector(name, plant=plant, backend="numpy")
+            has_backends = "backend" in inspect.signature(BUILTIN[name]).parameters  # learned: numpy only
+            numpy_ref = load_detector(name, plant=plant, backend="numpy") if has_backends else compiled
             t_n = best_time(lambda det=numpy_ref: det.run(u[:ref_runs, :ref_steps], y[:ref_runs, :ref_steps]), 1)
             print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}")
     footer("bench_detector", argv, [])

@@ -18,7 +18,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import delay_env  # noqa: F401  (registers the ids)
-from delay_env import HumanDriver, ProportionalController, cruise_control
+from delay_env import HumanDriver, NoAttack, ProportionalController, cruise_control
 from delay_env.core import NOISE_BLOCK, LoopCore
 from delay_env.envs import DelayAttackEnv, DelayAttackVectorEnv
 
@@ -307,3 +307,31 @@ def test_checkers_and_the_json_spec_accept_a_pair(family):
     o_b, info_b = rebuilt.reset(seed=7)
     np.testing.assert_array_equal(o_a, o_b)
     assert info_a["closes_at"] == info_b["closes_at"]
+
+
+def test_detect_env_draws_a_closing_step_per_episode_and_the_cruise_controller_engages():
+    from delay_env.envs import DelayDetectEnv, DelayDetectVectorEnv
+
+    env = DelayDetectEnv(closed_loop_from=(20, 30), horizon=60, family="realistic", scenario=NoAttack())
+    draws = []
+    for episode in range(12):
+        env.reset(seed=100 + episode)
+        draws.append(int(env.logic.core.closes_at[0]))
+    assert all(20 <= d <= 30 for d in draws) and len(set(draws)) > 3
+    vector = DelayDetectVectorEnv(num_envs=3, closed_loop_from=(20, 30), horizon=60, family="realistic",
+                                  scenario=NoAttack())
+    vector.reset(seed=100)
+    assert int(vector.logic.core.closes_at[0]) == draws[0]  # sub-env 0 of seed s == the single env of seed s
+    env.reset(seed=5)
+    closes = int(env.logic.core.closes_at[0])
+    for _ in range(closes + 2):  # from the closing step on, u = clip(60 - y_t, -5, 5) on the delivered y_t
+        y = float(env.logic.core.delivered[0, 0])
+        t = int(env.logic.core.t[0])
+        env.step(0)
+        if t >= closes:
+            assert env.logic.core.u[0, 0] == pytest.approx(np.clip(60.0 - y, -5, 5))
+    assert np.all(DelayDetectEnv(horizon=5, scenario=NoAttack()).logic.core.closes_at == -1)  # default: never
+    with pytest.raises(ValueError, match="closed_loop_from"):
+        DelayDetectEnv(closed_loop_from=(10, 20), controller=ProportionalController())
+    with pytest.raises(ValueError, match="closed_loop_from"):
+        DelayDetectEnv(closed_loop_from=(30, 20))

@@ -19,6 +19,7 @@ from delay_env.envs.attack import (
     LogicVectorEnv,
     check_action_shape,
     check_autoreset_mode,
+    closing_time,
     initial_state,
 )
 from delay_env.envs.detection import DetectionTracker, detector_kwargs_of, detector_name
@@ -40,11 +41,18 @@ class _DetectLogic:
     """Everything of DelayDetect that is arrays over runs (shared by the env and the vector env)."""
 
     def __init__(self, n_runs, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost, history, x0,
-                 family="paper"):
+                 family="paper", closed_loop_from=None):
         self.plant = cruise_control() if plant is None else plant
         if not isinstance(self.plant, LinearPlant):
             raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
-        self.controller, noise_after_channel = family_loop(family, controller)
+        closed_loop_from = closing_time(closed_loop_from)
+        #: (first, last): each episode draws its closing step from first ... last; None: the controller's own
+        self.closing_range = closed_loop_from if isinstance(closed_loop_from, tuple) else None
+        if closed_loop_from is not None and controller is not None:
+            raise ValueError(f"give closed_loop_from either directly or inside controller, not both; got "
+                             f"closed_loop_from={closed_loop_from!r} and controller={controller!r}")
+        fixed = None if self.closing_range is not None else closed_loop_from
+        self.controller, noise_after_channel = family_loop(family, controller, fixed)
         self.family = family
         self.scenario = paper_scenario(no_attack_share) if scenario is None else scenario
         if not isinstance(self.scenario, DelaySchedule):
@@ -78,6 +86,9 @@ class _DetectLogic:
             self.delays[r] = process.take(self.horizon + 1)[0]
             self.onset[r] = process.onset[0]
         self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
+        if self.closing_range is not None:  # drawn after the noise block, as in DelayAttack
+            first, last = self.closing_range
+            self.core.closes_at[runs] = [int(rng.integers(first, last + 1)) for rng in rngs]
         self.core.deliver(self.delays[runs, 0], runs=runs)
         self.window[runs] = 0.0
         self._record(runs)
@@ -169,6 +180,9 @@ _DOC_ARGS = """
       the channel: the leaderboard's ranking family, ``docs/driver_model.md``); an explicit ``controller``
       replaces the family's driver. With "paper" the
       observed ``u_{t-1}`` inverts to the undelayed measurement (a leak a learned detector will find).
+    - ``closed_loop_from``: step from which the family's controller acts on the delayed measurement (the
+      cruise controller engages; None, the default: never), or a pair ``(first, last)``: each episode draws
+      its closing step uniformly from ``first ... last``; not together with an explicit ``controller``.
     - ``render_mode``: None (default), "rgb_array" or "human" (see Rendering; the frames also mark the
       agent's alarm, and the hidden adversary's delay and onset).
 """
@@ -185,8 +199,8 @@ class DelayDetectEnv(LogicEnv):
 """ + _DOC_COMMON + DOC_RENDER + _DOC_ARGS + """
     ## Version History
 
-    - v0: initial version (render modes and ``family`` (default "paper") added without changing the default
-      dynamics, spaces or rewards).
+    - v0: initial version (render modes, ``family`` (default "paper") and ``closed_loop_from`` (default None)
+      added without changing the default dynamics, spaces or rewards).
 """)
 
     TITLE = "DelayDetect-v0"
@@ -195,9 +209,10 @@ class DelayDetectEnv(LogicEnv):
     def __init__(self, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2, horizon: int = 3520,
                  false_alarm_cost: float = 50.0, history: int = 1, plant: LinearPlant | None = None,
                  controller: ProportionalController | None = None, x0: float | None = None,
-                 render_mode: str | None = None, family: str = "paper") -> None:
+                 render_mode: str | None = None, family: str = "paper",
+                 closed_loop_from: int | tuple[int, int] | None = None) -> None:
         self._attach(_DetectLogic(1, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
-                                  history, x0, family), render_mode)
+                                  history, x0, family, closed_loop_from), render_mode)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self._restart(seed)
@@ -337,8 +352,8 @@ class DelayDetectVectorEnv(LogicVectorEnv):
 
     ## Version History
 
-    - v0: initial version (render modes, ``detector_kwargs`` and ``family`` added without changing the
-      default dynamics).
+    - v0: initial version (render modes, ``detector_kwargs``, ``family`` and ``closed_loop_from`` added
+      without changing the default dynamics).
 """)
 
     TITLE = "DelayDetect-v0"
@@ -349,13 +364,13 @@ class DelayDetectVectorEnv(LogicVectorEnv):
                  plant: LinearPlant | None = None, controller: ProportionalController | None = None,
                  x0: float | None = None, detector_observation=None, autoreset_mode: str = "next_step",
                  render_mode: str | None = None, detector_kwargs: dict[str, Any] | None = None,
-                 family: str = "paper") -> None:
+                 family: str = "paper", closed_loop_from: int | tuple[int, int] | None = None) -> None:
         if detector_observation is not None and check_autoreset_mode(autoreset_mode) == AutoresetMode.SAME_STEP:
             raise ValueError("autoreset_mode='same_step' is not available with detector_observation: a restarted "
                              "sub-env's first measurement would have to reach the detector alone")
         self.num_envs = integer("num_envs", num_envs, minimum=1)
         logic = _DetectLogic(self.num_envs, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost,
-                             history, x0, family)
+                             history, x0, family, closed_loop_from)
         det = detector_observation
         if det is None and detector_kwargs:
             raise ValueError(f"detector_kwargs need a detector_observation, got None and {detector_kwargs!r}")

@@ -22,7 +22,8 @@ import numpy as np
 import detectors
 from delay_env import cruise_control
 from detectors.protocol import check_statistics
-from detectors.registry import BUILTIN, load_detector
+from detectors.registry import BUILTIN, load_detector, model_file
+from detectors.sb3 import CONFIG_NAME
 from experiments.board.suite import SUITE_VERSION, Scenario
 
 #: Bump when the layout of a cached result changes.
@@ -37,17 +38,29 @@ def code_hash() -> str:
     root = Path(detectors.__file__).resolve().parents[1]
     digest = hashlib.sha256()
     for package in CODE_PACKAGES:
-        for path in sorted((root / package).rglob("*.py")):
+        for path in source_files(root / package):
             digest.update(str(path.relative_to(root)).encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()
 
 
+def source_files(folder: Path) -> list[Path]:
+    """The files under ``folder`` that decide numbers: Python source and shipped models (``.npz``, ``.zip``)."""
+    return sorted(p for p in folder.rglob("*") if p.suffix in (".py", ".npz", ".zip") and p.is_file())
+
+
 def detector_source_hash(spec: str) -> str:
-    """Hash of the code behind a detector spec: built-ins are covered by :func:`code_hash`; a plugin
-    ``package.module:Class`` by the bytes of its module file (found without importing the module itself)."""
+    """Hash of the code behind a detector spec: built-ins are covered by :func:`code_hash`; a trained model
+    ``neural:PATH`` / ``sb3:PATH`` by its file; a plugin ``package.module:Class`` by the bytes of its module
+    file (found without importing the module itself)."""
     if spec in BUILTIN:
         return "builtin"
+    model = model_file(spec)
+    if model is not None:  # a trained model: its file and the config beside it
+        digest = hashlib.sha256()
+        for path in (Path(model), Path(model).with_name(CONFIG_NAME)):
+            digest.update(path.read_bytes() if path.is_file() else b"missing")
+        return digest.hexdigest()
     module = spec.partition(":")[0]
     found = importlib.util.find_spec(module)
     origin = getattr(found, "origin", None)

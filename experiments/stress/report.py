@@ -154,12 +154,10 @@ def plot_curves(curves: list[dict], path: Path, title: str, summary: list[dict] 
 STRESS_RESULTS = (Path("results/stress_test/stress_test.json"), Path("docs/data/stress_test.json"))
 
 
-def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list[str]]:
-    """The board's "adaptive stealth" per ``(detector, family)``: the strongest attacker of the first usable
-    stress-test JSON among ``paths`` (delay objective, its largest attack delay), and notes on what was not
-    used and why (missing, a --quick smoke run, another false-alarm budget, computed by other code).
-
-    ``family_budget`` maps each family of the board to its false-alarm budget."""
+def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple[Path, dict] | None, list[str]]:
+    """The first stress-test JSON among ``paths`` computed by this code at one of ``family_budget``'s
+    (family, false-alarm budget) pairs, not a --quick run, as ``(path, data)``; and notes on what was not
+    used and why (missing files are skipped silently)."""
     from experiments.stress.tasks import stress_code_hash
 
     notes = []
@@ -169,7 +167,7 @@ def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list
             continue
         try:
             data = json.loads(path.read_text())
-            meta, summary = data["meta"], data["summary"]
+            meta, _ = data["meta"], data["summary"]
         except (OSError, ValueError, KeyError, TypeError) as err:
             notes.append(f"stress test {path} not used: unreadable ({type(err).__name__}: {err})")
             continue
@@ -182,8 +180,22 @@ def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list
             notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
                          f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
         else:
-            top = max((s["max_attack_delay"] for s in summary), default=None)
-            found = {(s["detector"], s["family"]): s for s in summary
-                     if s["objective"] == "delay" and s["max_attack_delay"] == top}
-            return found, notes + [f"adaptive stealth from {path} ({meta.get('command')})"]
-    return {}, notes
+            return (path, data), notes
+    return None, notes
+
+
+def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list[str]]:
+    """The board's "adaptive stealth" per ``(detector, family)``: the strongest attacker of the first usable
+    stress-test JSON among ``paths`` (:func:`usable_stress_results`; delay objective, its largest attack
+    delay), and notes on what was not used and why.
+
+    ``family_budget`` maps each family of the board to its false-alarm budget."""
+    usable, notes = usable_stress_results(paths, family_budget)
+    if usable is None:
+        return {}, notes
+    path, data = usable
+    summary = data["summary"]
+    top = max((s["max_attack_delay"] for s in summary), default=None)
+    found = {(s["detector"], s["family"]): s for s in summary
+             if s["objective"] == "delay" and s["max_attack_delay"] == top}
+    return found, notes + [f"adaptive stealth from {path} ({data['meta'].get('command')})"]

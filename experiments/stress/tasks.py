@@ -22,7 +22,7 @@ from pathlib import Path
 
 from experiments.board import calibration as cal
 from experiments.board.suite import family_suite
-from experiments.board.work import failure, probe, run_task
+from experiments.board.work import failure, probe, run_task, source_files
 from experiments.stress.setting import Setting
 
 #: Bump when the layout of a cached result changes.
@@ -51,7 +51,7 @@ def stress_code_hash() -> str:
     """SHA-256 over the simulation and detectors (``delay_env/``, ``detectors/``) and :data:`NUMBER_SOURCES`."""
     root = Path(__file__).resolve().parents[2]
     digest = hashlib.sha256()
-    paths = [p for package in ("delay_env", "detectors") for p in sorted((root / package).rglob("*.py"))]
+    paths = [p for package in ("delay_env", "detectors") for p in source_files(root / package)]
     for path in [*paths, *(root / name for name in NUMBER_SOURCES)]:
         digest.update(str(path.relative_to(root)).encode())
         digest.update(path.read_bytes())

@@ -1,0 +1,242 @@
+"""Train the neural delay-attack detector (a GRU, torch) on simulated attacks of the realistic family.
+
+    python -m agents.train_detector [--out results/neural_detector/model.npz] [--seed 0] [--hold-out replay]
+
+Simulates ``--episodes`` runs of ``--steps`` steps of the realistic family (human driver, sensor noise after
+the channel) under a mixture of the leaderboard's attack families (Table I step delays, ramp, random,
+intermittent, replay, beyond-N, the ramps the stress test's search finds strongest, a share without
+attack; ``--closed-loop-share`` of the runs with the cruise controller engaged at a random step), from
+training seeds that never overlap the leaderboard's or the stress test's (asserted). The network
+(:mod:`detectors.neural`) learns the per-step probability that the attack has started (binary cross-entropy
+on ``t >= onset``). Deterministic for a seed (one torch thread, deterministic algorithms). Writes the model
+(``.npz`` with its config: command, seeds, families, cost, loss curve) and prints steps per second.
+
+Retrain the shipped model (``load_detector("neural")``) with
+``python -m agents.train_detector --out detectors/models/neural_gru.npz``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from delay_env import (
+    IntermittentDelay,
+    MixtureSchedule,
+    NoAttack,
+    RampDelay,
+    RandomDelay,
+    ReplayAttack,
+    StepDelay,
+    cruise_control,
+    paper,
+    simulate,
+)
+from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
+from delay_env.attacks import DelaySchedule
+from delay_env.plant import PAPER_SPEED, family_loop
+from delay_env.validation import integer, probability
+from detectors.neural import GRUModel, detector_features
+
+#: First training seed; seed ``s`` of the command draws its data from ``TRAIN_SEED + 1000 s + group``. The
+#: leaderboard's scenario seeds are below 1000 and the stress test's in 10 ... 50 million.
+TRAIN_SEED = 90_000_000
+#: Attack families of the training mixture: the leaderboard's scenario names, and "stress", the schedules the
+#: stress test's black-box search finds strongest (ramps to 5 ... 20 steps at one step every 1 ... 10 steps,
+#: ``docs/stress_test.md``); ``--hold-out`` removes some.
+ATTACK_FAMILIES = ("table1", "ramp", "random", "intermittent", "replay", "beyond-N", "stress")
+NO_ATTACK_SHARE = 0.25
+#: Steps after which the cruise controller engages in the closed-loop share of the runs (drawn per group).
+CLOSING_STEPS = (100, 300, 600)
+VALIDATION_EPISODES = 256
+
+
+def attack_schedules(n_steps: int, hold_out: Sequence[str] = ()) -> dict[str, DelaySchedule]:
+    """The training attack of each family of :data:`ATTACK_FAMILIES` not in ``hold_out``, onsets uniform
+    on [50, n_steps - 1]; the parameters are those of the leaderboard's scenarios (``experiments.board.suite``)
+    and of the stress test's strongest CMA-ES schedules (``docs/data/stress_test.json``)."""
+    onsets = (50, n_steps - 1)
+    searched = tuple(RampDelay(1, level, every, onsets) for level in (5, 10, 15, 20) for every in (1, 3, 10))
+    families = {
+        "table1": MixtureSchedule(tuple(StepDelay(d, onsets) for d in paper.TABLE1_DELAYS),
+                                  (1.0,) * len(paper.TABLE1_DELAYS)),
+        "ramp": RampDelay(1, 10, 50, onsets),
+        "random": RandomDelay(1, 10, 0.05, onsets),
+        "intermittent": IntermittentDelay(10, 1, 20, 80, onsets),
+        "replay": ReplayAttack(50, onsets),
+        "beyond-N": MixtureSchedule((StepDelay(15, onsets), StepDelay(20, onsets)), (1.0, 1.0)),
+        "stress": MixtureSchedule(searched, (1.0,) * len(searched)),
+    }
+    unknown = sorted(set(hold_out) - set(families))
+    if unknown:
+        raise ValueError(f"hold_out must name families of {ATTACK_FAMILIES}, got {unknown}")
+    kept = {name: s for name, s in families.items() if name not in hold_out}
+    if not kept:
+        raise ValueError("hold_out removes every attack family")
+    return kept
+
+
+def training_mixture(n_steps: int, hold_out: Sequence[str] = ()) -> MixtureSchedule:
+    """The attack mixture: every kept family with equal weight, and :data:`NO_ATTACK_SHARE` clean runs."""
+    families = attack_schedules(n_steps, hold_out)
+    weights = [(1.0 - NO_ATTACK_SHARE) / len(families)] * len(families)
+    return MixtureSchedule((*families.values(), NoAttack()), (*weights, NO_ATTACK_SHARE))
+
+
+def training_seeds(seed: int, groups: int) -> list[int]:
+    """The data seeds of training seed ``seed``: one per simulation group."""
+    integer("seed", seed, minimum=0)
+    if groups > 1000:
+        raise ValueError(f"at most 1000 groups per seed, got {groups}")
+    return [TRAIN_SEED + 1000 * seed + group for group in range(groups)]
+
+
+@dataclass(frozen=True)
+class Data:
+    features: np.ndarray  # (n, T, F) float32, standardised
+    label: np.ndarray  # (n, T) float32: 1 from the onset on
+    mean: np.ndarray
+    std: np.ndarray
+
+
+def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
+                  closed_loop_share: float = 0.15, mean=None, std=None) -> Data:
+    """Simulate ``episodes`` runs split over ``seeds`` (one group each; the last groups with the cruise
+    controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own)."""
+    plant = cruise_control()
+    schedule = training_mixture(n_steps, hold_out)
+    sizes = np.diff(np.linspace(0, episodes, len(seeds) + 1).round().astype(int))
+    closed_groups = round(closed_loop_share * len(seeds))
+    features, labels = [], []
+    for group, (seed, size) in enumerate(zip(seeds, sizes, strict=True)):
+        if size == 0:
+            continue
+        closing = None if group < len(seeds) - closed_groups else CLOSING_STEPS[group % len(CLOSING_STEPS)]
+        controller, noise_after_channel = family_loop("realistic", closed_loop_from=closing)
+        traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
+        features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED))
+        labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
+    raw = np.concatenate(features)
+    if mean is None:
+        mean, std = raw.reshape(-1, raw.shape[2]).mean(axis=0), raw.reshape(-1, raw.shape[2]).std(axis=0)
+    standardised = ((raw - mean) / std).astype(np.float32)
+    return Data(standardised, np.concatenate(labels).astype(np.float32), mean, std)
+
+
+def build_network(n_features: int, hidden: int):
+    import torch
+
+    class Network(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.gru = torch.nn.GRU(n_features, hidden, batch_first=True)
+            self.head = torch.nn.Linear(hidden, 1)
+
+        def forward(self, x):
+            return self.head(self.gru(x)[0])[..., 0]
+
+    return Network()
+
+
+def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel:
+    """The numpy model of a trained network (float64 copies of its parameters)."""
+    gru, head = network.gru, network.head
+    arrays = {name: getattr(gru, f"{name}_l0").detach().double().numpy().copy()
+              for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")}
+    return GRUModel(**arrays, head_weight=head.weight.detach().double().numpy()[0].copy(),
+                    head_bias=np.asarray(float(head.bias.detach()[0])), feature_mean=np.asarray(mean, float),
+                    feature_std=np.asarray(std, float), config=config)
+
+
+def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
+          batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
+          command: str = "", progress: bool = True) -> GRUModel:
+    """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
+    import torch
+    from tqdm import tqdm
+
+    integer("episodes", episodes, minimum=1)
+    integer("n_steps", n_steps, minimum=60)
+    integer("iterations", iterations, minimum=1)
+    integer("hidden", hidden, minimum=1)
+    integer("batch", batch, minimum=1)
+    probability("closed_loop_share", closed_loop_share)
+    seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
+    start = time.perf_counter()
+    data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share)
+    validation = simulate_data(seeds[20:], VALIDATION_EPISODES, n_steps, hold_out=hold_out, closed_loop_share=0.0,
+                               mean=data.mean, std=data.std)
+    simulated = time.perf_counter() - start
+
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the same parameters on every machine
+    try:
+        network = build_network(data.features.shape[2], hidden)
+        optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, iterations)
+        x, label = torch.from_numpy(data.features), torch.from_numpy(data.label)
+        x_val, label_val = torch.from_numpy(validation.features), torch.from_numpy(validation.label)
+        generator = torch.Generator().manual_seed(seed)
+        loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
+        curve = []
+        bar = tqdm(range(iterations), desc="training", unit="it", disable=not progress)
+        for it in bar:
+            rows = torch.randint(0, x.shape[0], (batch,), generator=generator)
+            loss = loss_fn(network(x[rows]), label[rows])
+            optimiser.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(network.parameters(), 1.0)
+            optimiser.step()
+            schedule.step()
+            if (it + 1) % max(iterations // 20, 1) == 0 or it + 1 == iterations:
+                with torch.no_grad():
+                    val = float(loss_fn(network(x_val), label_val))
+                curve.append([it + 1, round(float(loss.detach()), 5), round(val, 5)])
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", validation=f"{val:.4f}")
+    finally:
+        torch.set_num_threads(threads)
+    seconds = time.perf_counter() - start
+    config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
+              "iterations": iterations, "hidden": hidden, "batch": batch, "learning_rate": learning_rate,
+              "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
+              "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
+              "ref": PAPER_SPEED, "features": ["innovation", "y - ref", "u_prev"],
+              "simulation_seconds": round(simulated, 1), "training_seconds": round(seconds, 1),
+              "loss_curve": curve, "torch": torch.__version__}
+    return export(network, data.mean, data.std, config)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = command_parser(__doc__, prog="python -m agents.train_detector")
+    parser.add_argument("--out", type=Path, default=Path("results/neural_detector/model.npz"), help="model file")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (data and network)")
+    parser.add_argument("--episodes", type=positive_int, default=8000, help="training runs")
+    parser.add_argument("--steps", type=positive_int, default=1000, help="steps per training run (>= 60)")
+    parser.add_argument("--iterations", type=positive_int, default=3000, help="optimiser steps")
+    parser.add_argument("--hidden", type=positive_int, default=64, help="GRU units")
+    parser.add_argument("--batch", type=positive_int, default=64, help="runs per optimiser step")
+    parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,
+                        help="attack family left out of training (repeatable), for generalisation tests")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.steps < 60:
+        parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
+    model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
+                  hidden=args.hidden, batch=args.batch, hold_out=args.hold_out,
+                  command=provenance("agents.train_detector", argv), progress=not args.no_progress)
+    path = model.save(args.out)
+    c = model.config
+    steps = c["iterations"] * c["batch"] * c["steps"]
+    print(f"trained in {c['training_seconds']} s ({c['simulation_seconds']} s simulation; "
+          f"{steps / max(c['training_seconds'] - c['simulation_seconds'], 1e-9):,.0f} run-steps/s of training); "
+          f"validation loss {c['loss_curve'][-1][2]}; saved {path} ({path.stat().st_size / 1024:.0f} KB)")
+
+
+if __name__ == "__main__":
+    run_command(main, note="nothing was saved")

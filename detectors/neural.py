@@ -1,0 +1,221 @@
+"""A learned delay-attack detector: a small GRU on what every detector receives.
+
+The network reads, per step, the features ``f_t = [e_t, y_t - ref, u_{t-1}]`` (``e_t`` the nominal stationary
+Kalman innovation, as the chi-square and CUSUM baselines use it; ``u_{-1} = 0``), standardised with the
+training set's mean and standard deviation, and returns the logit of "the attack has started". The statistic
+is that probability, ``sigmoid(logit)``; the alarm fires when it reaches the threshold (``alarm_on_low`` is
+False), so the detector is calibrated like any other.
+
+Training (torch) is ``python -m agents.train_detector``; inference needs no torch: a compiled GRU
+(:mod:`detectors.neural_numba`, the default) or the readable numpy reference (:func:`gru_step`). Streaming
+:meth:`update` and batched :meth:`run` give the same numbers, and a run's numbers do not depend on the
+other runs of the batch.
+
+Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H, F), ``weight_hh`` (3H, H),
+``bias_ih``, ``bias_hh``, gates ordered reset, update, new), the head ``head_weight`` (H,), ``head_bias`` (),
+the feature standardisation ``feature_mean``, ``feature_std`` (F,), and ``config``, a JSON string (training
+command, seeds, attack families, cost). The shipped model is :data:`SHIPPED_MODEL`.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.special import expit
+
+from delay_env.plant import PAPER_SPEED, LinearPlant, cruise_control
+from delay_env.validation import finite_float
+from detectors.base import DetectionResult, as_batch, check_threshold, shift_inputs
+from detectors.baselines import BACKENDS, NominalInnovations, _PlantDetector
+from detectors.neural_numba import gru_steps
+
+#: The trained model that ships with the package (``load_detector("neural")``).
+SHIPPED_MODEL = Path(__file__).with_name("models") / "neural_gru.npz"
+WEIGHT_NAMES = ("weight_ih", "weight_hh", "bias_ih", "bias_hh", "head_weight", "head_bias",
+                "feature_mean", "feature_std")
+
+
+@dataclass(frozen=True, eq=False)
+class GRUModel:
+    """The arrays of a trained detector network (see the module docstring) and its JSON ``config``."""
+
+    weight_ih: np.ndarray
+    weight_hh: np.ndarray
+    bias_ih: np.ndarray
+    bias_hh: np.ndarray
+    head_weight: np.ndarray
+    head_bias: np.ndarray
+    feature_mean: np.ndarray
+    feature_std: np.ndarray
+    config: dict
+
+    @property
+    def hidden(self) -> int:
+        return self.weight_hh.shape[1]
+
+    @property
+    def n_features(self) -> int:
+        return self.weight_ih.shape[1]
+
+    def __post_init__(self) -> None:
+        hidden, features = self.weight_hh.shape[1], self.weight_ih.shape[1]
+        expected = {"weight_ih": (3 * hidden, features), "weight_hh": (3 * hidden, hidden), "bias_ih": (3 * hidden,),
+                    "bias_hh": (3 * hidden,), "head_weight": (hidden,), "head_bias": (),
+                    "feature_mean": (features,), "feature_std": (features,)}
+        for name, shape in expected.items():
+            value = getattr(self, name)
+            if value.shape != shape:
+                raise ValueError(f"model array {name} has shape {value.shape}, expected {shape}")
+            if not np.isfinite(value).all():
+                raise ValueError(f"model array {name} is not finite")
+        if not (self.feature_std > 0).all():
+            raise ValueError(f"model array feature_std must be > 0, got {self.feature_std.tolist()}")
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {name: np.asarray(getattr(self, name), dtype=np.float64) for name in WEIGHT_NAMES}
+        with path.open("wb") as file:  # np.savez would append ".npz" to a name without it
+            np.savez_compressed(file, config=np.array(json.dumps(self.config, sort_keys=True)),
+                                **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> GRUModel:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"model file {str(path)!r} does not exist (train one with python -m "
+                             "agents.train_detector)")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                stored = {name: data[name] for name in data.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+            raise ValueError(f"cannot read model file {str(path)!r}: {err}") from None
+        missing = [name for name in (*WEIGHT_NAMES, "config") if name not in stored]
+        if missing:
+            raise ValueError(f"model file {str(path)!r} lacks {missing}")
+        try:
+            config = json.loads(str(stored["config"]))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"model file {str(path)!r} has no JSON config: {err}") from None
+        arrays = {name: np.asarray(stored[name], dtype=np.float64) for name in WEIGHT_NAMES}
+        return cls(**arrays, config=config)
+
+
+def gru_step(model: GRUModel, h: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One GRU step (torch's equations) on standardised features (n, F): returns ``(h', logit)``."""
+    n_hidden = model.hidden
+    # einsum, not BLAS: a run's numbers must not depend on how many runs share the batch
+    gi = np.einsum("bi,ji->bj", features, model.weight_ih) + model.bias_ih
+    gh = np.einsum("bi,ji->bj", h, model.weight_hh) + model.bias_hh
+    reset = expit(gi[:, :n_hidden] + gh[:, :n_hidden])
+    update = expit(gi[:, n_hidden:2 * n_hidden] + gh[:, n_hidden:2 * n_hidden])
+    new = np.tanh(gi[:, 2 * n_hidden:] + reset * gh[:, 2 * n_hidden:])
+    h = (1.0 - update) * new + update * h
+    return h, np.einsum("bi,i->b", h, model.head_weight) + model.head_bias
+
+
+class NeuralDelayDetector(_PlantDetector):
+    """GRU delay-attack detector trained on simulated attacks (``python -m agents.train_detector``).
+
+    Statistic: the network's probability that the attack has started, in (0, 1); alarm when it is
+    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` (module docstring); the model must have
+    been trained for a plant with the same dimensions (``2 n_y + n_u`` features).
+
+    Parameters
+    ----------
+    plant : the known plant (default the paper's car); its stationary Kalman filter gives ``e_t``.
+    model : path of an ``.npz`` model file (default :data:`SHIPPED_MODEL`, trained on the realistic family).
+    threshold : alarm when the probability >= threshold, in (0, 1).
+    ref : the operating point subtracted from ``y_t`` (default the model's, the car's 60 km/h).
+    backend : "auto" or "numba" (the compiled GRU, :mod:`detectors.neural_numba`) or "numpy" (the readable
+        reference, :func:`gru_step`).
+    """
+
+    alarm_on_low = False
+    initial_statistic = 0.0
+
+    def __init__(self, plant: LinearPlant | None = None, model: str | Path | None = None, threshold: float = 0.5,
+                 ref: float | None = None, backend: str = "auto") -> None:
+        plant = self._set_plant(cruise_control() if plant is None else plant)
+        self.model_path = Path(SHIPPED_MODEL if model is None else model)
+        self.model = GRUModel.load(self.model_path)
+        expected = 2 * plant.n_y + plant.n_u
+        if self.model.n_features != expected:
+            raise ValueError(f"model {str(self.model_path)!r} takes {self.model.n_features} features, the plant "
+                             f"gives {expected} (2 n_y + n_u)")
+        self.threshold = check_threshold(threshold, unit_interval=True)
+        self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.gru_backend = "numpy" if backend == "numpy" else "numba"
+        self._set_backend("numpy", False)  # the filter and the clocks: the base class's numpy path
+        self._filter = NominalInnovations(plant)
+        m = self.model
+        self._kernel_weights = (np.ascontiguousarray(m.weight_ih.T), np.ascontiguousarray(m.weight_hh.T),
+                                m.bias_ih, m.bias_hh, m.head_weight, float(m.head_bias))
+
+    def _allocate(self, n_runs):
+        self._filter.reset(n_runs)
+        self._h = np.zeros((n_runs, self.model.hidden))
+
+    def _restart(self, runs, x0):
+        self._filter.reset_runs(runs, x0)
+        self._h[runs] = 0.0
+
+    def _features(self, u, y, t) -> np.ndarray:
+        """The standardised features of one step (n_runs, F); advances the Kalman filter."""
+        e = self._filter.innovation(u, y, t)
+        u_prev = np.zeros((t.size, self.plant.n_u)) if u is None else np.where((t > 0)[:, None], u, 0.0)
+        features = np.concatenate([e, y - self.ref, u_prev], axis=1)
+        return (features - self.model.feature_mean) / self.model.feature_std
+
+    def _update(self, u, y, t):
+        features = self._features(u, y, t)
+        if self.gru_backend == "numpy":
+            self._h, logit = gru_step(self.model, self._h, features)
+            return expit(logit)
+        return self._compiled(features[:, None, :])[:, 0]
+
+    def _compiled(self, features: np.ndarray) -> np.ndarray:
+        probability = np.empty(features.shape[:2])
+        gru_steps(self._h, np.ascontiguousarray(features), *self._kernel_weights, probability)
+        return probability
+
+    def run(self, u, y, x0=None) -> DetectionResult:
+        """Whole horizons at once (the compiled GRU runs over all steps in one call); the same numbers as
+        streaming :meth:`update`."""
+        if self.gru_backend == "numpy":
+            return super().run(u, y, x0)
+        u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
+        self.reset(y.shape[0], x0)
+        u_prev = shift_inputs(u)
+        features = np.empty((*y.shape[:2], self.model.n_features))
+        for k in range(y.shape[1]):
+            features[:, k] = self._features(u_prev[:, k] if k else None, y[:, k], self._time)
+            self._time = self._time + 1
+        statistic = self._compiled(features)
+        return DetectionResult(statistic, self.alarm_from(statistic))
+
+    def __repr__(self) -> str:
+        return f"NeuralDelayDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
+
+
+def detector_features(plant: LinearPlant, u: np.ndarray, y: np.ndarray, ref: float = PAPER_SPEED) -> np.ndarray:
+    """The raw (unstandardised) features of runs ``u``, ``y`` (n_runs, T[, dim]): (n_runs, T, 2 n_y + n_u),
+    exactly those :class:`NeuralDelayDetector` computes step by step (used for training)."""
+    u, y = as_batch(u, y, n_u=plant.n_u, n_y=plant.n_y)
+    u_prev = shift_inputs(u)
+    n_runs, n_steps = y.shape[:2]
+    innovations = NominalInnovations(plant)
+    innovations.reset(n_runs)
+    innovations.reset_runs(np.arange(n_runs), None)
+    e = np.empty((n_runs, n_steps, plant.n_y))
+    for k in range(n_steps):
+        t = np.full(n_runs, k)
+        e[:, k] = innovations.innovation(u_prev[:, k] if k else None, y[:, k], t)
+    return np.concatenate([e, y - ref, u_prev], axis=2)

@@ -1,0 +1,284 @@
+"""Learned detectors against the baselines and the bound: the tables of docs/learned_detectors.md.
+
+    python -m experiments.learned_detectors [--runs 1000] [--out results/learned_detectors]
+
+Runs the leaderboard (``experiments.leaderboard``, realistic family, cached) with the shipped neural
+detector, the same network trained with the replay family held out, the shipped PPO detector and the
+baselines, all calibrated to the common false-alarm budget. Writes ``learned_detectors.md`` and
+``.json`` (ADD of Def. 2 per scenario with its standard error and detection rate, the held-out PFA, the
+ratio to the bound and to the best baseline, the generalisation check on the held-out family, training
+and inference cost) and ``learned_detectors.png``. With a stress-test JSON computed by this code
+(``python -m experiments.stress_test``), it adds the adaptive attacks' stealth per detector.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from delay_env.arguments import command_parser, positive_int, provenance, run_command
+from delay_env.plotting import pyplot, save_figure
+from detectors.neural import SHIPPED_MODEL, GRUModel
+from detectors.sb3 import CONFIG_NAME, SHIPPED_POLICY
+from experiments.stress.report import STRESS_RESULTS, Z95, usable_stress_results
+
+MODELS = SHIPPED_MODEL.parent
+HOLDOUT_FAMILY = "replay"
+HOLDOUT_MODEL = Path(__file__).with_name("models") / f"neural_gru_without_{HOLDOUT_FAMILY}.npz"
+def _relative(path: Path) -> str:
+    """``path`` relative to the working directory when inside it (machine-independent rows), else absolute."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+#: Learned detectors: label -> registry spec.
+LEARNED = {"neural": "neural", f"neural ({HOLDOUT_FAMILY} held out)": f"neural:{_relative(HOLDOUT_MODEL)}",
+           "PPO detector": "ppo-detector"}
+BASELINES = ("glr", "shiryaev", "cusum", "chi2", "imm", "mht")
+GOAL_RATIO = 1.5  # the neural detector's target: ADD within 1.5x of the bound on table1
+
+
+def check_disjoint(seeds) -> None:
+    """Raise ValueError if a training seed is one of the leaderboard's scenario seeds or falls in a stress
+    test seed range: a learned detector must never see the episodes it is ranked on."""
+    from experiments.board.suite import default_suite
+    from experiments.stress.learned import BASELINE_SEED
+    from experiments.stress.tasks import EVAL_SEED, SEARCH_SEED, SELECTION_SEED
+
+    board = {s.seed for s in default_suite(learned_model=None)}
+    stress = [(first, first + 10_000_000) for first in (EVAL_SEED, SELECTION_SEED, SEARCH_SEED, BASELINE_SEED)]
+    for seed in seeds:
+        if seed in board or any(low <= seed < high for low, high in stress):
+            raise ValueError(f"training seed {seed} is used by the leaderboard or the stress test")
+
+
+def training_seeds_of_shipped_models() -> dict[str, list[int]]:
+    """The seeds each shipped learned model was trained on (from the configs stored with them)."""
+    seeds = {label: GRUModel.load(path).config["data_seeds"] for label, path in
+             (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)) if path.is_file()}
+    config = SHIPPED_POLICY.with_name(CONFIG_NAME)
+    if config.is_file():
+        seeds["PPO detector"] = json.loads(config.read_text())["env_seeds"]
+    return seeds
+
+
+def board(runs: int, out: Path, progress: bool) -> dict:
+    """The leaderboard JSON of the learned detectors and the baselines (realistic family)."""
+    from experiments import leaderboard
+
+    argv = ["--family", "realistic", "--runs", str(runs), "--out", str(out)]
+    for spec in (*LEARNED.values(), *BASELINES):
+        argv += ["--detector", spec]
+    leaderboard.main(argv + ([] if progress else ["--no-progress"]))
+    return json.loads((out / "leaderboard.json").read_text())
+
+
+def _rows(data: dict) -> dict[tuple[str, str], dict]:
+    return {(r["detector"], r["scenario"]): r for r in data["rows"]
+            if r["family"] == "realistic" and r["variant"] in ("calibrated", "reference")}
+
+
+def compare(data: dict) -> dict:
+    """Per attacked scenario: every detector's calibrated ADD (with SE, detection rate, held-out PFA), the
+    bound, the best baseline, and the learned detectors' ratios to both."""
+    rows = _rows(data)
+    scenarios = [s for s in dict.fromkeys(sc for _, sc in rows) if (("bound", s) in rows)]
+    table = {}
+    for scenario in scenarios:
+        bound = rows[("bound", scenario)]["add_s"]
+        cells = {}
+        for label, spec in (*LEARNED.items(), *((b, b) for b in BASELINES)):
+            r = rows.get((spec, scenario))
+            cells[label] = None if r is None or r["status"] != "ok" else {
+                "add_s": r["add_s"], "add_se_s": r["add_se_s"], "detection_rate": r["detection_rate"],
+                "pfa": r["pfa"], "pfa_high": r["pfa_high"], "censored": r["censored"],
+                "us_per_step": r["us_per_step"]}
+        ok = {b: cells[b] for b in BASELINES if cells[b] is not None}
+        best = min(ok, key=lambda b: ok[b]["add_s"]) if ok else None
+        entry = {"bound_s": bound, "best_baseline": best, "detectors": cells}
+        for label in LEARNED:
+            c = cells[label]
+            if c is None:
+                continue
+            c["to_bound"] = c["add_s"] / bound if bound else None
+            if best is not None:
+                b = ok[best]
+                c["minus_best_s"] = c["add_s"] - b["add_s"]
+                c["minus_best_se_s"] = math.hypot(c["add_se_s"] or 0.0, b["add_se_s"] or 0.0)
+        table[scenario] = entry
+    return table
+
+
+def goals(table: dict) -> dict:
+    """The issue's two goals, measured: the neural detector within 1.5x of the bound on table1; the
+    held-out model no worse than the best baseline on the held-out family (within 1.96 SE)."""
+    neural = table.get("table1", {}).get("detectors", {}).get("neural")
+    held = table.get(HOLDOUT_FAMILY, {}).get("detectors", {}).get(f"neural ({HOLDOUT_FAMILY} held out)")
+    return {
+        "table1_ratio_to_bound": None if neural is None else neural["to_bound"],
+        "table1_goal_met": None if neural is None else neural["to_bound"] <= GOAL_RATIO,
+        "holdout_minus_best_s": None if held is None else held["minus_best_s"],
+        "holdout_minus_best_se_s": None if held is None else held["minus_best_se_s"],
+        "holdout_goal_met": None if held is None else held["minus_best_s"] <= Z95 * held["minus_best_se_s"],
+    }
+
+
+def training_costs() -> dict:
+    """Training cost and provenance of each shipped learned model (from the configs stored with them)."""
+    costs = {}
+    for label, path in (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)):
+        if path.is_file():
+            c = GRUModel.load(path).config
+            costs[label] = {"command": c["command"], "seconds": c["training_seconds"],
+                            "simulation_seconds": c["simulation_seconds"], "episodes": c["episodes"],
+                            "steps": c["steps"], "iterations": c["iterations"], "hidden": c["hidden"],
+                            "hold_out": c["hold_out"], "parameters": _parameters(path)}
+    config = SHIPPED_POLICY.with_name(CONFIG_NAME)
+    if config.is_file():
+        c = json.loads(config.read_text())
+        costs["PPO detector"] = {"command": c["command"], "seconds": c["training_seconds"],
+                                 "timesteps": c["timesteps"], "history": c["history"]}
+    return costs
+
+
+def _parameters(path: Path) -> int:
+    m = GRUModel.load(path)
+    return sum(getattr(m, n).size for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh", "head_weight")) + 1
+
+
+def adaptive(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
+    """The stress test's summary rows (both objectives, the largest attack delay) of the learned detectors
+    and the baselines, from the first stress JSON computed by this code, and a note saying which (or why none)."""
+    usable, notes = usable_stress_results(stress_paths, {"realistic": 0.01})
+    if usable is None:
+        return [], "; ".join(notes) or "no stress-test results (run python -m experiments.stress_test)"
+    path, data = usable
+    summary = data["summary"]
+    top = max(s["max_attack_delay"] for s in summary)
+    wanted = set(LEARNED.values()) | set(BASELINES)
+    rows = [s for s in summary if s["detector"] in wanted and s["max_attack_delay"] == top]
+    return rows, f"from {path} ({data['meta'].get('command')}), attack delays up to {top} steps"
+
+
+def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_note: str, command: str) -> str:
+    labels = [*LEARNED, *BASELINES]
+    lines = [f"Command: `{command}`", "",
+             "Calibrated ADD (Def. 2) in s, standard error, detection rate; realistic family. Bound: the "
+             "information bound of the scenario (an oracle that knows the attack). Best baseline among "
+             f"{', '.join(BASELINES)}.", "",
+             "| scenario | bound | " + " | ".join(labels) + " | best baseline |",
+             "| --- | ---: | " + " | ".join("---:" for _ in labels) + " | --- |"]
+    for scenario, entry in table.items():
+        cells = []
+        for label in labels:
+            c = entry["detectors"][label]
+            cells.append("failed" if c is None else
+                         f"{c['add_s']:.2f} ± {c['add_se_s']:.2f} ({c['detection_rate']:.3f})")
+        lines.append(f"| {scenario} | {entry['bound_s']:.2f} | " + " | ".join(cells) + f" | {entry['best_baseline']} |")
+    lines += ["", "Ratios: learned ADD / bound, and learned minus best baseline (± SE, independent):", "",
+              "| scenario | " + " | ".join(f"{label} / bound | {label} − best" for label in LEARNED) + " |",
+              "| --- | " + " | ".join("---: | ---:" for _ in LEARNED) + " |"]
+    for scenario, entry in table.items():
+        cells = []
+        for label in LEARNED:
+            c = entry["detectors"][label]
+            cells += ["–", "–"] if c is None else [f"{c['to_bound']:.2f}",
+                                                    f"{c['minus_best_s']:+.2f} ± {c['minus_best_se_s']:.2f}"]
+        lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
+    pfa = {label: max((e["detectors"][label]["pfa_high"] for e in table.values() if e["detectors"][label]),
+                      default=None) for label in labels}
+    lines += ["", "Largest upper 95 % bound of the held-out PFA over the attacked scenarios: " +
+              ", ".join(f"{k} {v:.3f}" for k, v in pfa.items() if v is not None) + ".", "",
+              "Goals: " + _goal_text(goal), "", "Training cost (shipped models):", ""]
+    for label, c in costs.items():
+        lines.append(f"- {label}: {c['seconds']:.0f} s on the 2-core machine (`{c['command']}`)")
+    us = {label: [e["detectors"][label]["us_per_step"] for e in table.values() if e["detectors"][label]]
+          for label in labels}
+    lines += ["", "Inference, µs per run-step (mean over the scenarios, the board's timing): " +
+              ", ".join(f"{k} {sum(v) / len(v):.2f}" for k, v in us.items() if v and all(x is not None for x in v)) +
+              ".", "", f"Adaptive attacks: {stress_note}", ""]
+    if stress:
+        lines += ["| detector | objective | best scripted | strongest adaptive | attacker | margin |",
+                  "| --- | --- | ---: | ---: | --- | ---: |"]
+        for s in sorted(stress, key=lambda s: (s["objective"], s["stealth"])):
+            lines.append(f"| {s['detector']} | {s['objective']} | {_num(s['best_scripted_stealth'])} | "
+                         f"{_num(s['stealth'])} ± {_num(s['stealth_se'])} | {s['strongest']} | "
+                         f"{_num(s['margin'])} ± {_num(s['margin_se'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _num(value) -> str:
+    return "–" if value is None else f"{value:.1f}"
+
+
+def _goal_text(goal: dict) -> str:
+    ratio = goal["table1_ratio_to_bound"]
+    held = goal["holdout_minus_best_s"]
+    parts = ["table1: neural / bound = " + ("not measured" if ratio is None else
+                                             f"{ratio:.2f} (goal <= {GOAL_RATIO}: "
+                                             f"{'met' if goal['table1_goal_met'] else 'not met'})")]
+    parts.append(f"{HOLDOUT_FAMILY} held out: neural minus best baseline = " + (
+        "not measured" if held is None else f"{held:+.2f} ± {goal['holdout_minus_best_se_s']:.2f} s (goal: no "
+        f"worse, within 1.96 SE: {'met' if goal['holdout_goal_met'] else 'not met'})"))
+    return "; ".join(parts) + "."
+
+
+def plot(table: dict, path: Path, command: str) -> Path | None:
+    plt = pyplot()
+    if plt is None:
+        return None
+    labels = [*LEARNED, "glr", "shiryaev", "cusum"]
+    scenarios = list(table)
+    fig, ax = plt.subplots(figsize=(10, 4.4))
+    width = 0.8 / (len(labels) + 1)
+    for i, label in enumerate(["bound", *labels]):
+        values = [table[s]["bound_s"] if label == "bound" else
+                  (table[s]["detectors"][label] or {}).get("add_s", float("nan")) for s in scenarios]
+        ax.bar([k + i * width for k in range(len(scenarios))], values, width, label=label,
+               color="black" if label == "bound" else None)
+    ax.set_xticks([k + 0.4 for k in range(len(scenarios))], scenarios)
+    ax.set_yscale("log")
+    ax.set_ylabel("ADD (Def. 2) [s], calibrated")
+    ax.set_title("Learned detectors vs baselines vs the bound (realistic family, common false-alarm budget)",
+                 fontsize=10)
+    ax.legend(fontsize=7, ncol=len(labels) + 1, loc="upper center", bbox_to_anchor=(0.5, -0.08))
+    fig.text(0.01, 0.01, command, fontsize=7, color="grey")
+    return save_figure(plt, fig, path)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = command_parser(__doc__, prog="python -m experiments.learned_detectors")
+    parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario (the board's default)")
+    parser.add_argument("--out", type=Path, default=Path("results/learned_detectors"), help="output folder")
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    args = parser.parse_args(argv)
+    command = provenance("experiments.learned_detectors", argv)
+    for path in (SHIPPED_MODEL, HOLDOUT_MODEL, SHIPPED_POLICY):
+        if not path.is_file():
+            parser.error(f"model {path} is missing (see the README: retraining the learned detectors)")
+    for label, seeds in training_seeds_of_shipped_models().items():
+        try:
+            check_disjoint(seeds)
+        except ValueError as err:
+            parser.error(f"the {label} model cannot be ranked: {err}")
+    data = board(args.runs, args.out / "board", not args.no_progress)
+    table = compare(data)
+    goal = goals(table)
+    stress, note = adaptive()
+    result = {"command": command, "board_command": data["meta"]["command"], "runs": args.runs,
+              "fa_budget": data["meta"]["fa_budget"], "scenarios": table, "goals": goal,
+              "training": training_costs(), "adaptive": stress, "adaptive_note": note}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "learned_detectors.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+    text = markdown(table, goal, result["training"], stress, note, command)
+    (args.out / "learned_detectors.md").write_text(text)
+    figure = plot(table, args.out / "learned_detectors.png", command)
+    print(text)
+    print(f"wrote {args.out / 'learned_detectors.md'}, .json" + (f", {figure}" if figure else ""))
+
+
+if __name__ == "__main__":
+    run_command(main)

@@ -1,0 +1,225 @@
+"""The learned detectors: the GRU (detectors/neural.py) and the SB3 policy (detectors/sb3.py)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents.train_detector import TRAIN_SEED, train, training_seeds
+from delay_env import StepDelay, cruise_control, simulate
+from delay_env.plant import LinearPlant, family_loop
+from detectors.neural import SHIPPED_MODEL, GRUModel, NeuralDelayDetector, detector_features
+from detectors.registry import load_detector
+from experiments.learned_detectors import check_disjoint, training_seeds_of_shipped_models
+
+torch = pytest.importorskip("torch")
+
+
+def _runs(n_runs=9, n_steps=150, seed=3):
+    controller, noise_after_channel = family_loop("realistic")
+    traj = simulate(cruise_control(), controller, StepDelay(4, (40, 100)), n_runs, n_steps, seed,
+                    noise_after_channel=noise_after_channel)
+    return traj.u[..., 0], traj.y[..., 0]
+
+
+def _random_model(path, hidden=5, seed=0):
+    rng = np.random.default_rng(seed)
+    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3)), "weight_hh": rng.normal(size=(3 * hidden, hidden)),
+              "bias_ih": rng.normal(size=3 * hidden), "bias_hh": rng.normal(size=3 * hidden),
+              "head_weight": rng.normal(size=hidden), "head_bias": np.asarray(0.3),
+              "feature_mean": np.array([0.0, -3.0, 0.5]), "feature_std": np.array([1.0, 3.0, 0.4])}
+    return GRUModel(**arrays, config={"ref": 60.0}).save(path)
+
+
+def test_numpy_gru_equals_torch_gru(tmp_path):
+    """The detector's numpy inference against torch's own GRU (float64) on the same features."""
+    path = _random_model(tmp_path / "m.npz")
+    model = GRUModel.load(path)
+    u, y = _runs()
+    statistic = NeuralDelayDetector(model=path).run(u, y).statistic
+    gru = torch.nn.GRU(3, model.hidden, batch_first=True).double()
+    with torch.no_grad():
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            getattr(gru, f"{name}_l0").copy_(torch.from_numpy(getattr(model, name)))
+        x = (detector_features(cruise_control(), u, y, 60.0) - model.feature_mean) / model.feature_std
+        hidden = gru(torch.from_numpy(x))[0].numpy()
+    expected = 1.0 / (1.0 + np.exp(-(hidden @ model.head_weight + model.head_bias)))
+    np.testing.assert_allclose(statistic, expected, rtol=0, atol=1e-12)
+    assert statistic.std() > 0.01  # not a constant: the comparison can fail
+
+
+def test_compiled_gru_equals_the_numpy_reference(tmp_path):
+    path = _random_model(tmp_path / "m.npz", hidden=7)
+    u, y = _runs()
+    compiled = NeuralDelayDetector(model=path).run(u, y).statistic
+    reference = NeuralDelayDetector(model=path, backend="numpy").run(u, y).statistic
+    np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        NeuralDelayDetector(model=path, backend="cuda")
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend):
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=0.7, backend=backend)
+    u, y = _runs()
+    batch = detector.run(u, y)
+    detector.reset(u.shape[0])
+    stream = np.stack([detector.update(u[:, t - 1] if t else None, y[:, t])[0] for t in range(y.shape[1])], axis=1)
+    assert np.array_equal(stream, batch.statistic)
+    assert np.array_equal(batch.alarm, batch.statistic >= 0.7)
+    for rows in (slice(0, 1), slice(2, 3), slice(4, 9)):
+        assert np.array_equal(detector.run(u[rows], y[rows]).statistic, batch.statistic[rows])
+
+
+def test_reset_runs_restarts_only_the_selected_runs(tmp_path):
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"))
+    u, y = _runs(n_runs=4)
+    fresh = detector.run(u, y).statistic
+    detector.reset(4)
+    for t in range(30):
+        detector.update(u[:, t - 1] if t else None, y[:, t])
+    detector.reset_runs(np.array([1, 3]))
+    restarted = np.stack([detector.update(u[:, t - 1] if t else u[:, 29], y[:, t])[0] for t in range(20)], axis=1)
+    np.testing.assert_array_equal(restarted[[1, 3]], fresh[[1, 3], :20])
+    assert not np.array_equal(restarted[0], fresh[0, :20])
+
+
+def test_training_is_deterministic_for_a_seed():
+    kwargs = dict(episodes=24, n_steps=80, iterations=4, hidden=4, batch=6, progress=False)
+    first, again, other = train(seed=1, **kwargs), train(seed=1, **kwargs), train(seed=2, **kwargs)
+    for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh", "head_weight", "head_bias", "feature_mean"):
+        assert np.array_equal(getattr(first, name), getattr(again, name)), name
+    assert not np.array_equal(first.weight_hh, other.weight_hh)
+    assert first.config["data_seeds"] == training_seeds(1, 21)
+
+
+def test_training_seeds_never_meet_the_board_or_the_stress_test():
+    from agents.train_rl_detector import environment_seeds
+    from experiments.board.suite import default_suite
+    from experiments.stress.tasks import EVAL_SEED
+
+    for seed in range(10):
+        check_disjoint(training_seeds(seed, 21))
+        check_disjoint(environment_seeds(seed))
+    board = sorted({s.seed for s in default_suite(learned_model=None)})
+    for used in (board[0], board[-1], EVAL_SEED + 7):  # the check can fail
+        with pytest.raises(ValueError, match=f"training seed {used}"):
+            check_disjoint([TRAIN_SEED, used])
+
+
+def test_shipped_model_loads_offline_and_says_how_it_was_trained():
+    assert SHIPPED_MODEL.stat().st_size < 500_000
+    detector = load_detector("neural")
+    assert isinstance(detector, NeuralDelayDetector) and detector.model_path == SHIPPED_MODEL
+    config = detector.model.config
+    assert config["family"] == "realistic" and config["hold_out"] == []
+    assert config["command"].startswith("python -m agents.train_detector")
+    for seeds in training_seeds_of_shipped_models().values():  # every shipped model
+        check_disjoint(seeds)
+    u, y = _runs(n_runs=2)
+    statistic = detector.run(u, y).statistic
+    assert ((statistic > 0) & (statistic < 1)).all()
+
+
+def test_bad_models_and_plants_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_detector("neural:" + str(tmp_path / "missing.npz"))
+    with pytest.raises(ValueError, match="names no model file"):
+        load_detector("sb3:")
+    (tmp_path / "broken.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="cannot read model file"):
+        NeuralDelayDetector(model=tmp_path / "broken.npz")
+    plant = LinearPlant(A=np.eye(2), B=np.eye(2), C=np.eye(2), Q=np.eye(2), R=np.eye(2))
+    with pytest.raises(ValueError, match="takes 3 features, the plant gives 6"):
+        NeuralDelayDetector(plant=plant, model=_random_model(tmp_path / "m.npz"))
+    with pytest.raises(ValueError, match="threshold must lie in"):
+        NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=1.5)
+
+
+# ------------------------------------------------------------------------------------------- SB3 detector
+@pytest.fixture(scope="module")
+def sb3_model(tmp_path_factory):
+    pytest.importorskip("stable_baselines3")
+    from agents.train_rl_detector import train as train_rl
+    from detectors.sb3 import CONFIG_NAME
+
+    folder = tmp_path_factory.mktemp("rl")
+    model, config = train_rl(seed=0, timesteps=512, history=3, horizon=80, progress=False)
+    model.save(folder / "model.zip")
+    (folder / CONFIG_NAME).write_text(json.dumps(config))
+    return model, folder / "model.zip"
+
+
+def test_sb3_detector_sees_the_env_observation_and_gives_the_policy_probability(sb3_model):
+    from agents.train_detector import training_mixture
+    from delay_env.envs import DelayDetectVectorEnv
+
+    model, path = sb3_model
+    detector = load_detector(f"sb3:{path}")
+    assert detector.history == 3 and detector.config["timesteps"] == 512
+    env = DelayDetectVectorEnv(num_envs=5, history=3, horizon=60, family="realistic", scenario=training_mixture(61))
+    obs, _ = env.reset(seed=11)
+    detector.reset(5)
+    u_prev = None
+    for _ in range(40):
+        newest = obs.reshape(5, 3, 2)[:, 0].astype(np.float64)
+        statistic, alarm = detector.update(u_prev, newest[:, 1] + 60.0)
+        assert np.array_equal(detector._window.reshape(5, -1), obs)  # the policy's input is the env's
+        with torch.no_grad():
+            probs = model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs[:, 1].numpy()
+        np.testing.assert_allclose(statistic, probs, rtol=0, atol=1e-6)
+        assert np.array_equal(alarm, statistic >= 0.5)
+        obs, *_ = env.step(np.zeros(5, dtype=np.int64))
+        u_prev = obs.reshape(5, 3, 2)[:, 0, 0].astype(np.float64)
+    rows = detector.run(np.zeros((6, 30)), np.full((6, 30), 58.0)).statistic
+    assert np.array_equal(detector.run(np.zeros((1, 30)), np.full((1, 30), 58.0)).statistic, rows[:1])
+
+
+def test_sb3_detector_refuses_a_value_based_model(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import DQN
+
+    from delay_env.envs import DelayDetectEnv
+
+    env = DelayDetectEnv(horizon=50, scenario=StepDelay(2, 10))
+    DQN("MlpPolicy", env, learning_starts=0, buffer_size=100).save(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match="no actor-critic policy"):
+        load_detector(f"sb3:{tmp_path / 'dqn.zip'}")
+
+
+def test_the_board_runs_the_learned_detectors_and_keys_the_cache_by_the_model_file(sb3_model, tmp_path):
+    import shutil
+
+    from experiments.board.work import detector_source_hash
+    from experiments.leaderboard import main as leaderboard_main
+
+    _, path = sb3_model
+    mine = tmp_path / "mine"
+    shutil.copytree(path.parent, mine)
+    neural = tmp_path / "n.npz"
+    _random_model(neural)
+    specs = ["neural", f"neural:{neural}", f"sb3:{mine / 'model.zip'}"]
+    argv = ["--runs", "20", "--calibration-runs", "300", "--chunk-runs", "20", "--family", "realistic",
+            "--scenario", "table1", "--workers", "1", "--no-progress", "--out", str(tmp_path / "board")]
+    for spec in specs:
+        argv += ["--detector", spec]
+    leaderboard_main(argv)
+    rows = json.loads((tmp_path / "board" / "leaderboard.json").read_text())["rows"]
+    calibrated = {r["detector"]: r for r in rows if r["variant"] == "calibrated" and r["scenario"] == "table1"}
+    assert set(calibrated) == set(specs) and all(r["status"] == "ok" for r in calibrated.values())
+    before = detector_source_hash(f"neural:{neural}")
+    _random_model(neural, seed=1)  # retrained: another model file, another cache key
+    assert detector_source_hash(f"neural:{neural}") != before
+    assert detector_source_hash("neural") == "builtin"  # the shipped model is part of the code hash
+
+
+def test_rl_detector_training_is_deterministic_for_a_seed(sb3_model):
+    from agents.train_rl_detector import train as train_rl
+
+    model, _ = sb3_model
+    again, config = train_rl(seed=0, timesteps=512, history=3, horizon=80, progress=False)
+    first, second = model.policy.state_dict(), again.policy.state_dict()
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert config["env_seeds"][0] == TRAIN_SEED + 500
