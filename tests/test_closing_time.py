@@ -335,3 +335,6 @@ def test_detect_env_draws_a_closing_step_per_episode_and_the_cruise_controller_e
         DelayDetectEnv(closed_loop_from=(10, 20), controller=ProportionalController())
     with pytest.raises(ValueError, match="closed_loop_from"):
         DelayDetectEnv(closed_loop_from=(30, 20))
+    checked = gym.make("DelayDetect-v0", closed_loop_from=[20, 30], family="realistic", horizon=60,
+                       scenario=NoAttack())
+    no_warnings(gym_check_env, checked.unwrapped, skip_render_check=True)
