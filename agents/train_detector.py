@@ -4,12 +4,14 @@
 
 Simulates ``--episodes`` runs of ``--steps`` steps of the realistic family (human driver, sensor noise after
 the channel) under a mixture of the leaderboard's attack families (Table I step delays, ramp, random,
-intermittent, replay, beyond-N, the ramps the stress test's search finds strongest, a share without
-attack; ``--closed-loop-share`` of the runs with the cruise controller engaged at a random step), from
-training seeds that never overlap the leaderboard's or the stress test's (asserted). The network
-(:mod:`detectors.neural`) learns the per-step probability that the attack has started (binary cross-entropy
-on ``t >= onset``). Deterministic for a seed (one torch thread, deterministic algorithms). Writes the model
-(``.npz`` with its config: command, seeds, families, cost, loss curve) and prints steps per second.
+intermittent, replay, beyond-N, the ramps the stress test's search finds strongest, a quarter of the runs
+without attack; 3 of the 20 simulation groups with the cruise controller engaged at 10, 30 or 60 s), from
+training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
+``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
+network (:mod:`detectors.neural`) learns the per-step probability that the attack has started (binary
+cross-entropy on ``t >= onset``). Deterministic for a seed (one torch thread, deterministic algorithms).
+Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
+training throughput.
 
 Retrain the shipped model (``load_detector("neural")``) with
 ``python -m agents.train_detector --out detectors/models/neural_gru.npz``.

@@ -4,12 +4,13 @@
 
 The hidden adversary draws from the training mixture of the neural detector (``agents.train_detector``:
 every attack family of the leaderboard and the stress test's strongest ramps, a quarter of the episodes
-clean), with episode seeds that never overlap the leaderboard's or the stress test's (asserted by the tests and the
-report, ``experiments.learned_detectors.check_disjoint``). The policy
-sees the last ``--history`` pairs ``(u_{t-1}, y_t - ref)`` (2 s by default); the cruise controller engages at
-a random step in a share of the episodes (:data:`CLOSING_RANGE`); reward ``-dt`` per undetected attacked step and
-``-false_alarm_cost`` for a false alarm. Writes ``model.zip`` and ``detector_config.json`` (command, seeds,
-cost) under ``--out`` and prints env-steps per second; ``load_detector("sb3:<out>/model.zip")`` is the detector.
+clean), with episode seeds that never meet the leaderboard's or the stress test's (checked by
+``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
+policy sees the last ``--history`` pairs ``(u_{t-1}, y_t - ref)`` (2 s by default); the cruise controller
+engages at a random step in a share of the episodes (:data:`CLOSING_RANGE`); reward ``-dt`` per undetected
+attacked step and ``-false_alarm_cost`` (10) for a false alarm. Writes ``model.zip`` and
+``detector_config.json`` (command, seeds, cost) under ``--out`` and prints env-steps per second;
+``load_detector("sb3:<out>/model.zip")`` is the detector.
 """
 
 from __future__ import annotations
