@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from delay_env.results import strict
 from experiments.board.work import failure
 from experiments.readings import Reading
@@ -127,6 +129,27 @@ def run_candidate(candidate: Candidate) -> dict:
     except Exception as err:  # noqa: BLE001 - a reading that cannot run is reported, the others go on
         return failure(err)
     return strict({"status": "ok", "error": None, "score": fit["score"], "worst": fit["worst"], "rows": rows})
+
+
+#: The continuous open points the optimiser searches (log10 bounds), starting from the best grid candidate.
+CONTINUOUS = {"controller_gain": (-1.3, 0.2), "sim_q": (-1.0, 1.0), "sim_r": (-5.0, -1.0),
+              "filter_q": (-1.0, 2.0), "filter_r": (-5.0, -1.0)}
+
+
+def decode(x, base: Candidate, runs: int) -> Candidate:
+    """The candidate of an optimiser point ``x`` in [0, 1]^5 (log-uniform on :data:`CONTINUOUS`, four
+    significant figures), with ``base``'s discrete readings."""
+    fields = dict(base.fields)
+    for value, (name, (low, high)) in zip(x, CONTINUOUS.items(), strict=True):
+        fields[name] = float(f"{10 ** (low + (high - low) * min(max(float(value), 0.0), 1.0)):.4g}")
+    return Candidate(tuple(sorted(fields.items())), runs, base.seed)
+
+
+def encode(candidate: Candidate) -> list[float]:
+    """The optimiser point of a candidate's continuous readings (their defaults where it has none)."""
+    fields = {**{name: getattr(Reading(), name) for name in CONTINUOUS}, **dict(candidate.fields)}
+    return [min(max((np.log10(fields[name]) - low) / (high - low), 0.0), 1.0)
+            for name, (low, high) in CONTINUOUS.items()]
 
 
 def candidates(runs: int, seed: int, grid: dict = GRID) -> list[Candidate]:

@@ -5,7 +5,9 @@ undelayed measurement, w ~ N(0, 1) and v ~ N(0, 0.01) both in the simulation and
 parsimonious Markov model with uniform transitions among delayed modes, p1 = P(no delay | delay), the
 filters started at the true state, first IMM update at t = N + 1 (``docs/design.md``). The other
 entries change one point each (``python -m experiments.readings_report`` reports what each gives), except
-``paper-fit``, the combination closest to Table I found by ``python -m experiments.fit_readings``.
+``paper-fit-grid`` and ``paper-fit``, the closest to Table I found by ``python -m experiments.fit_readings``
+(the grid's best combination of discrete points; the same with the driver's gain and the four noise levels
+fitted by CMA-ES): fitted values, not readings of the text.
 """
 
 from __future__ import annotations
@@ -98,8 +100,11 @@ READINGS: dict[str, Reading] = {
     "least-squares-x0": Reading(initial_estimate="least_squares"),
     "burn-in-10s": Reading(alarm_from_s=10.0),
     "closed-loop": Reading(controller_measurement="delayed"),
-    # the best combination of `python -m experiments.fit_readings` (four points changed at once; not the text)
-    "paper-fit": Reading(controller_measurement="delayed", delayed_modes="sticky", filter_q=10.0, sim_r=1e-4),
+    # the closest to Table I found by `python -m experiments.fit_readings` (not the text): the grid's best
+    # combination of discrete points, and the same with its continuous points fitted by CMA-ES
+    "paper-fit-grid": Reading(controller_measurement="delayed", delayed_modes="sticky", filter_q=10.0, sim_r=1e-4),
+    "paper-fit": Reading(controller_measurement="delayed", delayed_modes="sticky", controller_gain=0.6387,
+                         sim_q=0.27, sim_r=1.038e-05, filter_q=1.017, filter_r=0.0003045),
 }
 
 

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from delay_env import paper
@@ -51,3 +52,32 @@ def test_search_candidates_cover_the_grid_and_run_cached(tmp_path, monkeypatch):
     monkeypatch.setattr(fit_score, "run_candidate", lambda c: pytest.fail("recomputed a cached candidate"))
     again = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
     assert again == first
+
+
+def test_optimiser_points_decode_encode_and_cma_finds_a_known_optimum():
+    from experiments.fit_readings import optimise
+    from experiments.fit_score import CONTINUOUS, Candidate, decode, encode
+
+    base = Candidate((("controller_measurement", "delayed"), ("filter_q", 10.0)), 5, 0)
+    point = encode(base)
+    assert decode(point, base, 5).fields == tuple(sorted({**dict(base.fields), "controller_gain": 1.0,
+                                                            "sim_q": 1.0, "sim_r": 0.01, "filter_r": 0.01}.items()))
+    assert decode([2.0, -1.0, 0.5, 0.5, 0.5], base, 5).fields[0] == ("controller_gain", 1.585)  # clipped to bounds
+    target = {"controller_gain": 0.3, "sim_q": 2.0, "sim_r": 1e-3, "filter_q": 3.0, "filter_r": 1e-4}
+    seen = []
+
+    def run(batch, label):  # a known score: squared log-distance to the target (no simulation)
+        seen.extend(batch)
+        return {c: {"status": "ok", "score": sum(np.log10(dict(c.fields)[k] / v) ** 2 for k, v in target.items())}
+                for c in batch}
+
+    evaluated, curve = optimise(base, 12, seed=0, run=run)
+    assert len(evaluated) == 96 and [g["generation"] for g in curve] == list(range(1, 13))
+    best = min(evaluated, key=lambda c: evaluated[c]["score"])
+    assert evaluated[best]["score"] < curve[0]["best_score"] / 10  # it converges towards the target (5.6 at the start)
+    assert dict(best.fields)["controller_measurement"] == "delayed"  # the discrete readings stay fixed
+    first = list(seen)
+    seen.clear()
+    optimise(base, 12, seed=0, run=run)
+    assert seen == first  # deterministic: an interrupted search resumes from the cache
+    assert set(CONTINUOUS) == set(target)
