@@ -55,14 +55,19 @@ def check_disjoint(seeds) -> None:
             raise ValueError(f"training seed {seed} is used by the leaderboard or the stress test")
 
 
+def shipped_configs() -> dict[str, dict]:
+    """The training config stored with each shipped learned model that exists, by label."""
+    configs = {label: GRUModel.load(path).config for label, path in
+               (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)) if path.is_file()}
+    policy_config = SHIPPED_POLICY.with_name(CONFIG_NAME)
+    if policy_config.is_file():
+        configs["PPO detector"] = json.loads(policy_config.read_text())
+    return configs
+
+
 def training_seeds_of_shipped_models() -> dict[str, list[int]]:
     """The seeds each shipped learned model was trained on (from the configs stored with them)."""
-    seeds = {label: GRUModel.load(path).config["data_seeds"] for label, path in
-             (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)) if path.is_file()}
-    config = SHIPPED_POLICY.with_name(CONFIG_NAME)
-    if config.is_file():
-        seeds["PPO detector"] = json.loads(config.read_text())["env_seeds"]
-    return seeds
+    return {label: c.get("data_seeds", c.get("env_seeds")) for label, c in shipped_configs().items()}
 
 
 def board(runs: int, out: Path, progress: bool) -> dict:
@@ -128,25 +133,9 @@ def goals(table: dict) -> dict:
 
 def training_costs() -> dict:
     """Training cost and provenance of each shipped learned model (from the configs stored with them)."""
-    costs = {}
-    for label, path in (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)):
-        if path.is_file():
-            c = GRUModel.load(path).config
-            costs[label] = {"command": c["command"], "seconds": c["training_seconds"],
-                            "simulation_seconds": c["simulation_seconds"], "episodes": c["episodes"],
-                            "steps": c["steps"], "iterations": c["iterations"], "hidden": c["hidden"],
-                            "hold_out": c["hold_out"], "parameters": _parameters(path)}
-    config = SHIPPED_POLICY.with_name(CONFIG_NAME)
-    if config.is_file():
-        c = json.loads(config.read_text())
-        costs["PPO detector"] = {"command": c["command"], "seconds": c["training_seconds"],
-                                 "timesteps": c["timesteps"], "history": c["history"]}
-    return costs
-
-
-def _parameters(path: Path) -> int:
-    m = GRUModel.load(path)
-    return sum(getattr(m, n).size for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh", "head_weight")) + 1
+    keys = ("command", "training_seconds", "simulation_seconds", "episodes", "steps", "iterations", "hidden",
+            "hold_out", "timesteps", "history")
+    return {label: {k: c[k] for k in keys if k in c} for label, c in shipped_configs().items()}
 
 
 def adaptive(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
@@ -194,7 +183,7 @@ def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_no
               ", ".join(f"{k} {v:.3f}" for k, v in pfa.items() if v is not None) + ".", "",
               "Goals: " + _goal_text(goal), "", "Training cost (shipped models):", ""]
     for label, c in costs.items():
-        lines.append(f"- {label}: {c['seconds']:.0f} s on the 2-core machine (`{c['command']}`)")
+        lines.append(f"- {label}: {c['training_seconds']:.0f} s on the 2-core machine (`{c['command']}`)")
     us = {label: [e["detectors"][label]["us_per_step"] for e in table.values() if e["detectors"][label]]
           for label in labels}
     lines += ["", "Inference, µs per run-step (mean over the scenarios, the board's timing): " +
