@@ -58,7 +58,7 @@ from experiments.board.scheduling import (
     process_pool,
     stop_interrupted,
 )
-from experiments.board.suite import FAMILIES, SUITE_VERSION, default_suite
+from experiments.board.suite import FAMILIES, SUITE_VERSION, calibration_scenario, default_suite
 from experiments.board.work import code_hash
 from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
@@ -129,8 +129,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="scenario family, repeatable (default: all; 'realistic' is the ranking family, "
                              "'paper' the literal model of the paper, kept for reproduction)")
     parser.add_argument("--scenario", action="append", default=None,
-                        help="run only this scenario (repeatable; the calibration scenario always runs); one of: "
-                             + ", ".join(dict.fromkeys(s.name for s in default_suite() if s.name != "calibration")))
+                        help="run only this scenario (repeatable; its calibration scenario always runs); one of: "
+                             + ", ".join(dict.fromkeys(s.name for s in default_suite() if not s.is_calibration)))
     parser.add_argument("--learned", type=Path, default=None,
                         help="path of a trained agents model.zip: adds a 'learned' attack scenario")
     parser.add_argument("--out", type=Path, default=Path("results/leaderboard"),
@@ -148,10 +148,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--detector-kwargs: given {len(kwargs)} times for {len(specs)} --detector")
     if args.learned is not None and not args.learned.is_file():
         parser.error(f"--learned: {args.learned} is not a file")
-    names = [s.name for s in default_suite()] + ["learned"]
+    names = list(dict.fromkeys(s.name for s in default_suite() if not s.is_calibration)) + ["learned"]
     for name in args.scenario or []:
-        if name not in names or name == "calibration":
-            parser.error(f"--scenario: unknown scenario {name!r}; choose from {', '.join(names[1:])}")
+        if name not in names:
+            parser.error(f"--scenario: unknown scenario {name!r}; choose from {', '.join(names)}")
     for spec in specs:
         if ":" not in spec and spec not in BUILTIN:
             parser.error(f"--detector: unknown detector {spec!r}; built-ins: {', '.join(BUILTIN)}, or give "
@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> None:
     families = tuple(dict.fromkeys(args.family or FAMILIES))
     suite = default_suite(None if args.learned is None else str(args.learned), families=families)
     if args.scenario:
-        suite = [s for s in suite if s.name == "calibration" or s.name in args.scenario]
+        chosen = [s for s in suite if s.name in args.scenario]
+        suite = [s for s in suite if s in chosen or any(calibration_scenario(suite, c) == s for c in chosen)]
     try:
         rows, curves = leaderboard(args.detectors, suite, runs=args.runs, calibration_runs=args.calibration_runs,
                                 chunk_runs=args.chunk_runs, fa_budget=args.fa_budget, submit=submit, cache=cache,

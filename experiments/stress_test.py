@@ -6,8 +6,9 @@ PPO, several seeds each), scored by stealth with common random numbers.
                                       [--objectives delay damage] [--seeds 3] [--episodes 500]
                                       [--workers 2] [--scheduler tcp://HOST:PORT] [--quick] [--out results/stress_test]
 
-Operating point: per detector, the threshold whose false-alarm probability per 100 s episode without
-attack is within ``--fa-budget`` with 95 % confidence (the board's calibration scenario of ``--family``,
+Operating point: per detector and objective, the threshold whose false-alarm probability per 100 s episode
+without attack is within ``--fa-budget`` with 95 % confidence (the board's calibration scenario of
+``--family`` and of the objective's loop -- for damage the closed loop's, closing at 10 s --,
 ``--calibration-runs`` runs); the held-out rate is measured on every evaluation's no-attack runs. Stealth:
 each episode runs with and without the attack on the same noise; an alarm is a detection only if it comes
 before the no-attack run's, and damage accrues until the earlier of the two (objectives: ``delay``, the
@@ -125,21 +126,19 @@ def attack_tasks(args, calibrated: dict) -> list[AttackTask]:
     caps = [args.max_attack_delay] + ([args.within_delay] if args.within_delay else [])
     tasks = []
     for attacker in sorted(args.attackers, key=order.__getitem__):
-        for detector, c in calibrated.items():
-            for objective in args.objectives:
-                for cap in caps:
-                    if cap != args.max_attack_delay and attacker not in ("scripted", "cma-es"):
-                        continue
-                    seeds = args.seeds if attacker in LEARNED else 1  # scripted: deterministic; search: one
-                    setting = Setting(family=args.family, objective=objective, max_attack_delay=cap)
-                    tasks += [AttackTask(detector, setting, attacker, seed, c["threshold"], c["alarm_on_low"],
-                                         budget[attacker], args.episodes) for seed in range(seeds)]
+        for (detector, objective), c in calibrated.items():
+            for cap in caps:
+                if cap != args.max_attack_delay and attacker not in ("scripted", "cma-es"):
+                    continue
+                seeds = args.seeds if attacker in LEARNED else 1  # scripted: deterministic; search: one
+                setting = Setting(family=args.family, objective=objective, max_attack_delay=cap)
+                tasks += [AttackTask(detector, setting, attacker, seed, c["threshold"], c["alarm_on_low"],
+                                     budget[attacker], args.episodes) for seed in range(seeds)]
     if "scripted" in args.attackers:  # the labelled extra: the detectors' raw defaults (the paper's xi = 0.4)
         tasks += [AttackTask(detector, Setting(family=args.family, objective=objective,
                                                max_attack_delay=args.max_attack_delay),
                              "scripted", 0, c["default_threshold"], c["alarm_on_low"], 0, args.episodes)
-                  for detector, c in calibrated.items() for objective in args.objectives
-                  if c["default_threshold"] != c["threshold"]]
+                  for (detector, objective), c in calibrated.items() if c["default_threshold"] != c["threshold"]]
     return tasks
 
 
@@ -152,11 +151,11 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     start = time.perf_counter()
     progress = not args.no_progress
     try:
-        calibrations = [CalibrationTask(d, args.family, HORIZON, args.fa_budget, args.calibration_runs)
-                        for d in args.detectors]
+        calibrations = [CalibrationTask(d, args.family, objective, HORIZON, args.fa_budget, args.calibration_runs)
+                        for d in args.detectors for objective in args.objectives]
         done = execute(run_calibration, calibrations, cache, submit, progress, "calibration")
-        calibrated = {t.detector: done[t] for t in calibrations if done[t]["status"] == "ok"}
-        failed = {t.detector: done[t]["error"] for t in calibrations if done[t]["status"] != "ok"}
+        calibrated = {(t.detector, t.objective): done[t] for t in calibrations if done[t]["status"] == "ok"}
+        failed = {t.label: done[t]["error"] for t in calibrations if done[t]["status"] != "ok"}
         tasks = attack_tasks(args, calibrated)
         results = execute(run_attack, tasks, cache, submit, progress, "attackers")
     except KeyboardInterrupt:
@@ -170,19 +169,22 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         if result["status"] != "ok":
             failed[f"{task.label}"] = result["error"]
             continue
-        calibrated_point = task.threshold == calibrated[task.detector]["threshold"]
+        calibrated_point = task.threshold == calibrated[(task.detector, task.setting.objective)]["threshold"]
         rows += [{**r, "operating_point": "calibrated" if calibrated_point else "default"} for r in result["rows"]]
         if result["curve"] and calibrated_point:
             curves.append({"detector": task.detector, "objective": task.setting.objective,
                            "max_attack_delay": task.setting.max_attack_delay, "attacker": task.attacker,
                            "seed": task.seed, "points": result["curve"]})
     summary = summarise([r for r in rows if r["operating_point"] == "calibrated"])
+    by_detector: dict = {}  # detector -> objective -> calibration
+    for (detector, objective), c in calibrated.items():
+        by_detector.setdefault(detector, {})[objective] = c
     rows = [{k: v for k, v in r.items() if k != "scores"} for r in rows]  # per-episode scores: the cache keeps them
     meta = {"command": command, "family": args.family, "fa_budget": args.fa_budget, "horizon": HORIZON,
             "episodes": args.episodes, "seeds": args.seeds, "timesteps": args.timesteps,
             "recurrent_timesteps": args.recurrent_timesteps, "generations": args.generations,
             "calibration_runs": args.calibration_runs, "quick": args.quick, "code_hash": stress_code_hash(),
-            "calibration": calibrated, "failed": failed, "seconds": time.perf_counter() - start}
+            "calibration": by_detector, "failed": failed, "seconds": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     outputs = [args.out / "stress_test.json", args.out / "stress_test.csv", args.out / "stress_test.md"]
     write_atomic(outputs[0], strict_json({"meta": meta, "rows": rows, "summary": summary, "curves": curves}))

@@ -29,6 +29,7 @@ TINY = [
     Scenario("no-attack", "no attack", NoAttack(), 400, 2),
     Scenario("step", "0.3 s step", StepDelay(3, (100, 200)), 400, 3),
     Scenario("closed-loop", "closed loop", StepDelay(3, (100, 200)), 400, 4, closed_loop_from=0),
+    Scenario("calibration-closed-loop", "no attack, closed loop", NoAttack(), 400, 5, closed_loop_from=0),
 ]
 
 
@@ -79,6 +80,21 @@ def test_failing_detectors_are_reported_without_losing_the_others():
     err = next(r["error"] for r in rows if r["detector"] == nan)
     assert "ReturnsNaN.update() at step 0 returned a non-finite statistic nan" in err
     assert {r["detector"] for r in rows if r["variant"] == "reference"} == {"null", "perfect", "bound"}
+
+
+def test_each_scenario_is_calibrated_on_runs_of_its_own_loop():
+    rows, _ = board(in_process(), detectors=[("cusum", "{}")])
+    notes = {r["scenario"]: r["note"] for r in rows if r["variant"] == "calibrated"}
+    assert "(calibration-closed-loop)" in notes["closed-loop"]
+    assert all("(calibration)" in notes[s] for s in ("no-attack", "step"))
+    assert not any(r["scenario"].startswith("calibration") for r in rows)
+    # without a calibration of the closed loop its calibrated row fails, naming why; the others stand
+    rows, _ = leaderboard([("cusum", "{}")], TINY[:-1], runs=20, chunk_runs=20, fa_budget=0.05, submit=in_process(),
+                          cache=None, progress=False)
+    closed = next(r for r in rows if r["variant"] == "calibrated" and r["scenario"] == "closed-loop")
+    assert closed["status"] == "failed" and "no calibration scenario" in closed["error"]
+    assert "closed_loop_from=0" in closed["error"]
+    assert all(r["status"] == "ok" for r in rows if r["variant"] == "calibrated" and r["scenario"] != "closed-loop")
 
 
 def test_cache_resumes_after_an_interruption(tmp_path):

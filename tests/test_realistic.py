@@ -43,6 +43,7 @@ PAPER_SUITE = {
     "calibration": "c40e15cfd5c9ddc5", "no-attack": "be11b347a078e510", "table1": "a97f3b08b1e06a3d",
     "ramp": "9463e349511ae9e0", "random": "8f797775c6d9b0b1", "intermittent": "8407acc7b555500e",
     "replay": "2c9f2ce912e41d03", "beyond-N": "941aa670c979a970", "closed-loop": "1affe2c32cf58f90",
+    "calibration-closed-loop": None,  # new in suite v3: checked against the open loop below
 }
 PAPER_CORE = "8772e4296344a7fa"
 
@@ -62,8 +63,37 @@ def test_paper_suite_is_bit_identical_to_before():
     paper = [s for s in default_suite() if s.family == "paper" and s.learned_model is None]
     assert sorted(s.name for s in paper) == sorted(PAPER_SUITE)
     for scenario in paper:
-        u, y, onset, x0 = scenario.simulate(2, 3)
-        assert _digest(u, y, onset, x0) == PAPER_SUITE[scenario.name], scenario.name
+        if PAPER_SUITE[scenario.name] is not None:
+            u, y, onset, x0 = scenario.simulate(2, 3)
+            assert _digest(u, y, onset, x0) == PAPER_SUITE[scenario.name], scenario.name
+
+
+def test_closed_loop_calibration_runs_the_closed_loop_without_attack():
+    """Paper family: without attack the delivered measurement is the undelayed one, so closing the loop changes
+    nothing (bit for bit); realistic family: the cruise controller replaces the driver at the closing step."""
+    import dataclasses
+
+    from experiments.board.suite import CLOSED_CALIBRATION, calibration_scenario, default_suite
+
+    suite = default_suite()
+    for family in ("paper", "realistic"):
+        closed = next(s for s in suite if s.family == family and s.name == "closed-loop")
+        calibration = calibration_scenario(suite, closed)
+        assert calibration.name == CLOSED_CALIBRATION and not calibration.attacked
+        assert calibration.closed_loop_from == closed.closed_loop_from and calibration.n_steps >= closed.n_steps
+        open_loop = dataclasses.replace(calibration, closed_loop_from=None)
+        u, y, _, _ = calibration.simulate(0, 3)
+        u_open, y_open, _, _ = open_loop.simulate(0, 3)
+        if family == "paper":
+            np.testing.assert_array_equal(u, u_open)
+            np.testing.assert_array_equal(y, y_open)
+        else:
+            start = closed.closed_loop_from
+            np.testing.assert_array_equal(u[:, :start], u_open[:, :start])
+            assert not np.allclose(u[:, start:], u_open[:, start:])
+        for scenario in suite:
+            if scenario.family == family and not scenario.is_calibration and scenario.name != "closed-loop":
+                assert calibration_scenario(suite, scenario).name == "calibration"
 
 
 def test_paper_core_with_one_generator_per_run_is_bit_identical_to_before():
@@ -193,11 +223,12 @@ def test_noise_after_channel_is_validated():
 def test_suite_has_both_families_with_the_same_scenarios():
     from experiments.board.suite import FAMILIES, SUITE_VERSION, Scenario, default_suite
 
-    assert SUITE_VERSION == "2" and FAMILIES == ("paper", "realistic")
+    assert SUITE_VERSION == "3" and FAMILIES == ("paper", "realistic")
     suite = default_suite()
     names = {family: [s.name for s in suite if s.family == family] for family in FAMILIES}
     assert names["paper"] == names["realistic"]
-    assert names["paper"][0] == "calibration" and "closed-loop" in names["paper"] and len(names["paper"]) == 9
+    assert names["paper"][0] == "calibration" and "closed-loop" in names["paper"] and len(names["paper"]) == 10
+    assert names["paper"][-1] == "calibration-closed-loop"
     seeds = [s.seed for s in suite]
     assert len(set(seeds)) == len(seeds)
     assert len({s.definition() for s in suite}) == len(suite)
@@ -208,7 +239,7 @@ def test_suite_has_both_families_with_the_same_scenarios():
         assert controller.closed_loop_from == scenario.closed_loop_from
     closed = {s.family: s for s in suite if s.name == "closed-loop"}
     assert closed["paper"].closed_loop_from == 0 and 0 < closed["realistic"].closed_loop_from < 200
-    assert [s.family for s in default_suite(families=("realistic",))] == ["realistic"] * 9
+    assert [s.family for s in default_suite(families=("realistic",))] == ["realistic"] * 10
     learned = default_suite("model.zip")
     assert learned[-1].name == "learned" and learned[-1].family == "paper"
     for bad in ((), ("paper", "paper"), ("lab",), "paper"):

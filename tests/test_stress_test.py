@@ -166,7 +166,7 @@ def test_quick_command_writes_strict_json_and_resumes(tmp_path):
                                          "ppo-whitebox"}
     assert all(r["white_box"] == (r["kind"] in ("white-box greedy", "ppo-whitebox")) for r in rows)
     for r in rows:  # the operating point is the calibrated one (raw defaults a labelled extra), with its held-out rate
-        c = data["meta"]["calibration"][r["detector"]]
+        c = data["meta"]["calibration"][r["detector"]][r["objective"]]
         assert r["threshold"] == c["threshold" if r["operating_point"] == "calibrated" else "default_threshold"]
         assert 0 <= r["no_attack_alarm_rate"] <= r["no_attack_alarm_high"] <= 1
     assert {r["operating_point"] for r in rows} == {"calibrated", "default"}
@@ -205,3 +205,13 @@ def test_repeated_policy_holds_each_decision():
     actions = [policy.predict(obs, episode_start=np.array([k == 0] * 2))[0][0] for k in range(7)]
     assert actions == [1, 1, 1, 2, 2, 2, 3]
     assert policy.predict(obs, episode_start=np.ones(2, dtype=bool))[0][0] == 4  # a new batch decides at once
+
+
+def test_each_objective_is_calibrated_on_its_own_loop():
+    from experiments.stress.setting import CLOSING, HORIZON
+    from experiments.stress.tasks import calibration_setting_scenario
+
+    delay, damage = (calibration_setting_scenario("realistic", o) for o in ("delay", "damage"))
+    assert delay.closed_loop_from is None and not delay.attacked and delay.n_steps >= HORIZON
+    # damage: the loop closes at the setting's earliest closing step (the most closed-loop exposure)
+    assert damage.closed_loop_from == CLOSING[0] and not damage.attacked and damage.n_steps >= HORIZON

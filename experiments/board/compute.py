@@ -1,12 +1,13 @@
 """The board's computation: probe the detectors, calibrate each on its family's no-attack runs, run every
 scenario at the default, the calibrated and a sweep of thresholds, and turn the results into rows and curves.
 
-Per detector and scenario family:
+Per detector:
 
-1. calibration: the family's ``calibration`` scenario (no attack) at the detector's own threshold, reduced
+1. calibration: every calibration scenario (no attack; per family one for the open loop and one for the
+   closed loop, :func:`experiments.board.suite.calibration_scenario`) at the detector's own threshold, reduced
    to the records of the running maximum of its score (:func:`experiments.board.work.reduce`);
-2. per scenario of the family, the calibrated threshold for that scenario's own pre-onset exposure
-   (:mod:`experiments.board.calibration`), and a sweep of thresholds for the ADD-vs-ARL curve;
+2. per scenario, the calibrated threshold for its own pre-onset exposure on the calibration runs of its own
+   loop (:mod:`experiments.board.calibration`), and a sweep of thresholds for the ADD-vs-ARL curve;
 3. every scenario at the thresholds ``(default, calibrated, *sweep)``.
 """
 
@@ -19,7 +20,7 @@ from experiments.board.bound import BoundTask, run_bound
 from experiments.board.cache import ResultCache
 from experiments.board.report import bound_row, display_name, failed_row, merge, metrics_row, reference_rows
 from experiments.board.scheduling import Submit, execute
-from experiments.board.suite import Scenario
+from experiments.board.suite import Scenario, calibration_scenario
 from experiments.board.work import Task, probe, run_task
 
 Detector = tuple[str, str]  # (spec, canonical JSON kwargs)
@@ -41,9 +42,9 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
                 progress: bool = True) -> tuple[list[dict], dict]:
     """The board's rows and its ADD-vs-ARL curves (``{"family/scenario": {detector: [points]}}``)."""
     n_cal = calibration_runs or runs
-    families = list(dict.fromkeys(s.family for s in suite))
-    calibration = {f: next(s for s in suite if s.family == f and s.name == "calibration") for f in families}
-    scenarios = [s for s in suite if s.name != "calibration"]
+    calibrations = [s for s in suite if s.is_calibration]
+    scenarios = [s for s in suite if not s.is_calibration]
+    calibration_of = {s: calibration_scenario(suite, s) for s in scenarios}
     rows: list[dict] = []
     probes = execute(probe, list(dict.fromkeys(detectors)), None, submit, progress, "detectors")
     working = {d: probes[d] for d in dict.fromkeys(detectors) if probes[d]["status"] == "ok"}  # given order
@@ -51,28 +52,27 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
         if d not in working:
             rows += [failed_row(d, "default", s, probes[d]["error"]) for s in scenarios]
     # phase 1: calibration runs at the default threshold
-    phase1 = {(d, f): chunks(d, p["source"], calibration[f], n_cal, chunk_runs, (p["threshold"],))
-              for d, p in working.items() for f in families}
+    phase1 = {(d, c): chunks(d, p["source"], c, n_cal, chunk_runs, (p["threshold"],))
+              for d, p in working.items() for c in calibrations}
     done = execute(run_task, [t for ts in phase1.values() for t in ts], cache, submit, progress, "calibration")
     calibrated: dict = {}  # (d, scenario) -> Calibration
-    sweeps: dict = {}  # (d, family) -> (levels, ARL points)
+    sweeps: dict = {}  # (d, calibration scenario) -> (levels, ARL points)
     calibration_errors: dict = {}
-    for (d, f), tasks in phase1.items():
+    for (d, c), tasks in phase1.items():
         merged = merge([done[t] for t in tasks])
         if merged["status"] != "ok":
-            calibration_errors[(d, f)] = merged["error"]
+            calibration_errors[(d, c)] = merged["error"]
             continue
         records, horizon = merged["pre_records"], merged["n_steps"]
         for s in scenarios:
-            if s.family == f:
+            if calibration_of[s] == c:
                 # a learned attacker's onsets are known only by running it: calibrate on whole episodes
-                onsets = s.onsets(0, n_cal, seed=calibration[f].seed) if s.schedule is not None else horizon
+                onsets = s.onsets(0, n_cal, seed=c.seed) if s.schedule is not None else horizon
                 ends = np.minimum(onsets, min(horizon, s.n_steps))
                 calibrated[(d, s)] = cal.calibrate(cal.window_maxima(records, ends), fa_budget)
         full = cal.window_maxima(records, horizon)
         levels = cal.sweep_levels(full, cal.calibrate(full, fa_budget).level)
-        dt = calibration[f].plant().dt
-        sweeps[(d, f)] = (levels, [cal.arl_at(records, level, horizon, dt) for level in levels])
+        sweeps[(d, c)] = (levels, [cal.arl_at(records, level, horizon, c.plant().dt) for level in levels])
     # phase 2: every scenario at the default, the calibrated and the sweep thresholds
     phase2 = {}
     for d, p in working.items():
@@ -80,7 +80,7 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
         for s in scenarios:
             thresholds = [p["threshold"]]
             if (d, s) in calibrated:
-                levels = sweeps[(d, s.family)][0]
+                levels = sweeps[(d, calibration_of[s])][0]
                 thresholds += [_threshold(calibrated[(d, s)].level, low), *(_threshold(v, low) for v in levels)]
             phase2[(d, s)] = chunks(d, p["source"], s, runs, chunk_runs, thresholds)
     done = execute(run_task, [t for ts in phase2.values() for t in ts], cache, submit, progress, "scenarios")
@@ -94,17 +94,20 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
             continue
         rows.append(metrics_row(d, "default", s, result, 0, working[d]["threshold"], dt))
         if (d, s) not in calibrated:
-            error = calibration_errors.get((d, s.family), "no calibration")
+            c = calibration_of[s]
+            error = (f"the suite has no calibration scenario of family {s.family!r} with closed_loop_from="
+                     f"{s.closed_loop_from}" if c is None else calibration_errors.get((d, c), "no calibration"))
             rows.append(failed_row(d, "calibrated", s, f"calibration failed: {error}"))
         else:
             c = calibrated[(d, s)]
             row = metrics_row(d, "calibrated", s, result, 1, _threshold(c.level, working[d]["alarm_on_low"]), dt)
-            row["note"] = (f"calibrated on {c.runs} no-attack runs for this scenario's pre-onset exposure: "
+            row["note"] = (f"calibrated on {c.runs} no-attack runs ({calibration_of[s].name}) for this scenario's "
+                           "pre-onset exposure: "
                            f"{c.allowed} may alarm, 95% upper bound {c.upper:.4f}"
                            + ("" if c.feasible else f"; INFEASIBLE: {c.runs} runs cannot certify the budget"))
             rows.append(row)
             if s.attacked:
-                levels, arls = sweeps[(d, s.family)]
+                levels, arls = sweeps[(d, calibration_of[s])]
                 points = []
                 for k, ((arl, arl_low, arl_high), level) in enumerate(zip(arls, levels, strict=True)):
                     point = metrics_row(d, "sweep", s, result, 2 + k, _threshold(level, working[d]["alarm_on_low"]),

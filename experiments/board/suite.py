@@ -40,7 +40,7 @@ from delay_env import (
 from delay_env.attacks import DelaySchedule
 from delay_env.plant import FAMILIES, family_loop
 
-SUITE_VERSION = "2"
+SUITE_VERSION = "3"
 ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
 #: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100.
@@ -48,6 +48,10 @@ FAMILY_SEED_OFFSET = {"paper": 0, "realistic": 100}
 #: Step at which the cruise controller engages in the realistic family's closed-loop scenario (10 s of
 #: human driving first); the paper's engages at step 0.
 REALISTIC_CLOSED_LOOP_FROM = 100
+#: Name of the calibration scenarios (no attack): "calibration" for the open loop, "calibration-closed-loop"
+#: for scenarios whose controller closes the loop (a detector that reads ``u`` sees another input law then).
+CALIBRATION = "calibration"
+CLOSED_CALIBRATION = "calibration-closed-loop"
 
 
 class Loop(NamedTuple):
@@ -100,6 +104,11 @@ class Scenario:
     @property
     def attacked(self) -> bool:
         return not isinstance(self.schedule, NoAttack)
+
+    @property
+    def is_calibration(self) -> bool:
+        """Whether the scenario sets calibrated thresholds (its name starts with "calibration")."""
+        return self.name.startswith(CALIBRATION)
 
     def plant(self) -> LinearPlant:
         """The plant of the scenario (the paper's car, in both families)."""
@@ -188,7 +197,8 @@ def simulate_learned(scenario: Scenario, first_run: int, n_runs: int):
 
 
 def family_suite(family: str) -> list[Scenario]:
-    """The scenarios of one family of suite version ``SUITE_VERSION`` (calibration scenario first).
+    """The scenarios of one family of suite version ``SUITE_VERSION`` (calibration scenario first, the
+    closed loop's calibration scenario last).
 
     Both families have the same scenario names and schedules; the realistic family's seeds are the
     paper's plus ``FAMILY_SEED_OFFSET["realistic"]`` and its closed-loop scenario engages the cruise
@@ -223,7 +233,17 @@ def family_suite(family: str) -> list[Scenario]:
                  family=family),
         Scenario("closed-loop", closed_description, StepDelay(2, ONSETS), HORIZON, seed + 9,
                  closed_loop_from=closed_from, family=family),
+        # seed + 10 is the paper family's learned attack (110)
+        Scenario(CLOSED_CALIBRATION, "no attack, 200 s, the loop closed as in closed-loop: sets its calibrated "
+                 "thresholds", NoAttack(), HORIZON, seed + 11, closed_loop_from=closed_from, family=family),
     ]
+
+
+def calibration_scenario(suite: Sequence[Scenario], scenario: Scenario) -> Scenario | None:
+    """The calibration scenario of ``scenario`` in ``suite``: same family and same loop (``closed_loop_from``),
+    or None when the suite has none (its calibrated row then fails, naming why)."""
+    return next((s for s in suite if s.is_calibration and s.family == scenario.family
+                 and s.closed_loop_from == scenario.closed_loop_from), None)
 
 
 def default_suite(learned_model: str | None = None, families: Sequence[str] = FAMILIES) -> list[Scenario]:

@@ -1,9 +1,11 @@
 """Units of stress-test work (cached, run on isolated worker processes like the board's chunks).
 
-- :class:`CalibrationTask`: a detector's calibrated threshold for a stress episode of one family: the
-  board's calibration scenario (no attack, its own seed), each run's largest alarm score over the first
-  ``horizon`` steps, the most permissive level whose false-alarm probability per episode is within the
-  budget with 95 % confidence (:mod:`experiments.board.calibration`).
+- :class:`CalibrationTask`: a detector's calibrated threshold for a stress episode of one family and
+  objective: the board's calibration scenario of the loop (no attack, its own seed; for the damage
+  objective the closed loop's, whose controller closes at the earliest closing step of
+  :data:`experiments.stress.setting.CLOSING`, the most closed-loop exposure), each run's largest alarm score
+  over the first ``horizon`` steps, the most permissive level whose false-alarm probability per episode is
+  within the budget with 95 % confidence (:mod:`experiments.board.calibration`).
 - :class:`AttackTask`: one member of the attacker suite against a detector at that threshold: scripted
   schedules (with the random floor and the white-box greedy attacker), CMA-ES search, or a learned attacker
   for one seed; each scored on selection episodes (to choose among snapshots and attackers) and on disjoint
@@ -21,9 +23,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from experiments.board import calibration as cal
-from experiments.board.suite import family_suite
+from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, Scenario, family_suite
 from experiments.board.work import failure, probe, run_task, source_files
-from experiments.stress.setting import Setting
+from experiments.stress.setting import CLOSING, Setting
 
 #: Bump when the layout of a cached result changes.
 RESULT_FORMAT = 1
@@ -62,6 +64,7 @@ def stress_code_hash() -> str:
 class CalibrationTask:
     detector: str
     family: str
+    objective: str
     horizon: int
     fa_budget: float
     runs: int
@@ -71,11 +74,11 @@ class CalibrationTask:
 
     @property
     def cache_name(self) -> str:
-        return f"calibration-{self.detector.replace(':', '_')}-{self.family}"
+        return f"calibration-{self.detector.replace(':', '_')}-{self.family}-{self.objective}"
 
     @property
     def label(self) -> str:
-        return f"calibration of {self.detector} ({self.family})"
+        return f"calibration of {self.detector} ({self.family}, {self.objective})"
 
 
 def run_calibration(task: CalibrationTask) -> dict:
@@ -85,7 +88,7 @@ def run_calibration(task: CalibrationTask) -> dict:
     probed = probe((task.detector, "{}"))
     if probed["status"] != "ok":
         return probed
-    scenario = family_suite(task.family)[0]
+    scenario = calibration_setting_scenario(task.family, task.objective)
     if task.horizon > scenario.n_steps:
         return failure(f"horizon {task.horizon} exceeds the calibration runs' {scenario.n_steps} steps")
     records = []
@@ -100,6 +103,17 @@ def run_calibration(task: CalibrationTask) -> dict:
     return {"status": "ok", "error": None, "threshold": -c.level if low else c.level, "alarm_on_low": low,
             "default_threshold": probed["threshold"], "allowed": c.allowed, "runs": c.runs, "upper": c.upper,
             "feasible": c.feasible}
+
+
+def calibration_setting_scenario(family: str, objective: str) -> Scenario:
+    """The board's calibration scenario for a stress setting: the open loop's for "delay", the closed loop's
+    for "damage" (checked to close at the setting's earliest closing step)."""
+    name = CLOSED_CALIBRATION if objective == "damage" else CALIBRATION
+    scenario = next(s for s in family_suite(family) if s.name == name)
+    if objective == "damage" and scenario.closed_loop_from != CLOSING[0]:
+        raise ValueError(f"the closed-loop calibration of family {family!r} closes at {scenario.closed_loop_from}, "
+                         f"not at the damage setting's earliest closing step {CLOSING[0]}")
+    return scenario
 
 
 @dataclass(frozen=True)
