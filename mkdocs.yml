@@ -15,6 +15,13 @@ nav:
   - Design and time conventions: design.md
   - Benchmark definitions: benchmark.md
   - Driver and channel model (realistic family): driver_model.md
+  - Plant zoo:
+      - plants/index.md
+      - Car (the paper's): plants/car.md
+      - Longitudinal vehicle: plants/longitudinal_vehicle.md
+      - DC motor: plants/dc_motor.md
+      - Quadruple tank: plants/quadruple_tank.md
+      - Inverted pendulum: plants/inverted_pendulum.md
   - Environments: environments.md
   - Benchmarks (speed): benchmarks.md
   - Reports:

@@ -23,6 +23,7 @@ from delay_env.attacks import (
 )
 from delay_env.channel import DelayChannel, delay_measurements
 from delay_env.plant import HumanDriver, LinearPlant, ProportionalController, cruise_control
+from delay_env.plants import PLANTS, PlantModel
 from delay_env.random import run_generators
 from delay_env.simulate import Trajectories, simulate, simulate_stream
 
@@ -36,6 +37,8 @@ __all__ = [
     "LinearPlant",
     "MixtureSchedule",
     "NoAttack",
+    "PLANTS",
+    "PlantModel",
     "ProportionalController",
     "RampDelay",
     "RandomDelay",

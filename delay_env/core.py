@@ -101,7 +101,8 @@ class LoopCore:
         scalar = (n_x == n_y == n_u == 1 and isinstance(controller, ProportionalController)
                   and np.ndim(controller.gain) == 0 and np.size(controller.ref) == 1)
         if isinstance(controller, HumanDriver):
-            scalar = scalar and np.ndim(controller.cruise_gain) == 0
+            scalar = scalar and np.ndim(controller.cruise_gain) == 0 and np.ndim(controller.perception_std) == 0
+            scalar = scalar and np.ndim(controller.perception_bias_std) == 0
         self.compiled = scalar and backend == "auto"
         if self.compiled:
             clf = self._default_close  # par[6]: the controller's own; the kernel reads clock[:, 3]

@@ -230,16 +230,17 @@ class HumanDriver(ProportionalController):
     u_max : saturation level, > 0 (the paper's 5).
     closed_loop_from : first step at which the cruise controller acts on the delayed measurement; None = never.
     lag : reaction lag in steps, >= 0 (``z_t`` sees ``C x_{t - lag}``; ``C x_0`` before ``t = lag``).
-    perception_std : std of the white observation noise ``e_t``, >= 0 (km/h for the car).
-    perception_bias_std : stationary std of the slow estimation error ``b_t``, >= 0.
+    perception_std : std of the white observation noise ``e_t``, >= 0 (km/h for the car); a scalar or one
+        per output (outputs in different units).
+    perception_bias_std : stationary std of the slow estimation error ``b_t``, >= 0; a scalar or one per output.
     perception_bias_corr : AR(1) coefficient of ``b_t`` per step, in [0, 1) (``exp(-dt / 20 s)``; 0: white).
     cruise_gain : gain of the cruise controller from ``closed_loop_from`` on (the paper's 1); scalar or matrix.
     """
 
     gain: float | np.ndarray = DRIVER_GAIN
     lag: int = DRIVER_LAG
-    perception_std: float = DRIVER_PERCEPTION_STD
-    perception_bias_std: float = DRIVER_BIAS_STD
+    perception_std: float | np.ndarray = DRIVER_PERCEPTION_STD
+    perception_bias_std: float | np.ndarray = DRIVER_BIAS_STD
     perception_bias_corr: float = float(np.exp(-CAR_DT / DRIVER_BIAS_TIME))
     cruise_gain: float | np.ndarray = 1.0
 
@@ -247,10 +248,11 @@ class HumanDriver(ProportionalController):
         super().__post_init__()
         integer("lag", self.lag, minimum=0)
         for name in ("perception_std", "perception_bias_std"):
-            value = finite_float(name, getattr(self, name))
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0 (a standard deviation), got {value}")
-            object.__setattr__(self, name, value)
+            raw = getattr(self, name)
+            value = numeric_array(name, raw)
+            if value.ndim > 1 or not np.all(np.isfinite(value)) or np.any(value < 0):
+                raise ValueError(f"{name} must be a standard deviation >= 0, a scalar or one per output, got {raw!r}")
+            object.__setattr__(self, name, float(value) if value.ndim == 0 else value)
         rho = finite_float("perception_bias_corr", self.perception_bias_corr)
         if not 0.0 <= rho < 1.0:
             raise ValueError(f"perception_bias_corr must lie in [0, 1) (a stationary AR(1) coefficient), got {rho}")
@@ -261,13 +263,17 @@ class HumanDriver(ProportionalController):
         object.__setattr__(self, "cruise_gain", cruise)
 
     @property
-    def perception_bias_innovation_std(self) -> float:
+    def perception_bias_innovation_std(self) -> float | np.ndarray:
         """Std of the AR(1) innovation of ``b_t``: ``perception_bias_std sqrt(1 - perception_bias_corr^2)``."""
         return self.perception_bias_std * float(np.sqrt(1.0 - self.perception_bias_corr**2))
 
     def check_plant(self, plant: LinearPlant) -> None:
         """Raise if the driver's or the cruise controller's shapes do not fit ``plant``."""
         super().check_plant(plant)
+        for name in ("perception_std", "perception_bias_std"):
+            std = np.asarray(getattr(self, name))
+            if std.ndim == 1 and std.shape != (plant.n_y,):
+                raise ValueError(f"{name} has shape {std.shape}, expected a scalar or ({plant.n_y},)")
         cruise = np.asarray(self.cruise_gain)
         if cruise.ndim == 0 and plant.n_u != plant.n_y:
             raise ValueError(f"a scalar cruise_gain needs n_u == n_y, got n_u={plant.n_u}, n_y={plant.n_y}")

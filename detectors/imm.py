@@ -17,7 +17,7 @@ import numpy as np
 from delay_env import paper
 from delay_env.plant import LinearPlant, as_state
 from delay_env.validation import check_memory, integer, non_finite_at
-from detectors import imm_numba, kalman
+from detectors import imm_numba, imm_numba_nd, kalman
 from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold, shift_inputs
 from detectors.buffer import DelayBuffer
 from detectors.imm_core import ModeModels, ParsimoniousMixing, imm_step
@@ -64,7 +64,8 @@ class IMMDelayDetector(Detector):
     P0 : covariance of ``x0`` for "time_varying"; default the stationary filtered covariance.
     mixing : "auto" (structured O(N) mixing for the parsimonious matrix, general otherwise),
         "structured" or "general" (O(N^2), any matrix).
-    backend : "auto" (compiled kernel for scalar plants with stationary covariance, numpy otherwise),
+    backend : "auto" (compiled kernel with stationary covariance for plants up to n_x = 6, n_y = n_u = 4 --
+        :mod:`detectors.imm_numba` for scalar ones, :mod:`detectors.imm_numba_nd` otherwise --, numpy otherwise),
         "numba" or "numpy" (readable reference).
     """
 
@@ -126,13 +127,21 @@ class IMMDelayDetector(Detector):
             if self.P0.shape != (plant.n_x, plant.n_x) or not np.all(np.isfinite(self.P0)):
                 raise ValueError(f"P0 must be a finite {plant.n_x}x{plant.n_x} matrix, got {P0!r}")
         scalar = plant.n_x == plant.n_u == plant.n_y == 1
-        compiled_ok = scalar and covariance == "stationary"
+        compiled_ok = covariance == "stationary" and (scalar or imm_numba_nd.fits(plant.n_x, plant.n_y, plant.n_u))
         if backend == "numba" and not compiled_ok:
-            raise ValueError("backend='numba' needs a scalar plant and covariance='stationary'")
+            raise ValueError(f"backend='numba' needs covariance='stationary' and n_x <= {imm_numba_nd.MAX_X}, n_y <= "
+                             f"{imm_numba_nd.MAX_Y}, n_u <= {imm_numba_nd.MAX_U}; got covariance={covariance!r}, "
+                             f"n_x={plant.n_x}, n_y={plant.n_y}, n_u={plant.n_u}")
         self.backend = "numba" if (backend == "numba" or (backend == "auto" and compiled_ok)) else "numpy"
+        #: the compiled kernel for vector plants (:mod:`detectors.imm_numba_nd`) instead of the scalar one
+        self._nd = self.backend == "numba" and not scalar
         self._models = ModeModels(plant.A, plant.B, plant.C, plant.Q, plant.R)
         self._structure = ParsimoniousMixing(self.p0, self.p1, self.max_delay) if self.structured else None
-        if self.backend == "numba":
+        if self._nd:
+            k = self.kalman
+            self._nd_args = tuple(np.ascontiguousarray(m, dtype=float) for m in (
+                plant.A, plant.B, plant.C, k.K, k.S_inv, np.linalg.pinv(plant.C))) + (self.p0, self.p1)
+        elif self.backend == "numba":
             k = self.kalman
             self._par = imm_numba.pack_params(plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], k.K[0, 0],
                                               k.S_inv[0, 0], self.p0, self.p1)
@@ -143,6 +152,8 @@ class IMMDelayDetector(Detector):
     def _bytes_per_run(self) -> float:
         """Memory of one run's state and step temporaries, in bytes (an upper estimate)."""
         M, p = self.n_modes, self.plant
+        if self._nd:
+            return 8.0 * (imm_numba_nd.state_width(self.max_delay, p.n_x, p.n_y, p.n_u) + M * (1 + p.n_x) + 24)
         if self.backend == "numba":
             return 8.0 * (imm_numba.state_width(self.max_delay) + 2 * M + 4)
         per_mode = p.n_y + p.n_u + p.n_x + p.n_x**2 + 1
@@ -161,7 +172,12 @@ class IMMDelayDetector(Detector):
                      detail="the runs' filter states", hint="split the runs into batches")
         self._n_runs = n
         self._time = np.zeros(n, dtype=np.int64)
-        if self.backend == "numba":
+        if self._nd:
+            p = self.plant
+            self._state = np.zeros((n, imm_numba_nd.state_width(self.max_delay, p.n_x, p.n_y, p.n_u)))
+            self._out = np.empty(n)
+            self._log_out = np.empty(n)
+        elif self.backend == "numba":
             self._state = np.zeros((n, imm_numba.state_width(self.max_delay)))
             self._scratch = np.empty(2 * self.n_modes)
             self._out = np.empty(n)
@@ -182,6 +198,9 @@ class IMMDelayDetector(Detector):
         runs = np.flatnonzero(np.asarray(runs)) if np.asarray(runs).dtype == bool else np.asarray(runs, dtype=int)
         x0 = None if x0 is None else as_state("x0", x0, runs.size, self.plant.n_x)
         self._time[runs] = 0
+        if self._nd:
+            imm_numba_nd.init_rows(self._state, runs, self.max_delay, self.plant.n_x, x0, self.prior)
+            return
         if self.backend == "numba":
             imm_numba.init_rows(self._state, runs, self.max_delay, x0, self.prior)
             return
@@ -196,7 +215,10 @@ class IMMDelayDetector(Detector):
         """Consume ``u_{t-1}`` (ignored, may be None, at t = 0) and ``y_t``; return ``(pi^0_t, alarm)``."""
         if self._n_runs == 0:
             raise ValueError("call reset(n_runs) before update()")
-        if self.backend == "numba":
+        if self._nd:
+            statistic = self._nd_update(u_prev, y_t)
+            bad = not np.isfinite(statistic).all()
+        elif self.backend == "numba":
             statistic = self._numba_update(u_prev, y_t)
             # one run: a scalar test (the streaming step costs a few microseconds)
             bad = not math.isfinite(statistic[0]) if statistic.size == 1 else not np.isfinite(statistic).all()
@@ -227,6 +249,22 @@ class IMMDelayDetector(Detector):
             raise ValueError(f"{name} contains {value} at run {bad}, time {self._time[bad]}")
         return self._out.copy()
 
+    def _nd_update(self, u_prev, y_t) -> np.ndarray:
+        n, p = self._n_runs, self.plant
+        y = np.ascontiguousarray(as_step("y_t", y_t, n, p.n_y), dtype=float)
+        if u_prev is None:
+            if self._time.any():
+                raise ValueError(f"u_prev is required at t={int(self._time.max())} > 0")
+            u = np.zeros((n, p.n_u))
+        else:
+            u = np.ascontiguousarray(as_step("u_prev", u_prev, n, p.n_u), dtype=float)
+        bad = imm_numba_nd.run_stream(self._state, self._time, u, y, *self._nd_args, self.transition, self.structured,
+                                      self.max_delay, self._log_out, self._out)
+        if bad >= 0:
+            name, value = ("y_t", y[bad]) if not np.isfinite(y[bad]).all() else ("u_prev", u[bad])
+            raise ValueError(f"{name} contains {value.tolist()} at run {bad}, time {self._time[bad]}")
+        return self._out.copy()
+
     def _numpy_update(self, u_prev, y_t) -> np.ndarray:
         routed = self._buffer.push(u_prev, y_t)
         self._time = self._buffer.t
@@ -254,6 +292,9 @@ class IMMDelayDetector(Detector):
     @property
     def mode_probabilities(self) -> np.ndarray:
         """Current posterior over modes, (n_runs, N + 1)."""
+        if self._nd:
+            start = self.n_modes * self.plant.n_x
+            return np.exp(self._state[:, start : start + self.n_modes])
         if self.backend == "numba":
             return np.exp(self._state[:, self.n_modes : 2 * self.n_modes])
         return np.exp(self._log_pi)
@@ -266,7 +307,7 @@ class IMMDelayDetector(Detector):
         naming the run and time index, and so does finite input so large that the filter overflows (e.g.
         ``y * 1e155``: squared innovations beyond 1.8e308). T = 0 gives an empty result shaped (n_runs, 0).
         """
-        if self.backend == "numba":
+        if self.backend == "numba" and not self._nd:
             u, y = _as_scalar_series("u", u), _as_scalar_series("y", y)
         else:
             u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
@@ -283,6 +324,8 @@ class IMMDelayDetector(Detector):
         """``(log pi^0, pi^0)`` over the next steps."""
         if self._n_runs == 0:
             raise ValueError("call reset(n_runs) before stepping")
+        if self._nd:
+            return self._nd_step_many(u_prev, y)
         if self.backend != "numba":
             u_prev, y = as_batch(u_prev, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
             if y.shape[0] != self._n_runs:
@@ -311,6 +354,29 @@ class IMMDelayDetector(Detector):
             name, value = ("y", y[run, k]) if not np.isfinite(y[run, k]) else ("u", u_prev[run, k])
             t = int(t_before[run]) + k
             raise ValueError(f"{name} contains {value} at run {run}, time {t if name == 'y' else t - 1}")
+        _check_statistic(statistic, t_before, y)
+        return log_stat, statistic
+
+
+    def _nd_step_many(self, u_prev, y) -> tuple[np.ndarray, np.ndarray]:
+        u_prev, y = as_batch(u_prev, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
+        if y.shape[0] != self._n_runs:
+            raise ValueError(f"y has {y.shape[0]} runs, the detector was reset for {self._n_runs}")
+        u_prev, y = np.ascontiguousarray(u_prev, dtype=float), np.ascontiguousarray(y, dtype=float)
+        n_runs, n_steps = y.shape[:2]
+        log_stat = np.empty((n_runs, n_steps))
+        statistic = np.empty((n_runs, n_steps))
+        bad = np.full(n_runs, -1, dtype=np.int64)
+        t_before = self._time.copy()
+        finite = bool(np.isfinite(y).all() and np.isfinite(u_prev[:, 1:] if (t_before == 0).all() else u_prev).all())
+        imm_numba_nd.run_batch(self._state, self._time, u_prev, y, *self._nd_args, self.transition, self.structured,
+                               self.max_delay, log_stat, statistic, bad, not finite)
+        if (bad >= 0).any():
+            run = int(np.flatnonzero(bad >= 0)[0])
+            k = int(bad[run])
+            name, value = ("y", y[run, k]) if not np.isfinite(y[run, k]).all() else ("u", u_prev[run, k])
+            t = int(t_before[run]) + k
+            raise ValueError(f"{name} contains {value.tolist()} at run {run}, time {t if name == 'y' else t - 1}")
         _check_statistic(statistic, t_before, y)
         return log_stat, statistic
 

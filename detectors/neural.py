@@ -148,6 +148,7 @@ class NeuralDelayDetector(_PlantDetector):
         if self.model.n_features != expected:
             raise ValueError(f"model {str(self.model_path)!r} takes {self.model.n_features} features, the plant "
                              f"gives {expected} (2 n_y + n_u)")
+        check_training_plant(self.model.config, plant, self.model_path)
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
         if backend not in BACKENDS:
@@ -167,15 +168,11 @@ class NeuralDelayDetector(_PlantDetector):
         self._filter.reset_runs(runs, x0)
         self._h[runs] = 0.0
 
-    def _features(self, u, y, t) -> np.ndarray:
-        """The standardised features of one step (n_runs, F); advances the Kalman filter."""
-        e = self._filter.innovation(u, y, t)
-        u_prev = np.zeros((t.size, self.plant.n_u)) if u is None else np.where((t > 0)[:, None], u, 0.0)
-        features = np.concatenate([e, y - self.ref, u_prev], axis=1)
+    def _standardised(self, features: np.ndarray) -> np.ndarray:
         return (features - self.model.feature_mean) / self.model.feature_std
 
     def _update(self, u, y, t):
-        features = self._features(u, y, t)
+        features = self._standardised(_step_features(self._filter, u, y, t, self.ref))
         if self.gru_backend == "numpy":
             self._h, logit = gru_step(self.model, self._h, features)
             return expit(logit)
@@ -193,11 +190,8 @@ class NeuralDelayDetector(_PlantDetector):
             return super().run(u, y, x0)
         u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
         self.reset(y.shape[0], x0)
-        u_prev = shift_inputs(u)
-        features = np.empty((*y.shape[:2], self.model.n_features))
-        for k in range(y.shape[1]):
-            features[:, k] = self._features(u_prev[:, k] if k else None, y[:, k], self._time)
-            self._time = self._time + 1
+        features = self._standardised(_features_over(self._filter, u, y, self.ref))
+        self._time = self._time + y.shape[1]
         statistic = self._compiled(features)
         return DetectionResult(statistic, self.alarm_from(statistic))
 
@@ -205,17 +199,38 @@ class NeuralDelayDetector(_PlantDetector):
         return f"NeuralDelayDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
 
 
+def check_training_plant(config: dict, plant: LinearPlant, model_path: Path) -> None:
+    """Raise unless ``plant`` is the one the model was trained on: its config's ``"plant"`` (the repr of a
+    :class:`~delay_env.plant.LinearPlant`) or, when the config names none, the paper's car (what the
+    training commands simulate)."""
+    trained = config.get("plant", repr(cruise_control()))
+    if repr(plant) != trained:
+        raise ValueError(f"model {str(model_path)!r} was trained on {trained}, not on {plant!r}: a learned detector "
+                         "knows only its training plant; retrain it on this one")
+
+
+def _step_features(innovations: NominalInnovations, u, y, t, ref: float) -> np.ndarray:
+    """The raw features ``[e_t, y_t - ref, u_{t-1}]`` of one step (n_runs, 2 n_y + n_u); advances the filter."""
+    e = innovations.innovation(u, y, t)
+    u_prev = np.zeros((t.size, innovations.plant.n_u)) if u is None else np.where((t > 0)[:, None], u, 0.0)
+    return np.concatenate([e, y - ref, u_prev], axis=1)
+
+
+def _features_over(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray, ref: float) -> np.ndarray:
+    """The raw features of whole runs ``u``, ``y`` (n_runs, T, dim) from a freshly reset filter."""
+    u_prev = shift_inputs(u)
+    n_runs, n_steps = y.shape[:2]
+    features = np.empty((n_runs, n_steps, 2 * y.shape[2] + u.shape[2]))
+    for k in range(n_steps):
+        features[:, k] = _step_features(innovations, u_prev[:, k] if k else None, y[:, k], np.full(n_runs, k), ref)
+    return features
+
+
 def detector_features(plant: LinearPlant, u: np.ndarray, y: np.ndarray, ref: float = PAPER_SPEED) -> np.ndarray:
     """The raw (unstandardised) features of runs ``u``, ``y`` (n_runs, T[, dim]): (n_runs, T, 2 n_y + n_u),
     exactly those :class:`NeuralDelayDetector` computes step by step (used for training)."""
     u, y = as_batch(u, y, n_u=plant.n_u, n_y=plant.n_y)
-    u_prev = shift_inputs(u)
-    n_runs, n_steps = y.shape[:2]
     innovations = NominalInnovations(plant)
-    innovations.reset(n_runs)
-    innovations.reset_runs(np.arange(n_runs), None)
-    e = np.empty((n_runs, n_steps, plant.n_y))
-    for k in range(n_steps):
-        t = np.full(n_runs, k)
-        e[:, k] = innovations.innovation(u_prev[:, k] if k else None, y[:, k], t)
-    return np.concatenate([e, y - ref, u_prev], axis=2)
+    innovations.reset(y.shape[0])
+    innovations.reset_runs(np.arange(y.shape[0]), None)
+    return _features_over(innovations, u, y, ref)

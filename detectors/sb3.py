@@ -22,6 +22,7 @@ from delay_env.plant import PAPER_SPEED, LinearPlant, cruise_control
 from delay_env.validation import finite_float
 from detectors.base import Detector, check_n_runs, check_threshold
 from detectors.buffer import step_inputs
+from detectors.neural import check_training_plant
 
 #: The PPO detector that ships with the package (``load_detector("ppo-detector")``).
 SHIPPED_POLICY = Path(__file__).with_name("models") / "ppo_detector" / "model.zip"
@@ -79,6 +80,7 @@ class SB3PolicyDetector(Detector):
         self.plant = cruise_control() if plant is None else plant
         self.model_path = Path(model)
         self.layers, self.config = load_policy(self.model_path)
+        check_training_plant(self.config, self.plant, self.model_path)
         width = self.plant.n_u + self.plant.n_y
         n_obs = self.layers[0][0].shape[1]
         if n_obs % width:

@@ -1,12 +1,14 @@
-"""Throughput of the IMM delay detector (paper configuration: N = 10, scalar car), and of every built-in
-detector's batch path.
+"""Throughput of the IMM delay detector (paper configuration: N = 10) on a plant of the zoo (default the
+paper's scalar car), and of every built-in detector's batch path.
 
-    python -m experiments.bench_detector [--runs 2000] [--steps 5000] [--repeats 5] [--all]
+    python -m experiments.bench_detector [--plant car] [--runs 2000] [--steps 5000] [--repeats 5] [--all]
 
-Prints batched run-steps per second for the compiled kernel and for the numpy reference, and the
-streaming single-run ``update`` cost in microseconds per step. Best of ``--repeats`` timings. With
-``--all``, also microseconds per run-step of every built-in detector of the registry (compiled batch path
-and numpy reference), the cost that the leaderboard's ``us per run-step`` column shows.
+Prints batched run-steps per second for the compiled kernel and for the numpy reference (and their
+ratio), and the streaming single-run ``update`` cost in microseconds per step. Best of ``--repeats``
+timings. Targets: >= 15 M run-steps/s on the car; on the two-state vehicle (``--plant
+longitudinal_vehicle``) >= 5 M run-steps/s and >= 10x the numpy reference. With ``--all``, also
+microseconds per run-step of every built-in detector of the registry (compiled batch path and numpy
+reference), the cost that the leaderboard's ``us per run-step`` column shows.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 
 import numpy as np
 
-from delay_env import ProportionalController, StepDelay, cruise_control, paper, simulate
+from delay_env import PLANTS, StepDelay, paper, simulate
 from delay_env.arguments import command_parser, positive_int, run_command
 from detectors import IMMDelayDetector
 from detectors.registry import BUILTIN, load_detector
@@ -35,6 +37,7 @@ def best_time(fn, repeats: int) -> float:
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     """Run the command with ``argv`` (default ``sys.argv[1:]``); ``prog`` names it in usage lines."""
     parser = command_parser(__doc__, prog=prog or "python -m experiments.bench_detector")
+    parser.add_argument("--plant", default="car", choices=list(PLANTS), help="plant of the zoo (delay_env.PLANTS)")
     parser.add_argument("--runs", type=positive_int, default=2000, help="runs of the batched benchmark, >= 1")
     parser.add_argument("--steps", type=positive_int, default=5000, help="steps per run, >= 2")
     parser.add_argument("--repeats", type=positive_int, default=5, help="timings of the batched kernel (best kept)")
@@ -47,12 +50,16 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         parser.error(f"argument --steps: must be >= 2 (the streaming benchmark needs a step after the first), "
                      f"got {args.steps}")
 
-    plant = cruise_control()
+    model = PLANTS[args.plant]()
+    plant = model.plant
     # Real data: attacked runs, tiled to the requested batch (the kernel's cost does not depend on values).
-    traj = simulate(plant, ProportionalController(), StepDelay(delay=2, start=args.steps // 2), 100, args.steps, seed=0)
+    traj = simulate(plant, model.controller("paper"), StepDelay(delay=2, start=args.steps // 2), 100, args.steps,
+                    seed=0, x0=model.x0)
     reps = -(-args.runs // 100)
-    u = np.ascontiguousarray(np.tile(traj.u[..., 0], (reps, 1))[: args.runs])
-    y = np.ascontiguousarray(np.tile(traj.y[..., 0], (reps, 1))[: args.runs])
+    u, y = (np.tile(series, (reps, 1, 1))[: args.runs] for series in (traj.u, traj.y))
+    if plant.n_u == plant.n_y == 1:
+        u, y = u[..., 0], y[..., 0]
+    u, y = np.ascontiguousarray(u), np.ascontiguousarray(y)
     work = args.runs * args.steps
 
     fast = IMMDelayDetector(plant, **paper.IMM)
@@ -73,16 +80,25 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         stream.update(u_row[t - 1 : t], y_row[t : t + 1])
     t_stream = (time.perf_counter() - start) / n
 
-    print(f"IMM detector, N=10, scalar car, {args.runs} runs x {args.steps} steps")
-    print(f"  batched, compiled kernel : {work / t_fast / 1e6:8.1f} M run-steps/s  (target >= 15)")
-    print(f"  batched, numpy reference : {ref_runs * ref_steps / t_ref / 1e6:8.2f} M run-steps/s "
-          f"({ref_runs} runs x {ref_steps} steps)")
-    print(f"  streaming update, 1 run  : {t_stream * 1e6:8.2f} us/step  (target <= 5)")
+    fast_rate, ref_rate = work / t_fast, ref_runs * ref_steps / t_ref
+    target = {"car": " (target >= 15)", "longitudinal_vehicle": " (target >= 5)"}.get(args.plant, "")
+    print(f"IMM detector, N=10, plant {args.plant} (n_x {plant.n_x}, n_y {plant.n_y}, n_u {plant.n_u}), "
+          f"{args.runs} runs x {args.steps} steps")
+    print(f"  batched, {fast.backend} kernel   : {fast_rate / 1e6:8.2f} M run-steps/s{target}")
+    print(f"  batched, numpy reference : {ref_rate / 1e6:8.2f} M run-steps/s ({ref_runs} runs x {ref_steps} steps)")
+    print(f"  ratio                    : {fast_rate / ref_rate:8.1f} x"
+          + (" (target >= 10)" if args.plant == "longitudinal_vehicle" else ""))
+    print(f"  streaming update, 1 run  : {t_stream * 1e6:8.2f} us/step"
+          + ("  (target <= 5)" if args.plant == "car" else ""))
     if args.all:
         print(f"every built-in detector, batch path, us per run-step ({args.runs} runs x {args.steps} steps; "
               f"numpy on {ref_runs} x {ref_steps}):")
         for name in BUILTIN:
-            compiled = load_detector(name, plant=plant)
+            try:
+                compiled = load_detector(name, plant=plant)
+            except ValueError as err:  # a learned detector on another plant than its training one
+                print(f"  {name:<16} n/a: {str(err)[:100]}")
+                continue
             compiled.run(u[:2, :50], y[:2, :50])  # compile / load cache
             t_c = best_time(lambda det=compiled: det.run(u, y), args.repeats)
             has_backends = "backend" in inspect.signature(BUILTIN[name]).parameters  # learned: numpy only

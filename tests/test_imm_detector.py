@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from delay_env import LinearPlant, NoAttack, ProportionalController, StepDelay, cruise_control, simulate
+from delay_env import PLANTS, LinearPlant, NoAttack, ProportionalController, StepDelay, cruise_control, simulate
 from detectors import IMMDelayDetector, parsimonious_transition_matrix
 
 PLANT = cruise_control()
@@ -108,7 +108,7 @@ def test_multidimensional_plant_with_a_decoupled_state_equals_the_scalar_detecto
     x0 = np.stack([traj.x[:, 0, 0], np.zeros(u.shape[0])], axis=1)
     for covariance in ("stationary", "time_varying"):
         det = IMMDelayDetector(plant, covariance=covariance, P0=np.diag([0.01, 1.0]))
-        assert det.backend == "numpy"
+        assert det.backend == ("numba" if covariance == "stationary" else "numpy")
         two_d = det.run(u[..., None], y[..., None], x0=x0)
         scalar = IMMDelayDetector(PLANT, covariance=covariance, P0=[[0.01]], backend="numpy").run(
             u, y, x0=traj.x[:, 0, 0])
@@ -222,3 +222,65 @@ def test_parallel_streaming_kernel_equals_the_serial_one():
     det.reset(300)
     parallel = np.stack([det.update(None if t == 0 else u[:, t - 1], y[:, t])[0] for t in range(200)], axis=1)
     np.testing.assert_array_equal(parallel, det.run(u, y).statistic)
+
+
+# ------------------------------------------------------------------- the compiled kernel for vector plants
+VECTOR_PLANTS = [name for name in PLANTS if name != "car"]
+
+
+@pytest.fixture(scope="module")
+def zoo_runs():
+    runs = {}
+    for name in VECTOR_PLANTS:
+        model = PLANTS[name]()
+        traj = simulate(model.plant, model.controller("realistic"), StepDelay(3, (100, 300)), 12, 400, 3, x0=model.x0,
+                        noise_after_channel=True)
+        runs[name] = (model.plant, traj.u, traj.y)
+    return runs
+
+
+@pytest.mark.parametrize("name", VECTOR_PLANTS)
+@pytest.mark.parametrize("mixing", ["structured", "general"])
+def test_vector_kernel_equals_the_numpy_reference_and_streams_bit_for_bit(zoo_runs, name, mixing):
+    plant, u, y = zoo_runs[name]
+    compiled = IMMDelayDetector(plant, p1=0.9, pi0=0.85, mixing=mixing)
+    assert compiled.backend == "numba" and compiled._nd
+    batch = compiled.run(u, y)
+    reference = IMMDelayDetector(plant, p1=0.9, pi0=0.85, mixing=mixing, backend="numpy").run(u, y)
+    np.testing.assert_allclose(batch.log_statistic, reference.log_statistic, rtol=0, atol=1e-10)
+    assert batch.statistic.min() < 0.1 < 0.8 < batch.statistic.max()  # the attack was seen: not a vacuous check
+    compiled.reset(u.shape[0])
+    streamed = [compiled.update(None if t == 0 else u[:, t - 1], y[:, t])[0] for t in range(y.shape[1])]
+    np.testing.assert_array_equal(np.stack(streamed, axis=1), batch.statistic)
+    np.testing.assert_array_equal(IMMDelayDetector(plant, p1=0.9, pi0=0.85, mixing=mixing).run(u[3:7], y[3:7])
+                                  .statistic, batch.statistic[3:7])
+    np.testing.assert_allclose(compiled.mode_probabilities.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+
+
+def test_vector_kernel_in_chunks_equals_run_and_names_bad_inputs(zoo_runs):
+    plant, u, y = zoo_runs["quadruple_tank"]
+    det = IMMDelayDetector(plant)
+    whole = det.run(u, y).log_statistic
+    det.reset(u.shape[0])
+    u_prev = np.concatenate([np.zeros_like(u[:, :1]), u[:, :-1]], axis=1)
+    chunks = [det._step_many(u_prev[:, k:k + 70], y[:, k:k + 70])[0] for k in range(0, y.shape[1], 70)]
+    np.testing.assert_array_equal(np.concatenate(chunks, axis=1), whole)
+    bad = y.copy()
+    bad[2, 17, 1] = np.nan
+    with pytest.raises(ValueError, match=r"y contains .*nan.* at run 2, time 17"):
+        det.run(u, bad)
+    bad_u = u.copy()
+    bad_u[1, 20, 0] = np.inf
+    with pytest.raises(ValueError, match=r"u contains .*inf.* at run 1, time 20"):
+        det.run(bad_u, y)
+    det.reset(2)
+    det.update(None, y[:2, 0])
+    with pytest.raises(ValueError, match="u_prev contains"):
+        det.update(np.array([[0.0, np.nan], [0.0, 0.0]]), y[:2, 1])
+
+
+def test_compiled_backend_names_the_dimensions_it_serves():
+    big = LinearPlant(A=np.eye(7) * 0.9, B=np.ones((7, 1)), C=np.eye(7)[:2], Q=np.eye(7), R=np.eye(2))
+    assert IMMDelayDetector(big).backend == "numpy"
+    with pytest.raises(ValueError, match="n_x <= 6, n_y <= 4, n_u <= 4; .*n_x=7"):
+        IMMDelayDetector(big, backend="numba")

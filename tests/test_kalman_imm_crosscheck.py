@@ -5,9 +5,11 @@ import pytest
 import scipy.linalg
 from filterpy.kalman import IMMEstimator, KalmanFilter
 
-from delay_env import LinearPlant, cruise_control
+from delay_env import PLANTS, LinearPlant, NoAttack, cruise_control, simulate
+from delay_env.plants import plant_model
 from detectors import kalman
 from detectors.imm_core import ModeModels, imm_step
+from detectors.markov import parsimonious_transition_matrix
 
 PLANT_2D = LinearPlant(A=[[1.0, 0.1], [0.0, 0.95]], B=[[0.0], [0.1]], C=[[1.0, 0.0]],
                        Q=[[0.02, 0.0], [0.0, 0.1]], R=[[0.3]])
@@ -89,3 +91,33 @@ def test_imm_core_matches_filterpy_imm_estimator():
             np.testing.assert_allclose(x[0, i], f.x[:, 0], rtol=0, atol=1e-9)
             np.testing.assert_allclose(P[0, i], f.P, rtol=0, atol=1e-9)
     assert imm.mu.min() < 0.2 < imm.mu.max()  # the modes were really discriminated
+
+
+@pytest.mark.parametrize("name", sorted(PLANTS))
+def test_imm_core_matches_filterpys_imm_estimator_on_every_plant(name):
+    """Three modes of the plant with process noise scaled 1, 4 and 1/4 on the plant's own simulated data."""
+    model = plant_model(name)
+    p = model.plant
+    traj = simulate(p, model.controller("paper"), NoAttack(), 1, 80, 4, x0=model.x0)
+    scales = (1.0, 4.0, 0.25)
+    A = np.stack([p.A] * 3)
+    Q = np.stack([p.Q * s + 1e-9 * np.eye(p.n_x) for s in scales])
+    T = parsimonious_transition_matrix(2, 0.8, 0.9)
+    mu0 = np.array([0.8, 0.1, 0.1])
+    P0 = np.eye(p.n_x)
+    filters = [_filterpy_kf(A[i], p.B, p.C, Q[i], p.R, model.x0, P0) for i in range(3)]
+    imm = IMMEstimator(filters, mu0, T)
+    x = np.broadcast_to(model.x0, (1, 3, p.n_x)).copy()
+    P = np.broadcast_to(P0, (1, 3, p.n_x, p.n_x)).copy()
+    log_pi = np.log(mu0)[None, :]
+    models = ModeModels(A, p.B, p.C, Q, p.R)
+    for k in range(1, traj.n_steps):
+        u, z = traj.u[:, k - 1], traj.y[:, k]
+        x, P, log_pi, _ = imm_step(x, P, log_pi, np.repeat(z[:, None, :], 3, axis=1), u, models, T=T,
+                                   spread_of_means=True)
+        imm.predict(u=u.T)
+        imm.update(z.T)
+        np.testing.assert_allclose(np.exp(log_pi[0]), imm.mu, rtol=0, atol=1e-8)
+        for i, f in enumerate(imm.filters):
+            np.testing.assert_allclose(x[0, i], f.x[:, 0], rtol=1e-8, atol=1e-8)
+    assert np.ptp(imm.mu) > 0.05  # the modes were discriminated, not all equal

@@ -136,6 +136,12 @@ def test_bad_models_and_plants_are_refused(tmp_path):
         NeuralDelayDetector(plant=plant, model=_random_model(tmp_path / "m.npz"))
     with pytest.raises(ValueError, match="threshold must lie in"):
         NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=1.5)
+    # a learned detector knows only its training plant (the car): another plant of the same shape is refused
+    from delay_env.plants import dc_motor
+
+    for name in ("neural", "ppo-detector"):
+        with pytest.raises(ValueError, match="was trained on .* retrain it"):
+            load_detector(name, plant=dc_motor().plant)
 
 
 # ------------------------------------------------------------------------------------------- SB3 detector

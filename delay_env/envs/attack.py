@@ -12,7 +12,8 @@ from gymnasium.vector.utils import batch_space
 from delay_env.core import LoopCore
 from delay_env.envs.detection import DetectionTracker, boolean, detector_kwargs_of, detector_name
 from delay_env.envs.rendering import RENDER_MODES, EpisodePlot, StepLog, check_render_mode
-from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state, cruise_control, family_loop
+from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
+from delay_env.plants import PlantModel, env_loop
 from delay_env.validation import finite_float, integer
 from detectors.registry import load_detector
 
@@ -60,9 +61,6 @@ class _AttackLogic:
 
     def __init__(self, n_runs, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0,
                  family="paper"):
-        self.plant = cruise_control() if plant is None else plant
-        if not isinstance(self.plant, LinearPlant):
-            raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
         closed_loop_from = closing_time(closed_loop_from)
         #: (first, last): each episode draws its closing step from first ... last; None: the controller's own
         self.closing_range = closed_loop_from if isinstance(closed_loop_from, tuple) else None
@@ -70,7 +68,7 @@ class _AttackLogic:
             raise ValueError(f"give closed_loop_from either directly or inside controller, not both; got "
                              f"closed_loop_from={self.closing_range!r} and controller={controller!r}")
         fixed = None if self.closing_range is not None else closed_loop_from
-        controller, noise_after_channel = family_loop(family, controller, fixed)
+        self.plant, controller, noise_after_channel, model = env_loop(plant, family, controller, fixed)
         self.controller, self.family = controller, family
         self.max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
         self.horizon = integer("horizon", horizon, minimum=1)
@@ -78,7 +76,8 @@ class _AttackLogic:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
         self.reward = reward
         self.ref = np.broadcast_to(controller.ref, (self.plant.n_y,)).astype(float)
-        self.x0 = initial_state(x0, self.plant, self.ref)
+        self.x0 = initial_state(model.x0 if x0 is None and model is not None else x0, self.plant, self.ref)
+        self.model = model
         self.core = LoopCore(self.plant, controller, n_runs, self.max_attack_delay,
                              noise_after_channel=noise_after_channel)
         self.onset = np.full(n_runs, -1, dtype=np.int64)
@@ -136,6 +135,10 @@ class _AttackLogic:
             raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay}, got "
                              f"{int(actions[bad][0])}")
         return actions.astype(np.int64)
+
+    def failed(self) -> np.ndarray:
+        """(n_runs,) bool: the runs whose plant has failed (:meth:`delay_env.plants.PlantModel.failed`)."""
+        return np.zeros(self.core.n_runs, dtype=bool) if self.model is None else self.model.failed(self.core.x)
 
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Deliver with delays ``actions``, move on; returns (reward, truncated) per run."""
@@ -210,7 +213,11 @@ _DOC_ARGS = """
       ``first ... last`` inclusive, unknown to the attacker (``info["closes_at"]`` has it); not together with
       an explicit ``controller`` (which then carries its own ``closed_loop_from``).
     - ``reward``: "delay" or "damage" (counted from the closing step on).
-    - ``plant``: a :class:`~delay_env.plant.LinearPlant` (default the paper's car).
+    - ``plant``: a name of the plant zoo (``delay_env.PLANTS``: "car", "longitudinal_vehicle", "dc_motor",
+      "quadruple_tank", "inverted_pendulum"), a :class:`~delay_env.plants.PlantModel`, or a
+      :class:`~delay_env.plant.LinearPlant` (default the paper's car). A zoo plant brings its controller for
+      the family, its operating point (the default ``x0``) and its failure region: the episode terminates
+      when the plant fails (``info["failed"]``; the pendulum falls).
     - ``controller``: a :class:`~delay_env.plant.ProportionalController` (default the paper's driver).
     - ``x0``: initial true state (default 60 km/h); its measurement must lie within +-1e6 of the reference.
     - ``render_mode``: None (default), "rgb_array" or "human" (see Rendering).
@@ -347,7 +354,8 @@ class DelayAttackEnv(LogicEnv):
 
     def __init__(self, max_attack_delay: int = 20, horizon: int = 1000,
                  closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
-                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 plant: str | PlantModel | LinearPlant | None = None,
+                 controller: ProportionalController | None = None,
                  x0: float | None = None,
                  render_mode: str | None = None, family: str = "paper") -> None:
         self._attach(_AttackLogic(1, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0,
@@ -370,13 +378,14 @@ class DelayAttackEnv(LogicEnv):
         if log is not None:
             row = (int(core.t[0]), float(core.y_true[0, 0]))
         reward, truncated = self.logic.step(actions)
+        failed = bool(self.logic.failed()[0])
         info = {"delay": int(actions[0]), "onset": int(self.logic.onset[0]),
-                "closes_at": int(self.logic.closes_at[0])}
+                "closes_at": int(self.logic.closes_at[0]), "failed": failed}
         obs = self.logic.observation()[0]
         if log is not None:
             log.append((*row, float(core.delivered[0, 0]), float(actions[0])))
             self._shown()
-        return obs, float(reward[0]), False, bool(truncated[0]), info
+        return obs, float(reward[0]), failed, bool(truncated[0]), info
 
 
 class LogicVectorEnv(VectorEnv):
@@ -508,7 +517,8 @@ class DelayAttackVectorEnv(LogicVectorEnv):
 
     def __init__(self, num_envs: int = 1, max_attack_delay: int = 20, horizon: int = 1000,
                  closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
-                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 plant: str | PlantModel | LinearPlant | None = None,
+                 controller: ProportionalController | None = None,
                  x0: float | None = None,
                  detector="imm", alarm_penalty: float = 10.0, observe_statistic: bool = False,
                  autoreset_mode: str = "next_step", render_mode: str | None = None,
@@ -545,13 +555,14 @@ class DelayAttackVectorEnv(LogicVectorEnv):
         if self.step_log is not None:
             y_true = core.y_true[:, 0].copy()
         reward, truncated = self.logic.step(actions, active)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        info: dict[str, Any] = {"delay": actions.copy(), "onset": self.logic.onset.copy()}
+        failed = self.logic.failed()
+        terminated = failed.copy()
+        info: dict[str, Any] = {"delay": actions.copy(), "onset": self.logic.onset.copy(), "failed": failed}
         if self.tracker is not None:
             found = self.tracker.observe(self.logic.u_before_delivery, core.delivered, t, self.logic.onset)
             info.update(found)
             reward = reward - self.alarm_penalty * found["alarm"]
-            terminated = found["alarm"].copy()
+            terminated |= found["alarm"]
         if self.step_log is not None:  # the rows of the sub-envs that stepped (not those restarting now)
             row = {"t": t, "y_true": y_true, "delivered": core.delivered[:, 0], "delay": actions}
             if self.tracker is not None:
@@ -561,7 +572,7 @@ class DelayAttackVectorEnv(LogicVectorEnv):
             runs = np.flatnonzero(done)
             self._restart(runs)
             reward[runs], terminated[runs], truncated[runs] = 0.0, False, False
-            info["onset"][runs] = -1
+            info["onset"][runs], info["failed"][runs] = -1, False
             if self.tracker is not None:
                 for key, value in (("statistic", self.tracker.initial_statistic), ("alarm", False),
                                    ("detection_step", -1), ("detection_delay", np.nan), ("false_alarm", False)):
@@ -599,7 +610,8 @@ def sub_env_generators(seed, num_envs: int, np_random: np.random.Generator, prev
 def make_attack_env(detector="imm", detector_kwargs: dict[str, Any] | None = None, alarm_penalty: float = 10.0,
                     observe_statistic: bool = False, max_attack_delay: int = 20, horizon: int = 1000,
                     closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
-                    plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                    plant: str | PlantModel | LinearPlant | None = None,
+                    controller: ProportionalController | None = None,
                     x0: float | None = None,
                     render_mode: str | None = None, family: str = "paper") -> gym.Env:
     """Entry point of ``DelayAttack-v0``: :class:`DelayAttackEnv` in a :class:`DetectorWrapper` running

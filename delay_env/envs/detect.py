@@ -23,7 +23,8 @@ from delay_env.envs.attack import (
     initial_state,
 )
 from delay_env.envs.detection import DetectionTracker, detector_kwargs_of, detector_name
-from delay_env.plant import LinearPlant, ProportionalController, cruise_control, family_loop
+from delay_env.plant import LinearPlant, ProportionalController
+from delay_env.plants import PlantModel, env_loop
 from delay_env.validation import finite_float, integer, probability
 from detectors.registry import load_detector
 
@@ -42,9 +43,6 @@ class _DetectLogic:
 
     def __init__(self, n_runs, plant, controller, scenario, no_attack_share, horizon, false_alarm_cost, history, x0,
                  family="paper", closed_loop_from=None):
-        self.plant = cruise_control() if plant is None else plant
-        if not isinstance(self.plant, LinearPlant):
-            raise ValueError(f"plant must be a LinearPlant, got {plant!r}")
         closed_loop_from = closing_time(closed_loop_from)
         #: (first, last): each episode draws its closing step from first ... last; None: the controller's own
         self.closing_range = closed_loop_from if isinstance(closed_loop_from, tuple) else None
@@ -52,7 +50,7 @@ class _DetectLogic:
             raise ValueError(f"give closed_loop_from either directly or inside controller, not both; got "
                              f"closed_loop_from={closed_loop_from!r} and controller={controller!r}")
         fixed = None if self.closing_range is not None else closed_loop_from
-        self.controller, noise_after_channel = family_loop(family, controller, fixed)
+        self.plant, self.controller, noise_after_channel, self.model = env_loop(plant, family, controller, fixed)
         self.family = family
         self.scenario = paper_scenario(no_attack_share) if scenario is None else scenario
         if not isinstance(self.scenario, DelaySchedule):
@@ -67,7 +65,8 @@ class _DetectLogic:
         except ValueError as err:
             raise ValueError(f"scenario does not fit horizon={self.horizon}: {err}") from None
         self.ref = np.broadcast_to(self.controller.ref, (self.plant.n_y,)).astype(float)
-        self.x0 = initial_state(x0, self.plant, self.ref)
+        self.x0 = initial_state(self.model.x0 if x0 is None and self.model is not None else x0, self.plant,
+                                self.ref)
         capacity = min(self.scenario.max_delay(self.horizon + 1), self.horizon + 1)
         self.core = LoopCore(self.plant, self.controller, n_runs, capacity, noise_after_channel=noise_after_channel)
         self.delays = np.zeros((n_runs, self.horizon + 1), dtype=np.int64)
@@ -127,7 +126,8 @@ class _DetectLogic:
                 "delay": self.delays[self._rows, t].copy()}
         c.move_and_deliver(self.delays[self._rows, np.minimum(c.t + 1, self.horizon)], active)
         self._record(self._rows)
-        return reward, alarm, c.t >= self.horizon, info
+        info["failed"] = np.zeros(c.n_runs, dtype=bool) if self.model is None else self.model.failed(c.x)
+        return reward, alarm | info["failed"], c.t >= self.horizon, info
 
 
 _DOC_COMMON = """
@@ -173,7 +173,10 @@ _DOC_ARGS = """
     - ``false_alarm_cost``: cost of a false alarm in seconds of undetected attack (default 50).
     - ``history``: number of (u, y) pairs observed (default 1).
     - ``plant``, ``controller``, ``x0``: the loop (default the paper's car and driver, 60 km/h; the
-      measurement of ``x0`` must lie within +-1e6 of the reference).
+      measurement of ``x0`` must lie within +-1e6 of the reference). ``plant`` may name a plant of the zoo
+      (``delay_env.PLANTS``) or be a :class:`~delay_env.plants.PlantModel`: it brings its controller for the
+      family, its operating point (the default ``x0``) and its failure region (the episode terminates
+      when the plant fails, ``info["failed"]``).
     - ``family``: "paper" (default: the paper's driver on the undelayed measurement, sensor noise before
       the channel, so a delay re-sends earlier samples exactly) or "realistic" (a
       :class:`~delay_env.plant.HumanDriver` with reaction lag and noisy perception, sensor noise added after
@@ -207,7 +210,8 @@ class DelayDetectEnv(LogicEnv):
     LOG_FIELDS = ("t", "y_true", "delivered", "delay", "agent_alarm")
 
     def __init__(self, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2, horizon: int = 3520,
-                 false_alarm_cost: float = 50.0, history: int = 1, plant: LinearPlant | None = None,
+                 false_alarm_cost: float = 50.0, history: int = 1,
+                 plant: str | PlantModel | LinearPlant | None = None,
                  controller: ProportionalController | None = None, x0: float | None = None,
                  render_mode: str | None = None, family: str = "paper",
                  closed_loop_from: int | tuple[int, int] | None = None) -> None:
@@ -361,7 +365,8 @@ class DelayDetectVectorEnv(LogicVectorEnv):
 
     def __init__(self, num_envs: int = 1, scenario: DelaySchedule | None = None, no_attack_share: float = 0.2,
                  horizon: int = 3520, false_alarm_cost: float = 50.0, history: int = 1,
-                 plant: LinearPlant | None = None, controller: ProportionalController | None = None,
+                 plant: str | PlantModel | LinearPlant | None = None,
+                 controller: ProportionalController | None = None,
                  x0: float | None = None, detector_observation=None, autoreset_mode: str = "next_step",
                  render_mode: str | None = None, detector_kwargs: dict[str, Any] | None = None,
                  family: str = "paper", closed_loop_from: int | tuple[int, int] | None = None) -> None:
@@ -410,7 +415,8 @@ class DelayDetectVectorEnv(LogicVectorEnv):
             runs = np.flatnonzero(done)
             self._restart(runs)
             reward[runs], terminated[runs], truncated[runs] = 0.0, False, False
-            for key, value in (("attacked", False), ("false_alarm", False), ("detection_delay", np.nan)):
+            for key, value in (("attacked", False), ("false_alarm", False), ("detection_delay", np.nan),
+                               ("failed", False)):
                 info[key][runs] = value
             info["onset"][runs] = self.logic.onset[runs]
         if self.tracker is not None:
