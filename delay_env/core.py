@@ -31,6 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from delay_env import core_numba_nd
 from delay_env.channel import DelayChannel
 from delay_env.core_numba import step_runs
 from delay_env.plant import HumanDriver, LinearPlant, ProportionalController
@@ -46,9 +47,11 @@ class LoopCore:
     (n_runs,) the step; ``closes_at`` (n_runs,) int64 each run's closing step, the first step at which
     the controller acts on the delivered measurement (-1: never; the controller's ``closed_loop_from``
     unless :meth:`reset_runs` gave another); ``perceived`` (n_runs, n_y) the human driver's perception
-    ``z_t`` (zeros for the paper's controller). For scalar plants with a scalar controller, :meth:`step`
-    runs a compiled kernel (``backend="auto"``); ``backend="numpy"`` keeps the readable path (the two are
-    tested equal).
+    ``z_t`` (zeros for the paper's controller). With a :class:`~delay_env.plant.ProportionalController`
+    or :class:`~delay_env.plant.HumanDriver` (not a subclass), :meth:`step` runs a compiled kernel
+    (``backend="auto"``): :mod:`delay_env.core_numba` for scalar plants and controllers (bit for bit the
+    numpy path), :mod:`delay_env.core_numba_nd` for plants up to n_x = 6, n_y = n_u = 4 (equal to rounding);
+    ``backend="numpy"`` keeps the readable path.
 
     Parameters
     ----------
@@ -98,12 +101,21 @@ class LoopCore:
         self._bias = np.zeros((n_runs, n_y))
         self.perceived = np.zeros((n_runs, n_y))
         self._p = np.zeros((n_runs, NOISE_BLOCK if self.human else 1, 2 * n_y))
-        scalar = (n_x == n_y == n_u == 1 and isinstance(controller, ProportionalController)
-                  and np.ndim(controller.gain) == 0 and np.size(controller.ref) == 1)
+        # the kernels implement these two controllers' act() (a subclass may override it: numpy path)
+        known = type(controller) in (ProportionalController, HumanDriver)
+        scalar = (n_x == n_y == n_u == 1 and known and np.ndim(controller.gain) == 0
+                  and np.size(controller.ref) == 1)
         if isinstance(controller, HumanDriver):
             scalar = scalar and np.ndim(controller.cruise_gain) == 0 and np.ndim(controller.perception_std) == 0
             scalar = scalar and np.ndim(controller.perception_bias_std) == 0
         self.compiled = scalar and backend == "auto"
+        #: the compiled kernel for vector plants (:mod:`delay_env.core_numba_nd`)
+        self.compiled_nd = not scalar and known and backend == "auto" and core_numba_nd.fits(n_x, n_y, n_u)
+        if self.compiled_nd:
+            self._nd_args = self._vector_kernel_args(capacity)
+            self._k_next = np.zeros(n_runs, dtype=np.int64)
+            self._all = np.ones(n_runs, dtype=bool)
+            self._no_record = tuple(np.empty((n_runs, 0, d)) for d in (n_x, n_y, n_y, n_u))
         if self.compiled:
             clf = self._default_close  # par[6]: the controller's own; the kernel reads clock[:, 3]
             gain = float(np.asarray(controller.gain))
@@ -120,6 +132,24 @@ class LoopCore:
             self._k_next = np.zeros(n_runs, dtype=np.int64)
             self._no_record = np.empty((n_runs, 0))
         self._bind()
+
+    def _vector_kernel_args(self, capacity: int) -> tuple:
+        """The plant and controller as the vector kernel's arguments (gains as (n_u, n_y) matrices)."""
+        p, c = self.plant, self.controller
+        human = isinstance(c, HumanDriver)
+
+        def matrix(gain) -> np.ndarray:
+            gain = np.asarray(gain, dtype=float)
+            return np.ascontiguousarray(gain if gain.ndim == 2 else gain * np.eye(p.n_u, p.n_y))
+
+        def per_output(value) -> np.ndarray:
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(value, dtype=float), (p.n_y,)))
+
+        lag, rho, innovation, perception = (c.lag, c.perception_bias_corr, c.perception_bias_innovation_std,
+                                            c.perception_std) if human else (0, 0.0, 0.0, 0.0)
+        return (np.ascontiguousarray(p.A), np.ascontiguousarray(p.B), np.ascontiguousarray(p.C), matrix(c.gain),
+                matrix(c.cruise_gain if human else c.gain), per_output(c.ref), float(c.u_max), int(capacity),
+                self.noise_after_channel, human, int(lag), float(rho), per_output(innovation), per_output(perception))
 
     _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "closes_at", "_ring", "_first")
 
@@ -247,7 +277,7 @@ class LoopCore:
 
     def step(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
         """:meth:`deliver` with ``delay`` (all runs), then :meth:`move`; compiled when possible."""
-        if not self.compiled:
+        if not (self.compiled or self.compiled_nd):
             self.deliver(delay)
             self.move(active)
             return
@@ -255,7 +285,7 @@ class LoopCore:
 
     def move_and_deliver(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
         """:meth:`move`, then :meth:`deliver` the new measurement with ``delay``; compiled when possible."""
-        if not self.compiled:
+        if not (self.compiled or self.compiled_nd):
             self.move(active)
             self.deliver(delay)
             return
@@ -266,6 +296,9 @@ class LoopCore:
         (before each step), ``y``, ``u`` (after it), each (n_runs, n, dim)."""
         p, n = self.plant, delay.shape[1]
         records = tuple(np.empty((self.n_runs, n, d)) for d in (p.n_x, p.n_y, p.n_y, p.n_u))
+        if self.compiled_nd:
+            self._compiled_steps(np.asarray(delay, dtype=np.int64), None, True, records)
+            return records
         if self.compiled:
             self._compiled_steps(np.asarray(delay, dtype=np.int64), None, True, [r[..., 0] for r in records])
             return records
@@ -277,15 +310,26 @@ class LoopCore:
         return records
 
     def _compiled_steps(self, delay: np.ndarray, active, deliver_first: bool, records) -> None:
-        xs, ys_true, ys, us = records if records is not None else (self._no_record,) * 4
+        recording = records is not None
+        if not recording:  # the scalar kernel's empty record is one array, the vector kernel's four
+            records = self._no_record if self.compiled_nd else (self._no_record,) * 4
+        xs, ys_true, ys, us = records
         k_next = self._k_next
         k_next[:] = 0
         n = delay.shape[1]
+        n_y = self.plant.n_y
         while True:
-            result = step_runs(delay, k_next, self._all if active is None else active, self.state, self.clock,
-                               self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par, deliver_first,
-                               xs, ys_true, ys, us, self._clean[:, 0], self._hist[:, :, 0], self._bias[:, 0],
-                               self.perceived[:, 0], self._p[:, :, 0], self._p[:, :, 1])
+            if self.compiled_nd:
+                result = core_numba_nd.step_runs(
+                    delay, k_next, self._all if active is None else active, self.state, self.clock,
+                    self.channel.buffer, self.channel.first, self._w, self._v, *self._nd_args, deliver_first, xs,
+                    ys_true, ys, us, self._clean, self._hist, self._bias, self.perceived, self._p[:, :, :n_y],
+                    self._p[:, :, n_y:])
+            else:
+                result = step_runs(delay, k_next, self._all if active is None else active, self.state, self.clock,
+                                   self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par,
+                                   deliver_first, xs, ys_true, ys, us, self._clean[:, 0], self._hist[:, :, 0],
+                                   self._bias[:, 0], self.perceived[:, 0], self._p[:, :, 0], self._p[:, :, 1])
             if result < 0:
                 r = -result - 1
                 self.channel.push(self.y_true[[r]], delay[[r], k_next[r]], runs=np.array([r]))  # raises, naming it
@@ -298,7 +342,7 @@ class LoopCore:
             if not deliver_first:
                 done = k_next[runs] - 1
                 self.deliver(delay[runs, done], runs=runs)
-                if records is not None:
-                    ys[runs, done] = self.delivered[runs, 0]
+                if recording:
+                    ys[runs, done] = self.delivered[runs] if self.compiled_nd else self.delivered[runs, 0]
             if (k_next >= n).all():
                 return

@@ -262,7 +262,7 @@ def quadruple_tank() -> PlantModel:
     ``T_i = A_i / a_i sqrt(2 h_i / g)`` = 63, 90, 24, 30 s; sampling 1 s. Controller: decentralised
     proportional control with Johansson's gains K1 = 3.0, K2 = 2.7 (his PI controller without the
     integrator), ``|u| <= 3 V`` (pumps at 3 V of 0 ... 10 V). Noise (choices): inflow disturbances of
-    intensity 0.01 cm^2/s per tank, sensor std 0.01 V. Realistic operator: the local controllers on their
+    intensity 0.01 cm^2/s per tank, sensor std 0.05 V. Realistic operator: the local controllers on their
     own level sensors (independent noise of the same std, no lag).
     Sources: K. H. Johansson, "The quadruple-tank process", IEEE TCST 8(3): 456-465, 2000 (model, P-, the
     controller); a standard testbed of attack detection, e.g. Teixeira et al., Automatica 51: 135-148, 2015.
@@ -279,7 +279,7 @@ def quadruple_tank() -> PlantModel:
     A, B, Q = discretize(A_c, B_c, 0.01 * np.eye(4), dt)
     C = np.zeros((2, 4))
     C[0, 0] = C[1, 1] = c["sensor_gain"]
-    plant = LinearPlant(A=A, B=B, C=C, Q=Q, R=0.01**2 * np.eye(2), dt=dt)
+    plant = LinearPlant(A=A, B=B, C=C, Q=Q, R=0.05**2 * np.eye(2), dt=dt)
     gain, ref = np.diag([3.0, 2.7]), np.zeros(2)
     return PlantModel(
         name="quadruple_tank", description="quadruple-tank process (four levels, two pumps, two level sensors)",
@@ -287,7 +287,7 @@ def quadruple_tank() -> PlantModel:
         state_names=tuple(f"level {i} [cm]" for i in range(1, 5)),
         output_names=("level sensor 1 [V]", "level sensor 2 [V]"), input_names=("pump 1 [V]", "pump 2 [V]"),
         x0=_equilibrium(plant, gain, ref), ref=ref, gain=gain, u_max=3.0, operator_gain=gain, operator_lag=0,
-        perception_std=[0.01, 0.01], perception_bias_std=[0.0, 0.0])
+        perception_std=[0.05, 0.05], perception_bias_std=[0.0, 0.0])
 
 
 #: Inverted pendulum on a cart: cart mass [kg], pendulum mass [kg], cart friction [N s/m], pendulum

@@ -161,8 +161,9 @@ def simulate(
     seed : experiment seed (non-negative integer).
     x0 : true initial state: scalar, (n_x,), (n_runs,) if n_x = 1, or (n_runs, n_x); default 60 (km/h).
     first_run : global index of the first run, to split a large experiment into batches.
-    backend : "auto" (the core's compiled step for scalar plants, numpy otherwise) or "numpy" (the
-        readable reference); both give the same numbers.
+    backend : "auto" (the core's compiled step for plants up to n_x = 6, n_y = n_u = 4, numpy otherwise) or
+        "numpy" (the readable reference); the same numbers (bit for bit for scalar plants, to rounding for
+        vector ones).
     noise_after_channel : False (the paper): the channel delays the sensor reading, ``y_t = y_true[t -
         delta_t]``, so a delay re-sends earlier readings bit for bit; True (the realistic family): the
         channel delays the noise-free output and fresh sensor noise is added at delivery, ``y_t = C x_{t -

@@ -17,8 +17,9 @@
 All use the plant's stationary Kalman gain (scipy DARE), like the IMM detector. The bank detectors
 (MHT, Shiryaev, GLR) score every delay hypothesis on the *fresh* measurement ``y_t``, not at the IMM's
 lagged estimation time ``t - N`` (no structural N-step lag). Each has a readable numpy reference path for
-any plant dimension (``backend="numpy"``) and, for scalar plants, a compiled path
-(:mod:`detectors.baselines_numba`, the default there) that gives the same numbers; the formulas are in the
+any plant dimension (``backend="numpy"``) and a compiled path that gives the same numbers (the default):
+:mod:`detectors.baselines_numba` for scalar plants, :mod:`detectors.baselines_numba_nd` for plants up to
+``n_x = 6``, ``n_y = n_u = 4``; the formulas are in the
 class docstrings and in ``docs/benchmark.md`` (Detectors).
 
 Notation: ``x^0_t`` is the nominal (no-delay) stationary Kalman filter's estimate after ``y_t``,
@@ -34,6 +35,7 @@ from scipy.special import logsumexp
 from delay_env.plant import LinearPlant, as_state
 from delay_env.validation import check_memory, finite_float, integer, non_finite_at, positive_float, probability
 from detectors import baselines_numba as nb
+from detectors import baselines_numba_nd as nd
 from detectors import kalman
 from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold, shift_inputs
 from detectors.buffer import step_inputs
@@ -227,13 +229,21 @@ class _BaselineDetector(Detector):
     _n_x: int = 1
     _n_u: int = 1
     _n_y: int = 1
+    _nd: bool = False
 
-    def _set_backend(self, backend: str, scalar: bool) -> None:
+    def _set_backend(self, backend: str, scalar: bool, *, vector: bool = False) -> None:
+        """Choose the path: compiled for scalar plants, and with ``vector`` (a detector of
+        :mod:`detectors.baselines_numba_nd`) for small vector plants too; numpy otherwise."""
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "numba" and not scalar:
-            raise ValueError("backend='numba' needs a scalar plant (n_x = n_u = n_y = 1)")
-        self.backend = "numba" if backend == "numba" or (backend == "auto" and scalar) else "numpy"
+        compiled_ok = scalar or (vector and nd.fits(self._n_x, self._n_y, self._n_u))
+        if backend == "numba" and not compiled_ok:
+            needs = (f"n_x <= {nd.MAX_X}, n_y <= {nd.MAX_Y}, n_u <= {nd.MAX_U}" if vector
+                     else "a scalar plant (n_x = n_u = n_y = 1)")
+            raise ValueError(f"backend='numba' needs {needs}, got n_x={self._n_x}, n_y={self._n_y}, n_u={self._n_u}")
+        self.backend = "numba" if backend == "numba" or (backend == "auto" and compiled_ok) else "numpy"
+        #: the vector kernels (:mod:`detectors.baselines_numba_nd`) instead of the scalar ones
+        self._nd = self.backend == "numba" and not scalar
 
     def _check_runs_memory(self, n_runs: int) -> None:
         """Hook: refuse ``n_runs`` runs that cannot fit in memory (bank detectors)."""
@@ -242,7 +252,10 @@ class _BaselineDetector(Detector):
         """Start ``n_runs`` runs; ``x0`` estimates ``x_0`` (default: least squares from ``y_0``)."""
         n = check_n_runs(n_runs)
         self._check_runs_memory(n)
-        if self.backend == "numba":
+        if self._nd:
+            self._state = np.zeros((n, nd.state_width(self._kind, self._n, self._n_x, self._n_u)))
+            self._out = np.empty(n)
+        elif self.backend == "numba":
             self._state = np.zeros((n, nb.state_width(self._kind, self._n)))
             self._out = np.empty(n)
         else:
@@ -259,7 +272,9 @@ class _BaselineDetector(Detector):
         runs = np.flatnonzero(runs) if runs.dtype == bool else runs.astype(int)
         x0 = None if x0 is None else as_state("x0", x0, runs.size, self._n_x)
         self._time[runs] = 0
-        if self.backend == "numba":
+        if self._nd:
+            self._state[runs, : self._n_x] = np.nan if x0 is None else x0
+        elif self.backend == "numba":
             if self._kind in nb.TAKES_X0:
                 self._state[runs, 0] = np.nan if x0 is None else x0[:, 0]
         else:
@@ -283,7 +298,12 @@ class _BaselineDetector(Detector):
             u, y = step_inputs(u_prev, y_t, t, self._n_u, self._n_y)
         else:
             u, y = None, as_step("y_t", y_t, self._n_runs, self._n_y)
-        if self.backend == "numba":
+        if self._nd:
+            u2 = np.zeros((self._n_runs, self._n_u)) if u is None else np.ascontiguousarray(u, dtype=float)
+            nd.run_stream(self._kind, self._state, self._time, u2, np.ascontiguousarray(y, dtype=float), *self._mats,
+                          self._par, self._n, self._out)
+            statistic = self._out.copy()
+        elif self.backend == "numba":
             y1 = np.ascontiguousarray(y[:, 0])
             u1 = y1 if u is None else np.ascontiguousarray(u[:, 0])
             kernel = nb.run_stream_parallel if self._n_runs >= nb.PARALLEL_RUNS else nb.run_stream
@@ -317,18 +337,29 @@ class _BaselineDetector(Detector):
         return DetectionResult(statistic, self.alarm_from(statistic))
 
     def _scalar_batch(self, u, y) -> tuple[np.ndarray, np.ndarray]:
-        u, y = as_batch(u, y, n_u=1, n_y=1)
+        """The compiled kernels' batch arrays: (n_runs, T) for scalar plants, (n_runs, T, dim) otherwise."""
+        u, y = as_batch(u, y, n_u=self._n_u, n_y=self._n_y)
+        if self._nd:
+            return np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(y, dtype=float)
         return np.ascontiguousarray(u[:, :, 0]), np.ascontiguousarray(y[:, :, 0])
 
     def _compiled_batch(self, u_prev: np.ndarray, y: np.ndarray) -> np.ndarray:
-        statistic = np.empty(y.shape)
+        statistic = np.empty(y.shape[:2])
         t_before = self._time.copy()
-        if y.shape[1]:
+        if y.shape[1] and self._nd:
+            nd.run_batch(self._kind, self._state, self._time, u_prev, y, *self._mats, self._par, self._n, statistic)
+        elif y.shape[1]:
             nb.run_batch(self._kind, self._state, self._time, u_prev, y, self._par, self._n, statistic)
         return _checked_batch(self, statistic, t_before, y)
 
     def _filter_params(self, plant: LinearPlant, **extra: float) -> np.ndarray:
+        """The scalar kernels' parameter vector; for the vector kernels also sets their matrices ``_mats``
+        (``A, B, C, K, S^-1, pinv(C)``; the vector's filter slots are then unused)."""
         kf = kalman.stationary_kalman(plant)
+        if self._nd:
+            self._mats = tuple(np.ascontiguousarray(m, dtype=float) for m in (
+                plant.A, plant.B, plant.C, kf.K, kf.S_inv, np.linalg.pinv(plant.C)))
+            return nb.pack_params(**extra)
         return nb.pack_params(plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], kf.K[0, 0], kf.S_inv[0, 0], **extra)
 
 
@@ -355,7 +386,8 @@ class ChiSquareDetector(_PlantDetector):
     threshold : alarm when the statistic >= threshold, > 0 (the statistic is never negative, so a threshold
         <= 0 would alarm at every step); default the chi-square quantile at ``1 - false_alarm_rate``.
     false_alarm_rate : per-step false-alarm rate that sets the default threshold, in (0, 1).
-    backend : "auto" (compiled for scalar plants, else numpy), "numba" or "numpy" (the readable reference).
+    backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
+        readable reference).
     """
 
     alarm_on_low = False
@@ -368,7 +400,7 @@ class ChiSquareDetector(_PlantDetector):
         if threshold is None:
             threshold = float(scipy.stats.chi2.isf(self.false_alarm_rate, self.window * plant.n_y))
         self.threshold = positive_float("threshold", threshold)
-        self._set_backend(backend, _is_scalar(plant))
+        self._set_backend(backend, _is_scalar(plant), vector=True)
         self._filter = NominalInnovations(plant)
         self._kind, self._n = nb.CHI2, self.window
         if self.backend == "numba":
@@ -397,7 +429,8 @@ class CUSUMDetector(_PlantDetector):
     plant : the known plant.
     drift : allowance subtracted per step beyond the NIS mean ``n_y``, >= 0 (trades delay for false alarms).
     threshold : alarm level, > 0 (the statistic is never negative).
-    backend : "auto" (compiled for scalar plants, else numpy), "numba" or "numpy" (the readable reference).
+    backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
+        readable reference).
     """
 
     alarm_on_low = False
@@ -409,7 +442,7 @@ class CUSUMDetector(_PlantDetector):
         if self.drift < 0:
             raise ValueError(f"drift must be >= 0, got {drift}")
         self.threshold = positive_float("threshold", threshold)
-        self._set_backend(backend, _is_scalar(plant))
+        self._set_backend(backend, _is_scalar(plant), vector=True)
         self._filter = NominalInnovations(plant)
         self._kind = nb.CUSUM
         if self.backend == "numba":
@@ -471,7 +504,8 @@ class MultipleHypothesisDetector(_BankDetector):
     max_delay : N, largest delay hypothesis, >= 1 (its filter bank must fit in memory).
     pi0 : prior probability of no delay, in (0, 1); the rest is spread uniformly over 1 ... N.
     threshold : alarm when P(no delay) <= threshold, in (0, 1).
-    backend : "auto" (compiled for scalar plants, else numpy), "numba" or "numpy" (the readable reference).
+    backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
+        readable reference).
     """
 
     alarm_on_low = True
@@ -484,7 +518,7 @@ class MultipleHypothesisDetector(_BankDetector):
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.initial_statistic = self.pi0
         self._log_c = float(np.log((1.0 - self.pi0) / (self.max_delay * self.pi0)))
-        self._set_backend(backend, _is_scalar(plant))
+        self._set_backend(backend, _is_scalar(plant), vector=True)
         self._bank = _NominalHistory(plant, self.max_delay)
         self._kind = nb.MHT
         if self.backend == "numba":
@@ -530,7 +564,8 @@ class ShiryaevDelayDetector(_BankDetector):
     threshold : alarm when P(no change) <= threshold, in (0, 1). The default 0.02 gives roughly a 1 % chance
         of a false alarm per 300 s no-attack episode of the paper's car (0.4 would give about 35 %: the
         statistic behaves roughly like a CUSUM at ``log(N (1 - threshold) / (rho threshold))`` nats).
-    backend : "auto" (compiled for scalar plants, else numpy), "numba" or "numpy" (the readable reference).
+    backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
+        readable reference).
     """
 
     alarm_on_low = True
@@ -544,7 +579,7 @@ class ShiryaevDelayDetector(_BankDetector):
         self.threshold = check_threshold(threshold, unit_interval=True)
         self._log_rho_n = float(np.log(self.rho / self.max_delay))
         self._log_1m_rho = float(np.log1p(-self.rho))
-        self._set_backend(backend, _is_scalar(plant))
+        self._set_backend(backend, _is_scalar(plant), vector=True)
         self._bank = _ShiftedBank(plant, self.max_delay)
         self._kind = nb.SHIRYAEV
         if self.backend == "numba":
@@ -586,7 +621,8 @@ class GLRDelayDetector(_BankDetector):
     max_delay : N, largest delay hypothesis, >= 1 (its filter bank must fit in memory).
     threshold : alarm level in nats, > 0 (the statistic is never negative). The default 12 gives roughly a
         1 % chance of a false alarm per 300 s no-attack episode of the paper's car.
-    backend : "auto" (compiled for scalar plants, else numpy), "numba" or "numpy" (the readable reference).
+    backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
+        readable reference).
     """
 
     alarm_on_low = False
@@ -596,7 +632,7 @@ class GLRDelayDetector(_BankDetector):
         plant = self._set_plant(plant)
         self._set_max_delay(max_delay)
         self.threshold = positive_float("threshold", threshold)
-        self._set_backend(backend, _is_scalar(plant))
+        self._set_backend(backend, _is_scalar(plant), vector=True)
         self._bank = _ShiftedBank(plant, self.max_delay)
         self._kind = nb.GLR
         if self.backend == "numba":

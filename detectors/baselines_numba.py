@@ -89,6 +89,34 @@ def _logaddexp(a, b):
 
 
 @njit(cache=True, inline="always")
+def _bank_tail(row, j, llr, tail, par, first, m, s, nan):
+    """Fold delay d's log-likelihood ratio into its tail ``row[j]`` (SHIRYAEV: log odds, GLR: CUSUM) and the
+    running statistic over the delays: SHIRYAEV the log-sum-exp ``(m, s)`` (``first``: d = 1 starts it), GLR
+    the maximum ``m`` (``nan`` once a CUSUM is NaN). Returns ``(m, s, nan)``."""
+    if tail == SHIRYAEV:
+        v = _logaddexp(row[j], par[P5]) - par[P6] + llr
+        row[j] = v
+        if first:
+            return v, 1.0, nan
+        if v > m:
+            return v, s * np.exp(m - v) + 1.0, nan
+        return m, s + np.exp(v - m), nan
+    g = row[j] + llr
+    if g < 0.0:
+        g = 0.0
+    row[j] = g
+    return (g if g > m else m), s, nan or g != g
+
+
+@njit(cache=True, inline="always")
+def _bank_statistic(tail, m, s, nan):
+    """The bank's statistic from :func:`_bank_tail`'s running values."""
+    if tail == SHIRYAEV:
+        return np.exp(-_logaddexp(0.0, m + np.log(s)))  # 1 / (1 + sum_d o_d)
+    return np.nan if nan else m
+
+
+@njit(cache=True, inline="always")
 def _shifted_bank(row, t, u, y, par, n, tail):
     """Advance the per-delay filters (filter d reads y_t as the measurement of x_{t-d}, input u_{t-d-1})
     and apply ``tail`` (SHIRYAEV: log odds, GLR: CUSUMs) to the log-likelihood ratios; the statistic."""
@@ -118,29 +146,8 @@ def _shifted_bank(row, t, u, y, par, n, tail):
                 q0 = q
                 continue
             llr = -0.5 * (q - q0)
-        j = sb + d - 1
-        if tail == SHIRYAEV:
-            v = _logaddexp(row[j], par[P5]) - par[P6] + llr
-            row[j] = v
-            if d == 1:
-                m = v
-                s = 1.0
-            elif v > m:
-                s = s * np.exp(m - v) + 1.0
-                m = v
-            else:
-                s += np.exp(v - m)
-        else:
-            g = row[j] + llr
-            if g < 0.0:
-                g = 0.0
-            row[j] = g
-            nan = nan or g != g
-            if g > m:
-                m = g
-    if tail == SHIRYAEV:
-        return np.exp(-_logaddexp(0.0, m + np.log(s)))  # 1 / (1 + sum_d o_d)
-    return np.nan if nan else m
+        m, s, nan = _bank_tail(row, sb + d - 1, llr, tail, par, d == 1, m, s, nan)
+    return _bank_statistic(tail, m, s, nan)
 
 
 @njit(cache=True, inline="always")

@@ -247,7 +247,7 @@ def test_numpy_reference_works_for_any_plant_dimension(cls, attacked):
         (lambda: GLRDelayDetector(PLANT, max_delay=0), "max_delay"),
         (lambda: GLRDelayDetector(PLANT, threshold=-1.0), "threshold"),
         (lambda: GLRDelayDetector(PLANT, backend="cuda"), "backend"),
-        (lambda: GLRDelayDetector(LinearPlant(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2), Q=np.eye(2), R=np.eye(2)),
+        (lambda: GLRDelayDetector(LinearPlant(A=np.eye(7), B=np.ones((7, 1)), C=np.eye(7), Q=np.eye(7), R=np.eye(7)),
                                   backend="numba"), "backend"),
     ],
 )

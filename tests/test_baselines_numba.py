@@ -4,7 +4,7 @@ their numpy references: random data, simulated attacks, chunked batches, streami
 import numpy as np
 import pytest
 
-from delay_env import ProportionalController, RampDelay, StepDelay, cruise_control, simulate
+from delay_env import PLANTS, ProportionalController, RampDelay, StepDelay, cruise_control, simulate
 from detectors import (
     ChiSquareDetector,
     CUSUMDetector,
@@ -119,3 +119,68 @@ def test_compiled_edge_cases(name):
     stat, alarm = det.update(None, np.array([60.0, 61.0]))
     assert stat.shape == alarm.shape == (2,) and stat.dtype == float and alarm.dtype == bool
     assert np.allclose(stat, det.initial_statistic)
+
+
+# --------------------------------------------------------------------- vector plants (baselines_numba_nd)
+BASELINES = {"chi2": lambda plant, **kw: ChiSquareDetector(plant, window=7, **kw),
+             "cusum": lambda plant, **kw: CUSUMDetector(plant, drift=0.3, **kw),
+             "mht": lambda plant, **kw: MultipleHypothesisDetector(plant, max_delay=6, pi0=0.7, **kw),
+             "shiryaev": lambda plant, **kw: ShiryaevDelayDetector(plant, max_delay=5, rho=0.02, **kw),
+             "glr": lambda plant, **kw: GLRDelayDetector(plant, max_delay=4, **kw)}
+VECTOR_PLANTS = [name for name in PLANTS if name != "car"]
+
+
+@pytest.fixture(scope="module")
+def zoo():
+    runs = {}
+    for name in VECTOR_PLANTS:
+        model = PLANTS[name]()
+        traj = simulate(model.plant, model.controller("realistic"), StepDelay(3, (60, 250)), 6, 400, 4, x0=model.x0,
+                        noise_after_channel=True)
+        runs[name] = (model.plant, traj.u, traj.y, traj.x[:, 0])
+    return runs
+
+
+@pytest.mark.parametrize("plant_name", VECTOR_PLANTS)
+@pytest.mark.parametrize("name", BASELINES)
+def test_vector_kernels_equal_numpy_and_agree_in_every_mode(zoo, plant_name, name):
+    plant, u, y, x0 = zoo[plant_name]
+    det = BASELINES[name](plant)
+    assert det.backend == "numba" and det._nd
+    for start in (None, x0):
+        compiled = det.run(u, y, x0=start).statistic
+        reference = BASELINES[name](plant, backend="numpy").run(u, y, x0=start).statistic
+        np.testing.assert_allclose(compiled, reference, rtol=1e-10, atol=1e-10)
+    assert np.ptp(compiled) > 0.1  # the statistic moved: not a vacuous comparison
+    det.reset(6, x0=x0)
+    stream = np.stack([det.update(u[:, t - 1] if t else None, y[:, t])[0] for t in range(y.shape[1])], axis=1)
+    np.testing.assert_array_equal(stream, compiled)
+    det.reset(6, x0=x0)
+    u_prev = np.concatenate([np.zeros_like(u[:, :1]), u[:, :-1]], axis=1)
+    parts = [det.step_many(u_prev[:, a:b], y[:, a:b]) for a, b in ((0, 1), (1, 170), (170, 400))]
+    np.testing.assert_array_equal(np.concatenate(parts, axis=1), compiled)
+    np.testing.assert_array_equal(BASELINES[name](plant).run(u[2:4], y[2:4], x0=x0[2:4]).statistic, compiled[2:4])
+    # run 1 restarts at step 137 with run 2's data from its start; run 0 is untouched
+    k = 137
+    det.reset(2, x0=x0[:2])
+    stats = []
+    for t in range(300):
+        if t == k:
+            det.reset_runs(np.array([False, True]), x0=x0[2:3])
+        src, tt = (1, t) if t < k else (2, t - k)
+        previous = np.stack([u[0, t - 1] if t else np.zeros(plant.n_u), u[src, tt - 1] if tt else np.zeros(plant.n_u)])
+        stats.append(det.update(previous, np.stack([y[0, t], y[src, tt]]))[0])
+    stats = np.stack(stats, axis=1)
+    np.testing.assert_array_equal(stats[0], compiled[0, :300])
+    np.testing.assert_array_equal(stats[1, k:], compiled[2, : 300 - k])
+
+
+def test_vector_kernels_name_the_dimensions_they_serve():
+    from delay_env import LinearPlant
+
+    big = LinearPlant(A=np.eye(7) * 0.9, B=np.ones((7, 1)), C=np.eye(7)[:2], Q=np.eye(7), R=np.eye(2))
+    assert GLRDelayDetector(big).backend == "numpy"
+    with pytest.raises(ValueError, match="needs n_x <= 6, n_y <= 4, n_u <= 4, got n_x=7"):
+        CUSUMDetector(big, backend="numba")
+    with pytest.raises(ValueError, match="needs a scalar plant"):
+        ExactRepeatSentinel(PLANTS["quadruple_tank"]().plant, backend="numba")

@@ -243,3 +243,37 @@ def test_plant_pages_state_the_destabilising_delay(tmp_path):
         assert f"**{critical} steps ({critical * model.dt:g} s)**" in page and model.source in page
         assert f"[`{name}`]({name}.md)" in index
         assert (tmp_path / "figures" / "plants" / f"{name}.png").stat().st_size > 10_000
+
+
+def test_every_plant_has_the_board_suite_with_its_own_seeds_and_loops():
+    from experiments.board.suite import Scenario, calibration_scenario, default_suite, family_suite
+    from experiments.board.work import Task, probe, run_task
+
+    car = [s.name for s in family_suite("realistic")]
+    suite = default_suite(plants=tuple(PLANTS))
+    assert len({s.seed for s in suite}) == len(suite)  # every scenario of every plant has its own seed
+    assert [s for s in suite if s.plant_name == "car"] == default_suite()  # the default board: the car
+    for name in NAMES:
+        model = plant_model(name)
+        for family in ("paper", "realistic"):
+            scenarios = family_suite(family, name)
+            assert [s.name for s in scenarios] == car
+            closed = next(s for s in scenarios if s.name == "closed-loop")
+            assert calibration_scenario(suite, closed).plant_name == name
+            plant, controller, noise_after_channel = closed.loop()
+            assert plant is not None and repr(plant) == repr(model.plant)
+            assert noise_after_channel == (family == "realistic") and controller.closed_loop_from is not None
+        u, y, onset, x0 = next(s for s in family_suite("realistic", name) if s.name == "ramp").simulate(0, 3)
+        p = model.plant
+        scalar = p.n_x == p.n_y == p.n_u == 1
+        assert y.shape == ((3, 2000) if scalar else (3, 2000, p.n_y)) and x0.shape == ((3,) if scalar else (3, p.n_x))
+    scenario = next(s for s in family_suite("realistic", "quadruple_tank") if s.name == "ramp")
+    probed = probe(("glr", "{}"), "quadruple_tank")
+    result = run_task(Task("glr", "{}", scenario, 0, 4, (probed["threshold"],), probed["source"]))
+    assert result["status"] == "ok" and result["n_steps"] == 2000
+    failed = run_task(Task("neural", "{}", scenario, 0, 2, (0.5,), probe(("neural", "{}"))["source"]))
+    assert failed["status"] == "failed" and "features" in failed["error"]  # learned on the car only: named
+    with pytest.raises(ValueError, match="plants must hold names"):
+        default_suite(plants=("tank",))
+    with pytest.raises(ValueError, match="plant_name must be one of"):
+        Scenario("x", "x", delay_env.NoAttack(), 10, 1, plant_name="tank")

@@ -245,7 +245,7 @@ def test_suite_has_both_families_with_the_same_scenarios():
     for bad in ((), ("paper", "paper"), ("lab",), "paper"):
         with pytest.raises(ValueError, match="families"):
             default_suite(families=bad)
-    with pytest.raises(ValueError, match="paper family only"):
+    with pytest.raises(ValueError, match="paper family on the car only"):
         default_suite("model.zip", families=("realistic",))
     with pytest.raises(ValueError, match="family"):
         Scenario("x", "x", NoAttack(), 10, 1, family="lab")

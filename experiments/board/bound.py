@@ -11,12 +11,13 @@ log-likelihood ratio of the known attack path reaches ``log(gamma)``.
 
 Estimate (documented approximation, see docs/benchmark.md): simulate attacked runs of the scenario; run two
 exact Kalman filters on the loop as a linear-Gaussian model (state ``x_t ... x_{t-M}`` and the driver's slow
-estimation error ``b_t``; measurements ``y_t = C x_{t - delta_t} + v_t`` and, while the human drives,
-``ref - u_t / k = C x_{t-L} + b_t + e_t``): one that knows the true delay path from the onset on, one that
-assumes no delay. Their log-likelihood ratio accumulated from the onset is that of an oracle that knows when
-and how the attack happens; its first passage of ``log(gamma)`` (``gamma`` = the mean pre-onset window
-divided by the false-alarm budget, the ARL that spends the budget) averaged over runs is the bound. No real
-detector knows the onset and the path, so none can be faster (up to the asymptotic approximation).
+estimation error ``b_t``; measurements ``y_t = C x_{t - delta_t} + v_t`` and, while the operator drives,
+``K ref - u_t = K (C x_{t-L} + b_t + e_t)`` with his gain K; any plant dimensions): one that knows the true
+delay path from the onset on, one that assumes no delay. Their log-likelihood ratio accumulated from the
+onset is that of an oracle that knows when and how the attack happens; its first passage of ``log(gamma)``
+(``gamma`` = the mean pre-onset window divided by the false-alarm budget, the ARL that spends the budget)
+averaged over runs is the bound. No real detector knows the onset and the path, so none can be faster (up
+to the asymptotic approximation).
 
 The paper family is degenerate: its measurement noise is drawn before the channel (a delayed sample is an
 exact repeat) and its driver's input is an exact function of the undelayed measurement, so the information
@@ -43,35 +44,36 @@ DEPTH_CAP = 64
 NO_INFORMATION = 1e12
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LoopModel:
-    """The scalar loop as a linear-Gaussian model (what the bound needs).
+    """The loop as a linear-Gaussian model (what the bound needs); any plant dimensions.
 
     Parameters
     ----------
-    a, b, c, q, r : the plant ``x+ = a x + b u + w``, ``y = c x + v``, ``w ~ N(0, q)``, ``v ~ N(0, r)``.
-    ref : the driver's reference speed.
-    driver_gain : k in ``u = clip(k (ref - perceived))``; None when the input carries no information.
-    driver_lag : L, the reaction lag in steps (perceived speed ``c x_{t-L} + b_t + e_t``).
-    perception_std : standard deviation of the white observation noise ``e_t``.
-    perception_bias_std, perception_bias_corr : the slowly varying estimation error ``b_t``, a stationary
-        AR(1) with this standard deviation and coefficient (a state of the model).
+    A, B, C, Q, R : the plant ``x+ = A x + B u + w``, ``y = C x + v``, ``w ~ N(0, Q)``, ``v ~ N(0, R)``.
+    ref : (n_y,) the operator's reference.
+    driver_gain : (n_u, n_y) K in ``u = clip(K (ref - perceived))``; None when the input carries no
+        information.
+    driver_lag : L, the reaction lag in steps (perceived output ``C x_{t-L} + b_t + e_t``).
+    perception_std : (n_y,) standard deviations of the white observation noise ``e_t``.
     u_max : input saturation (a saturated input tells nothing exact about the perception).
-    closed_loop_from : from this step the cruise controller acts on the delivered measurement (its input
-        is a function of what the detector already sees: no information); None: never.
+    perception_bias_std, perception_bias_corr : the slowly varying estimation error ``b_t``, a stationary
+        AR(1) per output with these standard deviations (n_y,) and this coefficient (a state of the model).
+    closed_loop_from : from this step the controller acts on the delivered measurement (its input is a
+        function of what the detector already sees: no information); None: never.
     """
 
-    a: float
-    b: float
-    c: float
-    q: float
-    r: float
-    ref: float
-    driver_gain: float | None
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    ref: np.ndarray
+    driver_gain: np.ndarray | None
     driver_lag: int
-    perception_std: float
+    perception_std: np.ndarray
     u_max: float
-    perception_bias_std: float = 0.0
+    perception_bias_std: np.ndarray
     perception_bias_corr: float = 0.0
     closed_loop_from: int | None = None
 
@@ -82,12 +84,50 @@ def log_gamma(onset: np.ndarray, horizon: int, budget: float) -> float:
     return float(np.log(max(window, 1.0) / budget))
 
 
+class _AugmentedModel:
+    """The loop's state ``s_t = [x_t, x_{t-1}, ..., x_{t-depth+1}, b_t]`` (``depth n_x + n_y``) with its
+    block-shift dynamics; the prediction step exploits the shift (O(size^2) per run instead of size^3)."""
+
+    def __init__(self, model: LoopModel, depth: int) -> None:
+        self.model, self.depth = model, depth
+        n_x, n_y = model.A.shape[0], model.C.shape[0]
+        self.n_x, self.n_y = n_x, n_y
+        self.size = depth * n_x + n_y
+        self.bias = slice(depth * n_x, self.size)
+        self.Q_bias = np.diag(model.perception_bias_std ** 2 * (1 - model.perception_bias_corr ** 2))
+
+    def block(self, lag: np.ndarray | int) -> np.ndarray:
+        """Column indices of ``x_{t-lag}`` per run: (m, n_x)."""
+        return np.asarray(lag)[..., None] * self.n_x + np.arange(self.n_x)
+
+    def predict(self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next state's mean (m, size) and covariance (m, size, size) after input ``u`` (m, n_u)."""
+        m, n_x, k = self.model, self.n_x, (self.depth - 1) * self.n_x
+        rho, bias = m.perception_bias_corr, self.bias
+        new_mean = np.empty_like(mean)
+        new_mean[:, :n_x] = mean[:, :n_x] @ m.A.T + u @ m.B.T
+        new_mean[:, n_x: n_x + k] = mean[:, :k]
+        new_mean[:, bias] = rho * mean[:, bias]
+        # s' = F s + noise with F: x_t -> A x_t, x_{t-j} -> x_{t-j-1} (j < depth - 1), b -> rho b
+        keep = np.r_[np.arange(k), np.arange(self.depth * n_x, self.size)]  # old coordinates that survive
+        moved = np.r_[np.arange(n_x, n_x + k), np.arange(self.depth * n_x, self.size)]  # their new places
+        scale = np.r_[np.ones(k), np.full(self.n_y, rho)]
+        new_cov = np.zeros_like(cov)
+        new_cov[:, moved[:, None], moved[None, :]] = cov[:, keep[:, None], keep[None, :]] * np.outer(scale, scale)
+        top = np.einsum("ij,rjk->rik", m.A, cov[:, :n_x, keep]) * scale  # cov(A x_t, surviving coordinates)
+        new_cov[:, :n_x, moved] = top
+        new_cov[:, moved, :n_x] = np.swapaxes(top, 1, 2)
+        new_cov[:, :n_x, :n_x] = m.A @ cov[:, :n_x, :n_x] @ m.A.T + m.Q
+        new_cov[:, bias, bias] += self.Q_bias
+        return new_mean, new_cov
+
+
 def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray, delay: np.ndarray,
                   onset: np.ndarray, threshold: float) -> np.ndarray:
     """Steps from the onset until the known-path log-likelihood ratio first reaches ``threshold``, per run
-    (the horizon minus the onset when it never does within the horizon). ``u``, ``y``, ``x``: (n, T);
-    ``delay``: (n, T) injected delays; ``onset``: (n,)."""
-    n, horizon = y.shape
+    (the horizon minus the onset when it never does within the horizon). ``u`` (n, T, n_u), ``y`` (n, T,
+    n_y), ``x`` (n, T, n_x); ``delay``: (n, T) injected delays; ``onset``: (n,)."""
+    n, horizon = y.shape[:2]
     attacked = onset < horizon
     out = np.where(attacked, horizon - onset, 0).astype(np.int64)
     runs = np.flatnonzero(attacked)
@@ -97,27 +137,30 @@ def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray,
     in_window = (np.arange(horizon)[None, :] >= onset[runs, None]) & (np.arange(horizon)[None, :] < window_end[:, None])
     largest = int(np.where(in_window, delay[runs], 0).max())
     depth = min(max(model.driver_lag, largest), DEPTH_CAP) + 1  # states x_t ... x_{t-depth+1}, then b_t
-    size = depth + 1
-    F = np.zeros((size, size))
-    F[0, 0] = model.a
-    F[1:depth, : depth - 1] = np.eye(depth - 1)
-    F[depth, depth] = model.perception_bias_corr
-    G = np.zeros(size)
-    G[0] = model.b
-    Q = np.zeros((size, size))
-    Q[0, 0] = model.q
-    Q[depth, depth] = model.perception_bias_std ** 2 * (1 - model.perception_bias_corr ** 2)
+    aug = _AugmentedModel(model, depth)
+    n_x, n_y, n_u, size = aug.n_x, aug.n_y, model.B.shape[1], aug.size
     start = np.maximum(onset[runs] - BURN_IN, depth)
     m = len(runs)
     rows = np.arange(m)
     # both filters start from the true lagged states with a loose covariance (the bias from its stationary
     # law), BURN_IN steps before the onset; they are identical until the onset
     mean = np.zeros((m, size))
-    mean[:, :depth] = np.stack([x[runs[i], start[i] - np.arange(depth)] for i in range(m)])
+    lagged = start[:, None] - np.arange(depth)[None, :]
+    mean[:, : depth * n_x] = x[runs[:, None], lagged].reshape(m, depth * n_x)
     cov = np.zeros((m, size, size))
-    cov[:, :depth, :depth] = np.eye(depth) * 10.0
-    cov[:, depth, depth] = max(model.perception_bias_std ** 2, 1e-12)
+    cov[:, : depth * n_x, : depth * n_x] = np.eye(depth * n_x) * 10.0
+    cov[:, aug.bias, aug.bias] = np.diag(np.maximum(model.perception_bias_std ** 2, 1e-12))
     filters = [(mean.copy(), cov.copy()), (mean, cov)]  # [nominal, known path]
+    gain = model.driver_gain
+    # the input's information: o_t = K ref - u_t = K (C x_{t-L} + b_t) + K e_t while the operator drives
+    n_obs = n_y + (n_u if gain is not None else 0)
+    R_y = model.R
+    R_u = None if gain is None else gain @ np.diag(model.perception_std ** 2) @ gain.T
+    H_u = None
+    if gain is not None:
+        H_u = np.zeros((n_u, size))
+        H_u[:, aug.block(model.driver_lag)] = gain @ model.C
+        H_u[:, aug.bias] = gain
     llr = np.zeros(m)
     crossed = np.full(m, -1, dtype=np.int64)
     t = start.copy()
@@ -133,32 +176,32 @@ def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray,
             break
         d_path = np.minimum(d_path, depth - 1)
         u_t = u[r_idx, tt]
-        informative = np.ones(m, dtype=bool) if model.driver_gain is not None else np.zeros(m, dtype=bool)
-        if model.closed_loop_from is not None:
-            informative &= tt < model.closed_loop_from
-        informative &= np.abs(u_t) < model.u_max
-        z = model.ref - u_t / (model.driver_gain or 1.0)
-        obs = np.stack([y[r_idx, tt], z], axis=1)
-        R = np.zeros((m, 2, 2))
-        R[:, 0, 0] = model.r
-        R[:, 1, 1] = np.where(informative, model.perception_std ** 2, NO_INFORMATION)
+        obs = y[r_idx, tt]
+        R = np.zeros((m, n_obs, n_obs))
+        R[:, :n_y, :n_y] = R_y
+        if gain is not None:
+            informative = np.ones(m, dtype=bool)
+            if model.closed_loop_from is not None:
+                informative &= tt < model.closed_loop_from
+            informative &= (np.abs(u_t) < model.u_max).all(axis=1)
+            obs = np.concatenate([obs, model.ref @ gain.T - u_t], axis=1)
+            R[:, n_y:, n_y:] = np.where(informative[:, None, None], R_u, NO_INFORMATION * np.eye(n_u))
         loglik = []
         for k, d in enumerate((np.zeros(m, dtype=np.int64), d_path)):
             mu, P = filters[k]
-            H = np.zeros((m, 2, size))
-            H[rows, 0, d] = model.c
-            H[:, 1, model.driver_lag] = model.c
-            H[:, 1, depth] = 1.0
+            H = np.zeros((m, n_obs, size))
+            H[rows[:, None, None], np.arange(n_y)[None, :, None], aug.block(d)[:, None, :]] = model.C
+            if gain is not None:
+                H[:, n_y:] = H_u
             e = obs - np.einsum("rij,rj->ri", H, mu)
-            S = H @ P @ np.swapaxes(H, 1, 2) + R
+            HP = H @ P
+            S = HP @ np.swapaxes(H, 1, 2) + R
             S_inv = np.linalg.inv(S)
-            K = P @ np.swapaxes(H, 1, 2) @ S_inv
-            loglik.append(-0.5 * (np.einsum("ri,rij,rj->r", e, S_inv, e) + np.log(np.linalg.det(2 * np.pi * S))))
+            K = np.swapaxes(HP, 1, 2) @ S_inv
+            loglik.append(-0.5 * (np.einsum("ri,rij,rj->r", e, S_inv, e) + np.linalg.slogdet(2 * np.pi * S)[1]))
             mu = mu + np.einsum("rij,rj->ri", K, e)
-            P = P - K @ H @ P
-            # predict the next step with the input applied after this measurement
-            mu = mu @ F.T + G[None, :] * u_t[:, None]
-            P = F @ P @ F.T + Q
+            P = P - K @ HP
+            mu, P = aug.predict(mu, P, u_t)  # the input applied after this measurement
             filters[k] = (np.where(live[:, None], mu, filters[k][0]),
                           np.where(live[:, None, None], P, filters[k][1]))
         after = live & (t >= onset[r_idx])
@@ -194,11 +237,18 @@ def loop_model(scenario) -> LoopModel | None:
     plant, controller, noise_after_channel = scenario.loop()
     if not noise_after_channel:
         return None
-    return LoopModel(a=float(plant.A[0, 0]), b=float(plant.B[0, 0]), c=float(plant.C[0, 0]),
-                     q=float(plant.Q[0, 0]), r=float(plant.R[0, 0]), ref=float(np.asarray(controller.ref).ravel()[0]),
-                     driver_gain=float(controller.gain), driver_lag=int(controller.lag),
-                     perception_std=float(controller.perception_std), u_max=float(controller.u_max),
-                     perception_bias_std=float(controller.perception_bias_std),
+
+    def matrix(gain) -> np.ndarray:
+        gain = np.asarray(gain, dtype=float)
+        return gain if gain.ndim == 2 else gain * np.eye(plant.n_u, plant.n_y)
+
+    def per_output(value) -> np.ndarray:
+        return np.broadcast_to(np.asarray(value, dtype=float), (plant.n_y,)).copy()
+
+    return LoopModel(A=plant.A, B=plant.B, C=plant.C, Q=plant.Q, R=plant.R, ref=per_output(controller.ref),
+                     driver_gain=matrix(controller.gain), driver_lag=int(controller.lag),
+                     perception_std=per_output(controller.perception_std), u_max=float(controller.u_max),
+                     perception_bias_std=per_output(controller.perception_bias_std),
                      perception_bias_corr=float(controller.perception_bias_corr),
                      closed_loop_from=controller.closed_loop_from)
 
@@ -229,9 +279,9 @@ def run_bound(task: BoundTask) -> dict:
     try:
         plant, controller, noise_after_channel = scenario.loop()
         traj = simulate(plant, controller, scenario.schedule, task.runs, scenario.n_steps,
-                        scenario.seed + BOUND_SEED_OFFSET, noise_after_channel=noise_after_channel)
-        found = information_bound(model, traj.u[..., 0], traj.y[..., 0], traj.x[..., 0], traj.delay, traj.onset,
-                                  budget=task.budget, dt=plant.dt)
+                        scenario.seed + BOUND_SEED_OFFSET, scenario.model().x0, noise_after_channel=noise_after_channel)
+        found = information_bound(model, traj.u, traj.y, traj.x, traj.delay, traj.onset, budget=task.budget,
+                                  dt=plant.dt)
     except Exception as err:  # noqa: BLE001 - a failed bound is reported as a failed row
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
     return {"status": "ok", "error": None, "degenerate": False, **found}

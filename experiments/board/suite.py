@@ -32,19 +32,21 @@ from delay_env import (
     RandomDelay,
     ReplayAttack,
     StepDelay,
-    cruise_control,
     paper,
     run_generators,
     simulate,
 )
 from delay_env.attacks import DelaySchedule
-from delay_env.plant import FAMILIES, family_loop
+from delay_env.plant import FAMILIES
+from delay_env.plants import PLANTS, PlantModel
 
 SUITE_VERSION = "3"
 ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
 #: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100.
 FAMILY_SEED_OFFSET = {"paper": 0, "realistic": 100}
+#: Seed offset of each plant of the zoo: the car's seeds are the suite's, plant i's are the car's plus 1000 i.
+PLANT_SEED_OFFSET = {name: 1000 * i for i, name in enumerate(PLANTS)}
 #: Step at which the cruise controller engages in the realistic family's closed-loop scenario (10 s of
 #: human driving first); the paper's engages at step 0.
 REALISTIC_CLOSED_LOOP_FROM = 100
@@ -57,8 +59,9 @@ CLOSED_CALIBRATION = "calibration-closed-loop"
 class Loop(NamedTuple):
     """What closes the loop of a scenario: everything besides the schedule that a model of it needs.
 
-    ``plant`` is the car; ``controller`` the paper's :class:`~delay_env.plant.ProportionalController` or the
-    realistic :class:`~delay_env.plant.HumanDriver` (``gain``, ``lag``, ``perception_std``,
+    ``plant`` is the scenario's plant (the car unless ``plant_name`` says otherwise); ``controller`` the
+    paper family's :class:`~delay_env.plant.ProportionalController` or the realistic
+    :class:`~delay_env.plant.HumanDriver` (``gain``, ``lag``, ``perception_std``,
     ``perception_bias_std``, ``perception_bias_corr``, ``cruise_gain``, ``closed_loop_from``, ``u_max``,
     ``ref`` are attributes); ``noise_after_channel`` whether the sensor noise is drawn after the channel.
     """
@@ -70,20 +73,22 @@ class Loop(NamedTuple):
 
 @dataclass(frozen=True)
 class Scenario:
-    """One benchmark scenario on the paper's car.
+    """One benchmark scenario (on the paper's car unless ``plant_name`` names another plant of the zoo).
 
     Parameters
     ----------
     name : short identifier (a column of the leaderboard; the same names in every family).
     description : one line for the report.
     schedule : the adversary's delay schedule (None for a learned attacker).
-    n_steps : horizon in steps of 0.1 s.
+    n_steps : horizon in steps (of the plant's sampling time; 0.1 s for the car).
     seed : the scenario's seed.
     closed_loop_from : the controller acts on the delayed measurement from this step (None: open loop).
     learned_model : path of a trained ``agents`` model that chooses the delays (instead of ``schedule``;
         paper family only: the attack environment has the paper's loop).
     family : one of :data:`FAMILIES`: "paper" (the literal model of the paper's Sec. VI) or "realistic"
         (human driver, sensor noise after the channel); :meth:`loop` builds it.
+    plant_name : a key of :data:`delay_env.PLANTS` (default "car"); the plant brings its controllers and
+        operating point (:class:`delay_env.plants.PlantModel`).
     """
 
     name: str
@@ -94,10 +99,15 @@ class Scenario:
     closed_loop_from: int | None = None
     learned_model: str | None = None
     family: str = "paper"
+    plant_name: str = "car"
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        if self.plant_name not in PLANTS:
+            raise ValueError(f"plant_name must be one of {', '.join(PLANTS)}, got {self.plant_name!r}")
+        if self.learned_model is not None and self.plant_name != "car":
+            raise ValueError(f"a learned attacker runs on the car only, got plant_name={self.plant_name!r}")
         if self.learned_model is not None and self.family != "paper":
             raise ValueError(f"a learned attacker runs in the paper family only, got family={self.family!r}")
 
@@ -110,19 +120,24 @@ class Scenario:
         """Whether the scenario sets calibrated thresholds (its name starts with "calibration")."""
         return self.name.startswith(CALIBRATION)
 
+    def model(self) -> PlantModel:
+        """The scenario's plant of the zoo."""
+        return PLANTS[self.plant_name]()
+
     def plant(self) -> LinearPlant:
-        """The plant of the scenario (the paper's car, in both families)."""
-        return cruise_control()
+        """The plant of the scenario (the paper's car unless ``plant_name`` names another)."""
+        return self.model().plant
 
     def loop(self) -> Loop:
         """``(plant, controller, noise_after_channel)`` of the scenario's family.
 
-        ``paper``: ``ProportionalController(closed_loop_from=...)`` (gain 1 on the undelayed measurement),
-        noise before the channel. ``realistic``: ``HumanDriver(closed_loop_from=...)`` with the defaults of
-        ``docs/driver_model.md``, noise after the channel.
+        ``paper``: the plant's controller on the undelayed measurement (the car's:
+        ``ProportionalController(closed_loop_from=...)``, gain 1), noise before the channel. ``realistic``:
+        its operator (the car's: ``HumanDriver(closed_loop_from=...)`` with the defaults of
+        ``docs/driver_model.md``), noise after the channel (:meth:`delay_env.plants.PlantModel.controller`).
         """
-        controller, noise_after_channel = family_loop(self.family, closed_loop_from=self.closed_loop_from)
-        return Loop(self.plant(), controller, noise_after_channel)
+        model = self.model()
+        return Loop(model.plant, model.controller(self.family, self.closed_loop_from), self.family == "realistic")
 
     def definition(self) -> str:
         """Everything that defines the scenario's numbers, as text: every field (a learned model by the
@@ -135,14 +150,17 @@ class Scenario:
         return repr(sorted(fields.items()))
 
     def simulate(self, first_run: int, n_runs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(u, y, onset, x0)`` of runs ``first_run ... first_run + n_runs - 1``: u, y (n, T) for the car."""
+        """``(u, y, onset, x0)`` of runs ``first_run ... first_run + n_runs - 1``: u, y (n, T) and x0 (n,) for
+        a scalar plant (the car), (n, T, dim) and (n, n_x) otherwise."""
         if self.learned_model is not None:
             return simulate_learned(self, first_run, n_runs)
         assert self.schedule is not None
         plant, controller, noise_after_channel = self.loop()
-        traj = simulate(plant, controller, self.schedule, n_runs, self.n_steps, self.seed, first_run=first_run,
-                        noise_after_channel=noise_after_channel)
-        return traj.u[..., 0], traj.y[..., 0], traj.onset, traj.x[:, 0, 0]
+        traj = simulate(plant, controller, self.schedule, n_runs, self.n_steps, self.seed, self.model().x0,
+                        first_run=first_run, noise_after_channel=noise_after_channel)
+        if plant.n_x == plant.n_y == plant.n_u == 1:
+            return traj.u[..., 0], traj.y[..., 0], traj.onset, traj.x[:, 0, 0]
+        return traj.u, traj.y, traj.onset, traj.x[:, 0]
 
     def onsets(self, first_run: int, n_runs: int, seed: int | None = None) -> np.ndarray:
         """Onset steps (int64, ``n_steps`` for a run never attacked) of runs ``first_run ... first_run +
@@ -196,76 +214,90 @@ def simulate_learned(scenario: Scenario, first_run: int, n_runs: int):
     return u, y, onset, x0
 
 
-def family_suite(family: str) -> list[Scenario]:
-    """The scenarios of one family of suite version ``SUITE_VERSION`` (calibration scenario first, the
-    closed loop's calibration scenario last).
+def family_suite(family: str, plant: str = "car") -> list[Scenario]:
+    """The scenarios of one family on one plant of suite version ``SUITE_VERSION`` (calibration scenario
+    first, the closed loop's calibration scenario last).
 
-    Both families have the same scenario names and schedules; the realistic family's seeds are the
-    paper's plus ``FAMILY_SEED_OFFSET["realistic"]`` and its closed-loop scenario engages the cruise
-    controller at ``REALISTIC_CLOSED_LOOP_FROM`` (the human driver drives before; every onset is later).
+    Both families have the same scenario names and schedules (in steps of the plant's sampling time); the
+    realistic family's seeds are the paper's plus ``FAMILY_SEED_OFFSET["realistic"]``, every plant's the
+    car's plus ``PLANT_SEED_OFFSET[plant]``, and the realistic closed-loop scenario engages the controller at
+    ``REALISTIC_CLOSED_LOOP_FROM`` (the operator drives before; every onset is later).
     """
     if family not in FAMILIES:
         raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
-    seed = 100 + FAMILY_SEED_OFFSET[family]
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
+    seed = 100 + FAMILY_SEED_OFFSET[family] + PLANT_SEED_OFFSET[plant]
+    dt = PLANTS[plant]().dt
     closed_from = 0 if family == "paper" else REALISTIC_CLOSED_LOOP_FROM
+
+    def span(steps: int) -> str:
+        return f"{steps * dt:g} s"
+
+    def scenario(name: str, description: str, schedule, n_steps: int, offset: int, **kwargs) -> Scenario:
+        return Scenario(name, description, schedule, n_steps, seed + offset, family=family, plant_name=plant,
+                        **kwargs)
+
     table1 = MixtureSchedule(components=tuple(StepDelay(delay=d, start=paper.TABLE1_ONSETS)
                                               for d in paper.TABLE1_DELAYS),
                              weights=(1.0,) * len(paper.TABLE1_DELAYS))
-    closed_description = ("0.2 s step delay with the controller on the delayed measurement" if family == "paper"
-                          else "0.2 s step delay with the cruise controller on the delayed measurement (engaged "
-                               "after 10 s of human driving)")
+    first, last = paper.TABLE1_ONSETS
+    closed = (f"{span(2)} step delay with the controller on the delayed measurement"
+              + ("" if family == "paper" else f" (engaged after {span(closed_from)} of the operator's driving)"))
     return [
-        Scenario("calibration", "no attack, 300 s, separate seed: sets the calibrated thresholds", NoAttack(),
-                 3000, seed + 1, family=family),
-        Scenario("no-attack", "no attack, 300 s: false alarms", NoAttack(), 3000, seed + 2, family=family),
-        Scenario("table1", "paper Table I: step delay 0.1 ... 1.2 s from an onset in [2, 302] s", table1,
-                 3520, seed + 3, family=family),
-        Scenario("ramp", "delay ramping 0.1 -> 1.0 s, +0.1 s every 5 s", RampDelay(1, 10, 50, ONSETS), HORIZON,
-                 seed + 4, family=family),
-        Scenario("random", "Markov-switching delay 0.1 ... 1.0 s", RandomDelay(1, 10, 0.05, ONSETS), HORIZON,
-                 seed + 5, family=family),
-        Scenario("intermittent", "1.0 s bursts of 2 s, 0.1 s between (8 s)",
-                 IntermittentDelay(10, 1, 20, 80, ONSETS), HORIZON, seed + 6, family=family),
-        Scenario("replay", "replay of the last 5 s, looped", ReplayAttack(50, ONSETS), HORIZON, seed + 7,
-                 family=family),
-        Scenario("beyond-N", "step delay 1.5 or 2.0 s, beyond the IMM's N = 10",
-                 MixtureSchedule((StepDelay(15, ONSETS), StepDelay(20, ONSETS)), (1.0, 1.0)), HORIZON, seed + 8,
-                 family=family),
-        Scenario("closed-loop", closed_description, StepDelay(2, ONSETS), HORIZON, seed + 9,
-                 closed_loop_from=closed_from, family=family),
-        # seed + 10 is the paper family's learned attack (110)
-        Scenario(CLOSED_CALIBRATION, "no attack, 200 s, the loop closed as in closed-loop: sets its calibrated "
-                 "thresholds", NoAttack(), HORIZON, seed + 11, closed_loop_from=closed_from, family=family),
+        scenario("calibration", f"no attack, {span(3000)}, separate seed: sets the calibrated thresholds",
+                 NoAttack(), 3000, 1),
+        scenario("no-attack", f"no attack, {span(3000)}: false alarms", NoAttack(), 3000, 2),
+        scenario("table1", f"paper Table I: step delay {span(1)} ... {span(12)} from an onset in [{span(first)}, "
+                 f"{span(last)}]", table1, 3520, 3),
+        scenario("ramp", f"delay ramping {span(1)} -> {span(10)}, +{span(1)} every {span(50)}",
+                 RampDelay(1, 10, 50, ONSETS), HORIZON, 4),
+        scenario("random", f"Markov-switching delay {span(1)} ... {span(10)}", RandomDelay(1, 10, 0.05, ONSETS),
+                 HORIZON, 5),
+        scenario("intermittent", f"{span(10)} bursts of {span(20)}, {span(1)} between ({span(80)})",
+                 IntermittentDelay(10, 1, 20, 80, ONSETS), HORIZON, 6),
+        scenario("replay", f"replay of the last {span(50)}, looped", ReplayAttack(50, ONSETS), HORIZON, 7),
+        scenario("beyond-N", f"step delay {span(15)} or {span(20)}, beyond the IMM's N = 10",
+                 MixtureSchedule((StepDelay(15, ONSETS), StepDelay(20, ONSETS)), (1.0, 1.0)), HORIZON, 8),
+        scenario("closed-loop", closed, StepDelay(2, ONSETS), HORIZON, 9, closed_loop_from=closed_from),
+        # seed + 10 is the paper family's learned attack on the car (110)
+        scenario(CLOSED_CALIBRATION, f"no attack, {span(HORIZON)}, the loop closed as in closed-loop: sets its "
+                 "calibrated thresholds", NoAttack(), HORIZON, 11, closed_loop_from=closed_from),
     ]
 
 
 def calibration_scenario(suite: Sequence[Scenario], scenario: Scenario) -> Scenario | None:
-    """The calibration scenario of ``scenario`` in ``suite``: same family and same loop (``closed_loop_from``),
-    or None when the suite has none (its calibrated row then fails, naming why)."""
+    """The calibration scenario of ``scenario`` in ``suite``: same family, plant and loop
+    (``closed_loop_from``), or None when the suite has none (its calibrated row then fails, naming why)."""
     return next((s for s in suite if s.is_calibration and s.family == scenario.family
-                 and s.closed_loop_from == scenario.closed_loop_from), None)
+                 and s.plant_name == scenario.plant_name and s.closed_loop_from == scenario.closed_loop_from), None)
 
 
-def default_suite(learned_model: str | None = None, families: Sequence[str] = FAMILIES) -> list[Scenario]:
-    """The scenarios of suite version ``SUITE_VERSION``: every family of ``families`` in turn (each with
-    its own "calibration" scenario first), plus a learned attack in the paper family if a model path is
-    given (seed 110).
+def default_suite(learned_model: str | None = None, families: Sequence[str] = FAMILIES,
+                  plants: Sequence[str] = ("car",)) -> list[Scenario]:
+    """The scenarios of suite version ``SUITE_VERSION``: every plant of ``plants`` and family of ``families``
+    in turn (each with its own calibration scenarios), plus a learned attack in the paper family on the car
+    if a model path is given (seed 110).
 
     Parameters
     ----------
     learned_model : path of a trained attacker (``agents``), or None.
     families : the families to include, a non-empty sequence of distinct names from :data:`FAMILIES`.
+    plants : the plants of the zoo to include, a non-empty sequence of distinct keys of
+        :data:`delay_env.PLANTS` (default the car; the full board has them all).
     """
-    if isinstance(families, str) or not families:
-        raise ValueError(f"families must be a non-empty sequence of names from {FAMILIES}, got {families!r}")
-    for family in families:
-        if family not in FAMILIES:
-            raise ValueError(f"families must hold names from {FAMILIES}, got {family!r}")
-    if len(set(families)) != len(families):
-        raise ValueError(f"families must not repeat a family, got {families!r}")
-    if learned_model is not None and "paper" not in families:
-        raise ValueError(f"a learned attacker runs in the paper family only, got families={families!r}")
-    suite = [scenario for family in families for scenario in family_suite(family)]
+    for what, names, allowed in (("families", families, FAMILIES), ("plants", plants, tuple(PLANTS))):
+        if isinstance(names, str) or not names:
+            raise ValueError(f"{what} must be a non-empty sequence of names from {allowed}, got {names!r}")
+        for name in names:
+            if name not in allowed:
+                raise ValueError(f"{what} must hold names from {allowed}, got {name!r}")
+        if len(set(names)) != len(names):
+            raise ValueError(f"{what} must not repeat a name, got {names!r}")
+    if learned_model is not None and ("paper" not in families or "car" not in plants):
+        raise ValueError(f"a learned attacker runs in the paper family on the car only, got families={families!r}, "
+                         f"plants={plants!r}")
+    suite = [scenario for plant in plants for family in families for scenario in family_suite(family, plant)]
     if learned_model is not None:
         suite.append(Scenario("learned", f"attack of the trained model {learned_model}", None, HORIZON, 110,
                               learned_model=str(learned_model)))

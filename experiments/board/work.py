@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import detectors
-from delay_env import cruise_control
+from delay_env import PLANTS
 from detectors.protocol import check_statistics
 from detectors.registry import BUILTIN, load_detector, model_file
 from detectors.sb3 import CONFIG_NAME
@@ -105,12 +105,12 @@ def _package_version() -> str:
         return "unknown"
 
 
-def probe(detector: tuple[str, str]) -> dict:
-    """Build the detector ``(spec, JSON kwargs)`` once: ``threshold``, ``alarm_on_low`` and ``source`` hash,
-    or the failure."""
+def probe(detector: tuple[str, str], plant: str = "car") -> dict:
+    """Build the detector ``(spec, JSON kwargs)`` once for ``plant`` (a key of :data:`delay_env.PLANTS`):
+    ``threshold``, ``alarm_on_low`` and ``source`` hash, or the failure."""
     spec, kwargs_json = detector
     try:
-        det = load_detector(spec, plant=cruise_control(), **json.loads(kwargs_json))
+        det = load_detector(spec, plant=PLANTS[plant]().plant, **json.loads(kwargs_json))
         threshold = float(det.threshold)
         if not np.isfinite(threshold):
             raise ValueError(f"threshold must be finite, got {threshold}")
@@ -118,6 +118,12 @@ def probe(detector: tuple[str, str]) -> dict:
                 "alarm_on_low": bool(getattr(det, "alarm_on_low", True)), "source": detector_source_hash(spec)}
     except Exception as err:  # noqa: BLE001 - a broken detector is reported, the others go on
         return failure(err)
+
+
+def probe_on(item: tuple[tuple[str, str], str]) -> dict:
+    """:func:`probe` of ``(detector, plant)`` as one argument (the task runners pass one item)."""
+    detector, plant = item
+    return probe(detector, plant)
 
 
 def failure(err: BaseException | str) -> dict:
@@ -130,11 +136,11 @@ def run_task(task: Task) -> dict:
     """Simulate the chunk, run the detector, reduce. Never raises for a detector's fault."""
     u, y, onset, x0 = task.scenario.simulate(task.first_run, task.n_runs)
     try:
-        det = load_detector(task.detector, plant=cruise_control(), **json.loads(task.detector_kwargs))
+        det = load_detector(task.detector, plant=task.scenario.plant(), **json.loads(task.detector_kwargs))
         start = time.perf_counter()
         result = det.run(u, y, x0=x0)
         seconds = time.perf_counter() - start
-        statistic = check_statistics(result.statistic, y.shape, detector=det)
+        statistic = check_statistics(result.statistic, y.shape[:2], detector=det)
         low = bool(getattr(det, "alarm_on_low", True))
     except Exception as err:  # noqa: BLE001 - any detector failure is reported, not raised
         return failure(err)
