@@ -3,7 +3,8 @@ defaults and calibrated to a common false-alarm budget, beside sentinel cheats a
 information-bound reference rows.
 
     python -m experiments.leaderboard [--runs 1000] [--calibration-runs 2000] [--detector SPEC ...]
-                                      [--family realistic] [--scenario NAME] [--workers 2] [--task-timeout 600]
+                                      [--family realistic] [--plant NAME | --all-plants] [--scenario NAME]
+                                      [--workers 2] [--task-timeout 600]
                                       [--scheduler tcp://HOST:PORT] [--learned MODEL.zip] [--out results/leaderboard]
 
 Families: ``realistic`` (the ranking family: a human driver with reaction lag and noisy perception, sensor
@@ -23,9 +24,16 @@ parameter), so a rerun or an interrupted run (Ctrl-C) only computes what is miss
 ``leaderboard.md``, ``.csv``, ``.json``, ``.html``, ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png``
 into ``--out``, replacing the previous board there (use one ``--out`` per configuration to keep several).
 
+Plants: the car by default; ``--plant NAME`` (repeatable) or ``--all-plants`` (the full board) runs the same
+scenarios, in steps of each plant's sampling time, on other plants of the zoo (``delay_env.PLANTS``; each
+family calibrated on its own plant, with its own bound row); with several plants the report ranks the
+detectors across them (mean rank by calibrated ADD over plants x scenarios of the realistic family, with a
+bootstrap interval). Rows carry ``plant``; families on other plants are named ``plant/family``.
+
 Put your detector on the board: any class with ``reset(n_runs, x0=None)``, ``update(u_prev, y_t)`` and a
 ``threshold`` (see ``detectors/protocol.py``), e.g. ``--detector mypackage.mymodule:MyDetector
---detector-kwargs '{"threshold": 0.5}'``. A ``plant`` argument, if the constructor has one, gets the car.
+--detector-kwargs '{"threshold": 0.5}'``. A ``plant`` argument, if the constructor has one, gets the
+scenario's plant (the car by default).
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import math
 import time
 from pathlib import Path
 
+from delay_env import PLANTS
 from delay_env.arguments import (
     command_parser,
     json_object,
@@ -49,7 +58,15 @@ from detectors.registry import BUILTIN
 from experiments.board.cache import ResultCache
 from experiments.board.calibration import CONFIDENCE
 from experiments.board.compute import leaderboard
-from experiments.board.report import attach_adaptive, display_name, write_reports
+from experiments.board.report import (
+    attach_adaptive,
+    board_family,
+    display_name,
+    group_of,
+    plant_ranking,
+    ranking_lines,
+    write_reports,
+)
 from experiments.board.scheduling import (
     DEFAULT_TASK_TIMEOUT_S,
     backend,
@@ -71,14 +88,14 @@ def summary(rows: list[dict]) -> str:
     bound; one FAILED line per failure."""
     lines = []
     board = [r for r in rows if r["variant"] == "calibrated" and r["status"] == "ok"]
-    for family in dict.fromkeys(r["family"] for r in board):
-        mine = [r for r in board if r["family"] == family]
+    for family in dict.fromkeys(group_of(r) for r in board):
+        mine = [r for r in board if group_of(r) == family]
         scenarios = list(dict.fromkeys(r["scenario"] for r in mine))
         names = list(dict.fromkeys(display_name(r) for r in mine))
         width = max([len(n) for n in names] + [8])
         lines.append(f"{family}: calibrated detectors, ADD (Def. 2) [s] / detection rate (PFA without attack):")
         lines.append(f"{'detector':<{width}}" + "".join(f"{s:>15}" for s in scenarios))
-        bound = {r["scenario"]: r["add_s"] for r in rows if r["family"] == family and r["detector"] == "bound"}
+        bound = {r["scenario"]: r["add_s"] for r in rows if group_of(r) == family and r["detector"] == "bound"}
         for name in names:
             cells = []
             for s in scenarios:
@@ -97,7 +114,7 @@ def summary(rows: list[dict]) -> str:
     for r in rows:
         if r["status"] != "ok":
             failures.setdefault((display_name(r), r["error"]), []).append(
-                f"{r['family']}/{r['scenario']} ({r['variant']})")
+                f"{group_of(r)}/{r['scenario']} ({r['variant']})")
     for (name, error), where in failures.items():
         lines.append(f"FAILED {name} on {', '.join(where)}: {error}")
     if not board:
@@ -128,6 +145,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--family", action="append", default=None, choices=FAMILIES,
                         help="scenario family, repeatable (default: all; 'realistic' is the ranking family, "
                              "'paper' the literal model of the paper, kept for reproduction)")
+    parser.add_argument("--plant", action="append", default=None, choices=list(PLANTS),
+                        help="plant of the zoo, repeatable (default: the car; delay_env.PLANTS)")
+    parser.add_argument("--all-plants", action="store_true",
+                        help="the full board: every plant of the zoo (ranked across plants in the report)")
     parser.add_argument("--scenario", action="append", default=None,
                         help="run only this scenario (repeatable; its calibration scenario always runs); one of: "
                              + ", ".join(dict.fromkeys(s.name for s in default_suite() if not s.is_calibration)))
@@ -142,6 +163,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--no-cache", action="store_true", help="compute everything afresh, store nothing")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = parser.parse_args(argv)
+    if args.all_plants and args.plant:
+        parser.error("--all-plants: give it or --plant, not both")
+    args.plants = tuple(PLANTS) if args.all_plants else tuple(dict.fromkeys(args.plant or ["car"]))
+    if args.learned is not None and "car" not in args.plants:
+        parser.error("--learned: a learned attacker runs on the car; add --plant car")
     kwargs = args.detector_kwargs or []
     specs = args.detector or list(DEFAULT_DETECTORS)
     if len(kwargs) > len(specs):
@@ -168,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     submit, client = backend(args.scheduler, args.workers, args.task_timeout)
     start = time.perf_counter()
     families = tuple(dict.fromkeys(args.family or FAMILIES))
-    suite = default_suite(None if args.learned is None else str(args.learned), families=families)
+    suite = default_suite(None if args.learned is None else str(args.learned), families=families, plants=args.plants)
     if args.scenario:
         chosen = [s for s in suite if s.name in args.scenario]
         suite = [s for s in suite if s in chosen or any(calibration_scenario(suite, c) == s for c in chosen)]
@@ -186,13 +212,17 @@ def main(argv: list[str] | None = None) -> None:
     attach_adaptive(rows, found)
     failed = sorted({display_name(r) for r in rows if r["status"] != "ok"})
     meta = {"suite_version": SUITE_VERSION, "runs": args.runs, "calibration_runs": args.calibration_runs,
-            "fa_budget": args.fa_budget, "families": sorted({s.family for s in suite}), "command": command,
+            "fa_budget": args.fa_budget, "families": sorted({s.family for s in suite}),
+            "plants": list(args.plants), "command": command,
             "task_timeout_s": args.task_timeout, "code_hash": code_hash(),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
-            "failed": failed, "descriptions": {f"{s.family}/{s.name}": s.description for s in suite}, "curves": curves,
+            "failed": failed, "curves": curves, "ranking": plant_ranking(rows),
+            "descriptions": {f"{board_family(s.family, s.plant_name)}/{s.name}": s.description for s in suite},
             "stress_test": stress_notes, "seconds": time.perf_counter() - start}
     outputs = write_reports(rows, args.out, meta)
     print(summary(rows))
+    if len(args.plants) > 1:
+        print("\n".join(ranking_lines(meta["ranking"])))
     if any("INFEASIBLE" in (r["note"] or "") for r in rows):
         needed = math.ceil(math.log(1 - CONFIDENCE) / math.log(1 - args.fa_budget))
         print(f"WARNING: {args.calibration_runs} calibration runs cannot certify a false-alarm budget of "

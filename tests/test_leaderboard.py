@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from delay_env import NoAttack, StepDelay
+from delay_env import NoAttack, RampDelay, StepDelay
 from detectors import Detector
 from experiments.board import calibration
 from experiments.board.cache import CacheWarning, ResultCache
 from experiments.board.report import ROW_FIELDS, merge
 from experiments.board.suite import Scenario
-from experiments.board.work import Task, probe, run_task
+from experiments.board.work import Task, probe_on, run_task
 from experiments.leaderboard import dask_cluster, in_process, leaderboard, process_pool
 from experiments.leaderboard import main as leaderboard_main
 
@@ -105,7 +105,7 @@ def test_cache_resumes_after_an_interruption(tmp_path):
         for k, task in enumerate(tasks):
             if fn is run_task and k == 5:
                 raise KeyboardInterrupt
-            if fn is not probe:  # probes are never cached
+            if fn is not probe_on:  # probes are never cached
                 computed.append(task)
             yield task, fn(task)
 
@@ -116,7 +116,7 @@ def test_cache_resumes_after_an_interruption(tmp_path):
 
     def counting(fn, tasks):
         for task in tasks:
-            if fn is not probe:
+            if fn is not probe_on:
                 rerun.append(task)
             yield task, fn(task)
 
@@ -379,3 +379,52 @@ def test_sentinels_win_on_the_paper_family_and_lose_on_the_realistic_one():
             assert sentinel < honest and sentinel <= 0.2  # the artefacts give the attack away at once
         else:
             assert sentinel > honest  # without the artefacts the cheats know nothing
+
+
+def _plant_suite(plant: str, seed: int) -> list[Scenario]:
+    return [Scenario("calibration", "no attack", NoAttack(), 300, seed, family="realistic", plant_name=plant),
+            Scenario("step", "0.3 s step", StepDelay(3, (100, 200)), 300, seed + 1, family="realistic",
+                     plant_name=plant),
+            Scenario("ramp", "ramp", RampDelay(1, 6, 10, (100, 150)), 300, seed + 2, family="realistic",
+                     plant_name=plant)]
+
+
+def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
+    from experiments.board.report import plant_ranking, ranking_lines
+
+    suite = _plant_suite("car", 40) + _plant_suite("quadruple_tank", 50)
+    rows, curves = leaderboard([("cusum", "{}"), ("glr", "{}"), ("neural", "{}")], suite, runs=30, chunk_runs=15,
+                               fa_budget=0.05, submit=in_process(), cache=None, progress=False)
+    assert all(tuple(r) == ROW_FIELDS for r in rows)
+    calibrated = {(r["detector"], r["plant"], r["scenario"]): r for r in rows if r["variant"] == "calibrated"}
+    assert all(calibrated[(d, p, s)]["status"] == "ok" for d in ("cusum", "glr") for p in ("car", "quadruple_tank")
+               for s in ("step", "ramp"))
+    assert calibrated[("neural", "car", "step")]["status"] == "ok"
+    failed = [r for r in rows if r["detector"] == "neural" and r["plant"] == "quadruple_tank"]
+    assert failed and all(r["status"] == "failed" and "features" in r["error"] for r in failed)
+    bounds = {(r["plant"], r["scenario"]): r for r in rows if r["detector"] == "bound"}
+    assert all(bounds[(p, s)]["status"] == "ok" and bounds[(p, s)]["add_s"] > 0 for p in ("car", "quadruple_tank")
+               for s in ("step", "ramp"))
+    assert {"realistic/step", "quadruple_tank/realistic/step"} <= set(curves)
+    ranking = plant_ranking(rows)
+    assert ranking["plants"] == ["car", "quadruple_tank"] and ranking["cells"] == 4
+    assert [r["detector"] for r in ranking["excluded"]] == ["neural"] and ranking["excluded"][0]["missing"] == 2
+    ranked = {r["detector"]: r for r in ranking["ranked"]}
+    assert set(ranked) == {"cusum", "glr"}
+    assert ranked["cusum"]["mean_rank"] + ranked["glr"]["mean_rank"] == pytest.approx(3.0)  # ranks 1 and 2 per cell
+    assert all(1.0 <= r["low"] <= r["mean_rank"] <= r["high"] <= 2.0 for r in ranked.values())
+    assert "## Across plants (realistic family)" in "\n".join(ranking_lines(ranking))
+
+
+def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
+    command = [sys.executable, "-m", "experiments.leaderboard", "--plant", "quadruple_tank", "--scenario", "ramp",
+               "--family", "realistic", "--runs", "20", "--calibration-runs", "300", "--detector", "glr",
+               "--detector", "cusum", "--out", str(tmp_path), "--no-progress", "--workers", "1"]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    board = strict_json(tmp_path / "leaderboard.json")
+    assert board["meta"]["plants"] == ["quadruple_tank"]
+    rows = [r for r in board["rows"] if r["variant"] == "calibrated"]
+    assert {r["plant"] for r in board["rows"]} == {"quadruple_tank"} and rows
+    assert all(r["status"] == "ok" and r["scenario"] == "ramp" for r in rows)
+    assert "quadruple_tank/realistic" in done.stdout and (tmp_path / "add_bars_quadruple_tank-realistic.png").is_file()

@@ -18,10 +18,18 @@ import numpy as np
 from experiments.board import calibration as cal
 from experiments.board.bound import BoundTask, run_bound
 from experiments.board.cache import ResultCache
-from experiments.board.report import bound_row, display_name, failed_row, merge, metrics_row, reference_rows
+from experiments.board.report import (
+    board_family,
+    bound_row,
+    display_name,
+    failed_row,
+    merge,
+    metrics_row,
+    reference_rows,
+)
 from experiments.board.scheduling import Submit, execute
 from experiments.board.suite import Scenario, calibration_scenario
-from experiments.board.work import Task, probe, run_task
+from experiments.board.work import Task, probe_on, run_task
 
 Detector = tuple[str, str]  # (spec, canonical JSON kwargs)
 
@@ -40,20 +48,29 @@ def _threshold(level: float, low: bool) -> float:
 def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, chunk_runs: int,
                 fa_budget: float, submit: Submit, cache: ResultCache | None, calibration_runs: int | None = None,
                 progress: bool = True) -> tuple[list[dict], dict]:
-    """The board's rows and its ADD-vs-ARL curves (``{"family/scenario": {detector: [points]}}``)."""
+    """The board's rows and its ADD-vs-ARL curves (``{"family/scenario": {detector: [points]}}``, the family
+    as :func:`experiments.board.report.board_family` names it on its plant). Detectors are probed on every
+    plant of the suite; where one cannot be built (a learned detector on another plant than its training
+    one) its rows fail, naming why."""
     n_cal = calibration_runs or runs
     calibrations = [s for s in suite if s.is_calibration]
     scenarios = [s for s in suite if not s.is_calibration]
     calibration_of = {s: calibration_scenario(suite, s) for s in scenarios}
     rows: list[dict] = []
-    probes = execute(probe, list(dict.fromkeys(detectors)), None, submit, progress, "detectors")
-    working = {d: probes[d] for d in dict.fromkeys(detectors) if probes[d]["status"] == "ok"}  # given order
-    for d in detectors:
-        if d not in working:
-            rows += [failed_row(d, "default", s, probes[d]["error"]) for s in scenarios]
+    plants = list(dict.fromkeys(s.plant_name for s in suite))
+    items = [(d, plant) for d in dict.fromkeys(detectors) for plant in plants]
+    probes = execute(probe_on, items, None, submit, progress, "detectors")
+    # detector -> plant -> its probe, in the given order, where it builds (a learned detector: its plant only)
+    working: dict = {}
+    for d, plant in items:
+        if probes[(d, plant)]["status"] == "ok":
+            working.setdefault(d, {})[plant] = probes[(d, plant)]
+    for d in dict.fromkeys(detectors):
+        rows += [failed_row(d, "default", s, probes[(d, s.plant_name)]["error"]) for s in scenarios
+                 if s.plant_name not in working.get(d, {})]
     # phase 1: calibration runs at the default threshold
-    phase1 = {(d, c): chunks(d, p["source"], c, n_cal, chunk_runs, (p["threshold"],))
-              for d, p in working.items() for c in calibrations}
+    phase1 = {(d, c): chunks(d, ps[c.plant_name]["source"], c, n_cal, chunk_runs, (ps[c.plant_name]["threshold"],))
+              for d, ps in working.items() for c in calibrations if c.plant_name in ps}
     done = execute(run_task, [t for ts in phase1.values() for t in ts], cache, submit, progress, "calibration")
     calibrated: dict = {}  # (d, scenario) -> Calibration
     sweeps: dict = {}  # (d, calibration scenario) -> (levels, ARL points)
@@ -75,9 +92,12 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
         sweeps[(d, c)] = (levels, [cal.arl_at(records, level, horizon, c.plant().dt) for level in levels])
     # phase 2: every scenario at the default, the calibrated and the sweep thresholds
     phase2 = {}
-    for d, p in working.items():
-        low = p["alarm_on_low"]
+    for d, ps in working.items():
         for s in scenarios:
+            if s.plant_name not in ps:
+                continue
+            p = ps[s.plant_name]
+            low = p["alarm_on_low"]
             thresholds = [p["threshold"]]
             if (d, s) in calibrated:
                 levels = sweeps[(d, calibration_of[s])][0]
@@ -92,15 +112,17 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
         if result["status"] != "ok":
             rows.append(failed_row(d, "default", s, result["error"]))
             continue
-        rows.append(metrics_row(d, "default", s, result, 0, working[d]["threshold"], dt))
+        probed = working[d][s.plant_name]
+        rows.append(metrics_row(d, "default", s, result, 0, probed["threshold"], dt))
         if (d, s) not in calibrated:
             c = calibration_of[s]
-            error = (f"the suite has no calibration scenario of family {s.family!r} with closed_loop_from="
-                     f"{s.closed_loop_from}" if c is None else calibration_errors.get((d, c), "no calibration"))
+            error = (f"the suite has no calibration scenario of family {s.family!r} on {s.plant_name} with "
+                     f"closed_loop_from={s.closed_loop_from}" if c is None
+                     else calibration_errors.get((d, c), "no calibration"))
             rows.append(failed_row(d, "calibrated", s, f"calibration failed: {error}"))
         else:
             c = calibrated[(d, s)]
-            row = metrics_row(d, "calibrated", s, result, 1, _threshold(c.level, working[d]["alarm_on_low"]), dt)
+            row = metrics_row(d, "calibrated", s, result, 1, _threshold(c.level, probed["alarm_on_low"]), dt)
             row["note"] = (f"calibrated on {c.runs} no-attack runs ({calibration_of[s].name}) for this scenario's "
                            "pre-onset exposure: "
                            f"{c.allowed} may alarm, 95% upper bound {c.upper:.4f}"
@@ -110,14 +132,13 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
                 levels, arls = sweeps[(d, calibration_of[s])]
                 points = []
                 for k, ((arl, arl_low, arl_high), level) in enumerate(zip(arls, levels, strict=True)):
-                    point = metrics_row(d, "sweep", s, result, 2 + k, _threshold(level, working[d]["alarm_on_low"]),
-                                        dt)
+                    point = metrics_row(d, "sweep", s, result, 2 + k, _threshold(level, probed["alarm_on_low"]), dt)
                     points.append({"threshold": point["threshold"], "arl_s": arl, "arl_low_s": arl_low,
                                    "arl_high_s": arl_high, "add_s": point["add_s"], "add_se_s": point["add_se_s"],
                                    "add_is_lower_bound": point["add_is_lower_bound"],
                                    "detection_rate": point["detection_rate"]})
                 name = display_name({"detector": d[0], "detector_kwargs": d[1]})
-                curves.setdefault(f"{s.family}/{s.name}", {})[name] = points
+                curves.setdefault(f"{board_family(s.family, s.plant_name)}/{s.name}", {})[name] = points
         if s not in reference_done:  # the onsets are the scenario's, whichever detector ran on it
             rows += reference_rows(s, result["onset"], result["n_steps"], dt)
             reference_done.add(s)

@@ -20,7 +20,7 @@ from delay_env.results import strict, strict_json, write_atomic
 from detectors import metrics as m
 
 #: Every row has exactly these fields, in this order (the JSON/CSV contract; ``docs/`` describes them).
-ROW_FIELDS = ("detector", "detector_kwargs", "variant", "family", "scenario", "status", "error", "threshold",
+ROW_FIELDS = ("detector", "detector_kwargs", "variant", "family", "plant", "scenario", "status", "error", "threshold",
               "add_s", "add_se_s", "add_is_lower_bound", "delay_true_detections_s", "detection_rate", "pfa",
               "pfa_low", "pfa_high", "arl_s", "arl_low_s", "arl_high_s", "fa_per_step", "censored", "runs",
               "attacked_runs", "us_per_step", "note", "adaptive_stealth_s2", "adaptive_stealth_se_s2",
@@ -35,9 +35,18 @@ def row(**fields) -> dict:
     return {name: fields.get(name) for name in ROW_FIELDS}
 
 
+def board_family(family: str, plant: str | None) -> str:
+    """The board's name of a scenario family on a plant: the family on the car, ``plant/family`` otherwise."""
+    return family if plant in (None, "car") else f"{plant}/{family}"
+
+
+def _where(scenario) -> dict:
+    return {"family": scenario.family, "plant": scenario.plant_name, "scenario": scenario.name}
+
+
 def failed_row(detector: tuple[str, str], variant: str, scenario, error: str) -> dict:
-    return row(detector=detector[0], detector_kwargs=detector[1], variant=variant, family=scenario.family,
-               scenario=scenario.name, status="failed", error=error)
+    return row(detector=detector[0], detector_kwargs=detector[1], variant=variant, **_where(scenario),
+               status="failed", error=error)
 
 
 def merge(results: list[dict]) -> dict:
@@ -62,8 +71,8 @@ def metrics_row(detector: tuple[str, str], variant: str, scenario, merged: dict,
     """The row of threshold ``index`` of a merged (detector, scenario) result; ``detector`` = (spec, kwargs)."""
     tau = merged["tau"][index]
     pre_steps = int(merged["pre_steps"].sum())
-    return row(detector=detector[0], detector_kwargs=detector[1], variant=variant, family=scenario.family,
-               scenario=scenario.name, status="ok", threshold=threshold, us_per_step=merged["us_per_step"],
+    return row(detector=detector[0], detector_kwargs=detector[1], variant=variant, **_where(scenario),
+               status="ok", threshold=threshold, us_per_step=merged["us_per_step"],
                fa_per_step=float(merged["pre_alarms"][index].sum() / pre_steps) if pre_steps else None,
                **outcome_metrics(tau, merged["onset"], merged["n_steps"], dt))
 
@@ -89,8 +98,8 @@ def reference_rows(scenario, onset: np.ndarray, horizon: int, dt: float) -> list
     """The null (never alarms) and perfect (alarms at the onset, unattainable) rows of a scenario."""
     never = np.full(onset.size, horizon)
     at_onset = np.where(onset < horizon, onset, horizon)
-    return [row(detector=name, variant="reference", family=scenario.family, scenario=scenario.name, status="ok",
-                note=note, **outcome_metrics(tau, onset, horizon, dt))
+    return [row(detector=name, variant="reference", **_where(scenario), status="ok", note=note,
+                **outcome_metrics(tau, onset, horizon, dt))
             for name, tau, note in (("null", never, "never alarms: the floor"),
                                     ("perfect", at_onset, "alarms exactly at the onset: unattainable"))]
 
@@ -98,8 +107,8 @@ def reference_rows(scenario, onset: np.ndarray, horizon: int, dt: float) -> list
 def bound_row(scenario, result: dict) -> dict:
     """The information-bound reference row of a scenario (:mod:`experiments.board.bound`)."""
     if result["status"] != "ok":
-        return row(detector="bound", variant="reference", family=scenario.family, scenario=scenario.name,
-                   status="failed", error=result["error"])
+        return row(detector="bound", variant="reference", **_where(scenario), status="failed",
+                   error=result["error"])
     if result.get("degenerate"):
         note = ("information bound: degenerate (0) in this family, whose exact repeats and input inversion "
                 "give infinite information; the sentinels come close to it")
@@ -107,9 +116,8 @@ def bound_row(scenario, result: dict) -> dict:
         note = (f"information bound log(gamma)/I (log gamma = {result['log_gamma']:.1f}): the mean delay of an "
                 f"oracle that knows the onset and the attack path, over {result['runs']} simulated runs; no "
                 "detector within the budget can be faster (asymptotically)")
-    return row(detector="bound", variant="reference", family=scenario.family, scenario=scenario.name,
-               status="ok", add_s=result["add_s"], add_se_s=result["add_se_s"], note=note,
-               attacked_runs=result.get("runs"))
+    return row(detector="bound", variant="reference", **_where(scenario), status="ok", add_s=result["add_s"],
+               add_se_s=result["add_se_s"], note=note, attacked_runs=result.get("runs"))
 
 
 def _cell(value, digits: int = 3) -> str:
@@ -190,10 +198,63 @@ def ranked(rows: list[dict]) -> list[dict]:
     return sorted(rows, key=key)
 
 
+#: Bootstrap resamples of the cross-plant ranking's intervals, and their seed.
+RANK_RESAMPLES, RANK_SEED = 2000, 0
+
+
+def plant_ranking(rows: list[dict], family: str = "realistic") -> dict:
+    """Detectors ranked across plants: per cell (plant, attacked scenario) of ``family``, the calibrated
+    detectors' ranks by ADD (1 = fastest; ties share the mean rank); per detector the mean rank over the
+    cells with a 95 % bootstrap interval over the cells (resampling plants x scenarios, not Monte Carlo
+    noise). Only detectors with a calibrated result in every cell are ranked; the others are listed with
+    the number of cells they miss (a learned detector knows only its training plant). Sentinels are not
+    ranked. Returns ``{"family", "plants", "cells", "ranked": [{detector, mean_rank, low, high}],
+    "excluded": [{detector, missing}]}``."""
+    import scipy.stats
+
+    board = [r for r in rows if r["family"] == family and r["variant"] == "calibrated" and not is_sentinel(r)
+             and r["status"] == "ok" and r["add_s"] is not None]
+    cells = list(dict.fromkeys((r["plant"], r["scenario"]) for r in rows if r["family"] == family
+                               and r["variant"] == "calibrated" and r["attacked_runs"]))
+    names = list(dict.fromkeys(display_name(r) for r in rows if r["family"] == family
+                               and r["variant"] == "calibrated" and not is_sentinel(r)))
+    add = {(display_name(r), r["plant"], r["scenario"]): r["add_s"] for r in board}
+    complete = [n for n in names if all((n, *c) in add for c in cells)]
+    excluded = [{"detector": n, "missing": sum((n, *c) not in add for c in cells)} for n in names if n not in complete]
+    result = {"family": family, "plants": list(dict.fromkeys(p for p, _ in cells)), "cells": len(cells),
+              "ranked": [], "excluded": excluded}
+    if not complete or not cells:
+        return result
+    ranks = np.array([scipy.stats.rankdata([add[(n, *c)] for n in complete]) for c in cells])  # (cells, detectors)
+    rng = np.random.default_rng(RANK_SEED)
+    boot = ranks[rng.integers(0, len(cells), size=(RANK_RESAMPLES, len(cells)))].mean(axis=1)
+    low, high = np.quantile(boot, [0.025, 0.975], axis=0)
+    order = np.argsort(ranks.mean(axis=0), kind="stable")
+    result["ranked"] = [{"detector": complete[k], "mean_rank": float(ranks[:, k].mean()), "low": float(low[k]),
+                         "high": float(high[k])} for k in order]
+    return result
+
+
+def ranking_lines(ranking: dict) -> list[str]:
+    """The cross-plant ranking as a Markdown table (empty when the board has one plant)."""
+    if len(ranking.get("plants", [])) < 2:
+        return []
+    lines = [f"## Across plants ({ranking['family']} family)", "",
+             f"Mean rank by calibrated ADD over {ranking['cells']} cells (plants {', '.join(ranking['plants'])} x "
+             "attacked scenarios; 1 = fastest), with a 95 % bootstrap interval over the cells.", "",
+             "| detector | mean rank [95% interval] |", "| --- | --- |"]
+    lines += [f"| {r['detector']} | {r['mean_rank']:.2f} [{r['low']:.2f}, {r['high']:.2f}] |"
+              for r in ranking["ranked"]]
+    if ranking["excluded"]:
+        lines += ["", "Not ranked (no calibrated result in every cell): " + ", ".join(
+            f"{r['detector']} (misses {r['missing']} of {ranking['cells']})" for r in ranking["excluded"]) + "."]
+    return lines + [""]
+
+
 def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
     """Markdown + CSV + JSON + HTML (+ plots when matplotlib is there) of the leaderboard rows."""
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = list(dict.fromkeys((r["family"], r["scenario"]) for r in rows))
+    scenarios = list(dict.fromkeys((group_of(r), r["scenario"]) for r in rows))
     outputs = [write_atomic(out / "leaderboard.json", strict_json({"meta": meta, "rows": rows})),
                write_atomic(out / "leaderboard.csv", _csv(rows)),
                write_atomic(out / "leaderboard.md", _markdown(rows, meta, scenarios)),
@@ -202,6 +263,11 @@ def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
     if plt is not None:
         outputs += _plots(plt, rows, meta.get("curves", {}), out)
     return outputs
+
+
+def group_of(r: dict) -> str:
+    """The board family of a row (:func:`board_family`)."""
+    return board_family(r["family"], r.get("plant"))
 
 
 def _csv(rows: list[dict]) -> str:
@@ -214,9 +280,10 @@ def _csv(rows: list[dict]) -> str:
 
 def attach_adaptive(rows: list[dict], found: dict) -> None:
     """Fill the adaptive-stealth fields of every ok calibrated row whose (detector, family) the stress test
-    covered (``found`` from :func:`experiments.stress.report.adaptive_stealth`; default kwargs only)."""
+    covered (``found`` from :func:`experiments.stress.report.adaptive_stealth`; default kwargs only; the
+    stress test attacks the car)."""
     for r in rows:
-        s = found.get((r["detector"], r["family"]))
+        s = found.get((r["detector"], r["family"])) if r.get("plant") in (None, "car") else None  # the car's
         default_kwargs = r["detector_kwargs"] in ("{}", None)
         if s is not None and r["status"] == "ok" and r["variant"] == "calibrated" and default_kwargs:
             r.update(adaptive_stealth_s2=s["stealth"], adaptive_stealth_se_s2=s["stealth_se"],
@@ -244,11 +311,12 @@ def _summary_lines(meta: dict) -> list[str]:
 
 
 def _markdown(rows: list[dict], meta: dict, scenarios) -> str:
-    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *_summary_lines(meta), ""]
+    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *_summary_lines(meta), "",
+             *ranking_lines(meta.get("ranking", {}))]
     for family, scenario in scenarios:
         lines += [f"## {family} / {scenario}", "", meta["descriptions"].get(f"{family}/{scenario}", ""), "",
                   "| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
-        for r in ranked([r for r in rows if (r["family"], r["scenario"]) == (family, scenario)]):
+        for r in ranked([r for r in rows if (group_of(r), r["scenario"]) == (family, scenario)]):
             lines.append("| " + " | ".join(c.replace("|", "\\|") for c in table_cells(r)) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -264,7 +332,7 @@ def _html(rows: list[dict], meta: dict, scenarios) -> str:
         parts.append(f"<h2>{html.escape(family)} / {html.escape(scenario)}</h2>"
                      f"<p>{html.escape(meta['descriptions'].get(f'{family}/{scenario}', ''))}</p><table><tr>"
                      + "".join(f"<th>{html.escape(t)}</th>" for _, t in COLUMNS) + "</tr>")
-        for r in ranked([r for r in rows if (r["family"], r["scenario"]) == (family, scenario)]):
+        for r in ranked([r for r in rows if (group_of(r), r["scenario"]) == (family, scenario)]):
             parts.append(f"<tr class='{'ok' if r['status'] == 'ok' else 'failed'}'>"
                          + "".join(f"<td>{html.escape(c)}</td>" for c in table_cells(r)) + "</tr>")
         parts.append("</table>")
@@ -274,8 +342,8 @@ def _html(rows: list[dict], meta: dict, scenarios) -> str:
 def _plots(plt, rows: list[dict], curves: dict, out: Path) -> list[Path]:
     """Per family: ADD-vs-ARL curves of every detector on every attacked scenario, and the calibrated ADDs."""
     outputs = []
-    for family in dict.fromkeys(r["family"] for r in rows):
-        panels = [key for key in curves if key.startswith(f"{family}/") and curves[key]]
+    for family in dict.fromkeys(group_of(r) for r in rows):
+        panels = [key for key in curves if key.rsplit("/", 1)[0] == family and curves[key]]
         if panels:
             cols = min(len(panels), 4)
             n_rows = -(-len(panels) // cols)
@@ -296,8 +364,8 @@ def _plots(plt, rows: list[dict], curves: dict, out: Path) -> list[Path]:
             for ax in list(axes.flat)[len(panels):]:
                 ax.axis("off")
             axes.flat[0].legend(fontsize=6)
-            outputs.append(_save_png(plt, fig, out / f"add_vs_arl_{family}.png"))
-        calibrated = [r for r in rows if r["family"] == family and r["variant"] == "calibrated"
+            outputs.append(_save_png(plt, fig, out / f"add_vs_arl_{family.replace('/', '-')}.png"))
+        calibrated = [r for r in rows if group_of(r) == family and r["variant"] == "calibrated"
                       and r["status"] == "ok" and r["add_s"] is not None]
         attacked = list(dict.fromkeys(r["scenario"] for r in calibrated))
         names = list(dict.fromkeys(display_name(r) for r in calibrated))
@@ -310,7 +378,7 @@ def _plots(plt, rows: list[dict], curves: dict, out: Path) -> list[Path]:
                       for s in attacked]
             ax.bar(np.arange(len(attacked)) + k * width, values, width, label=name,
                    hatch="//" if name.startswith("sentinel-") else None)
-        bounds = [next((r["add_s"] for r in rows if r["family"] == family and r["scenario"] == s
+        bounds = [next((r["add_s"] for r in rows if group_of(r) == family and r["scenario"] == s
                         and r["detector"] == "bound"), None) for s in attacked]
         for k, b in enumerate(bounds):
             if b is not None and b > 0:
@@ -319,7 +387,7 @@ def _plots(plt, rows: list[dict], curves: dict, out: Path) -> list[Path]:
         ax.set(ylabel="ADD (Def. 2) [s]", yscale="log",
                title=f"{family}: calibrated detectors (common false-alarm budget); hatched: sentinels")
         ax.legend(fontsize=6)
-        outputs.append(_save_png(plt, fig, out / f"add_bars_{family}.png"))
+        outputs.append(_save_png(plt, fig, out / f"add_bars_{family.replace('/', '-')}.png"))
     return outputs
 
 
