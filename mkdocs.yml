@@ -17,6 +17,7 @@ nav:
   - Driver and channel model (realistic family): driver_model.md
   - Plant zoo:
       - plants/index.md
+      - The detectors on every plant: plants/board.md
       - Car (the paper's): plants/car.md
       - Longitudinal vehicle: plants/longitudinal_vehicle.md
       - DC motor: plants/dc_motor.md

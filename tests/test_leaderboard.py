@@ -414,6 +414,14 @@ def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
     assert ranked["cusum"]["mean_rank"] + ranked["glr"]["mean_rank"] == pytest.approx(3.0)  # ranks 1 and 2 per cell
     assert all(1.0 <= r["low"] <= r["mean_rank"] <= r["high"] <= 2.0 for r in ranked.values())
     assert "## Across plants (realistic family)" in "\n".join(ranking_lines(ranking))
+    from experiments.plants import board_page
+
+    meta = {"command": "c", "runs": 30, "calibration_runs": 30, "fa_budget": 0.05, "suite_version": "3",
+            "ranking": ranking}
+    page = board_page({"meta": meta, "rows": rows}, Path("board.json"))
+    assert page.index("## realistic") < page.index("## quadruple_tank/realistic")  # the zoo's order
+    assert "| cusum | " in page and "| bound | -- | " in page and "best / bound" in page
+    assert "neural: ValueError: model" in page  # where a detector fails, the page says why
 
 
 def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
