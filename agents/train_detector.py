@@ -55,6 +55,9 @@ NO_ATTACK_SHARE = 0.25
 #: Steps after which the cruise controller engages in the closed-loop share of the runs (drawn per group).
 CLOSING_STEPS = (100, 300, 600)
 VALIDATION_EPISODES = 256
+#: Steps of features the GRU reads per step (:func:`detectors.neural.stack_window`): the last 1.6 s, longer
+#: than Table I's delays, so that comparing ``y`` with the inputs of the delays in question is one linear map.
+WINDOW = 16
 
 
 def attack_schedules(n_steps: int, hold_out: Sequence[str] = ()) -> dict[str, DelaySchedule]:
@@ -129,19 +132,32 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
     return Data(standardised, np.concatenate(labels).astype(np.float32), mean, std)
 
 
-def build_network(n_features: int, hidden: int):
+def build_network(n_features: int, hidden: int, window: int = 1):
+    """The torch network: the GRU over each step's stacked window of ``n_features`` features, and a linear
+    head giving the logit."""
     import torch
 
     class Network(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.gru = torch.nn.GRU(n_features, hidden, batch_first=True)
+            self.gru = torch.nn.GRU(n_features * window, hidden, batch_first=True)
             self.head = torch.nn.Linear(hidden, 1)
 
         def forward(self, x):
-            return self.head(self.gru(x)[0])[..., 0]
+            return self.head(self.gru(torch_window(x, window))[0])[..., 0]
 
     return Network()
+
+
+def torch_window(x, window: int):
+    """:func:`detectors.neural.stack_window` in torch: (n, T, F) -> (n, T, F window), newest first."""
+    import torch
+
+    if window == 1:
+        return x
+    padded = torch.nn.functional.pad(x, (0, 0, window - 1, 0))  # zeros before the first step
+    lagged = padded.unfold(1, window, 1).flip(-1)  # (n, T, F, window), lag 0 first
+    return lagged.transpose(2, 3).reshape(x.shape[0], x.shape[1], -1)
 
 
 def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel:
@@ -156,7 +172,7 @@ def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel
 
 def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
-          command: str = "", progress: bool = True) -> GRUModel:
+          window: int = WINDOW, command: str = "", progress: bool = True) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
     from tqdm import tqdm
@@ -166,6 +182,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     integer("iterations", iterations, minimum=1)
     integer("hidden", hidden, minimum=1)
     integer("batch", batch, minimum=1)
+    integer("window", window, minimum=1)
     probability("closed_loop_share", closed_loop_share)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
     start = time.perf_counter()
@@ -179,7 +196,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the same parameters on every machine
     try:
-        network = build_network(data.features.shape[2], hidden)
+        network = build_network(data.features.shape[2], hidden, window)
         optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, iterations)
         x, label = torch.from_numpy(data.features), torch.from_numpy(data.label)
@@ -205,7 +222,8 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         torch.set_num_threads(threads)
     seconds = time.perf_counter() - start
     config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
-              "iterations": iterations, "hidden": hidden, "batch": batch, "learning_rate": learning_rate,
+              "iterations": iterations, "hidden": hidden, "window": window, "batch": batch,
+              "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
               "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
               "ref": PAPER_SPEED, "features": ["innovation", "y - ref", "u_prev"],
@@ -223,6 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--iterations", type=positive_int, default=3000, help="optimiser steps")
     parser.add_argument("--hidden", type=positive_int, default=64, help="GRU units")
     parser.add_argument("--batch", type=positive_int, default=64, help="runs per optimiser step")
+    parser.add_argument("--window", type=positive_int, default=WINDOW, help="steps of features per GRU step")
     parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,
                         help="attack family left out of training (repeatable), for generalisation tests")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -230,7 +249,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.steps < 60:
         parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
     model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
-                  hidden=args.hidden, batch=args.batch, hold_out=args.hold_out,
+                  hidden=args.hidden, batch=args.batch, window=args.window, hold_out=args.hold_out,
                   command=provenance("agents.train_detector", argv), progress=not args.no_progress)
     path = model.save(args.out)
     c = model.config

@@ -357,8 +357,7 @@ class _BaselineDetector(Detector):
         (``A, B, C, K, S^-1, pinv(C)``; the vector's filter slots are then unused)."""
         kf = kalman.stationary_kalman(plant)
         if self._nd:
-            self._mats = tuple(np.ascontiguousarray(m, dtype=float) for m in (
-                plant.A, plant.B, plant.C, kf.K, kf.S_inv, np.linalg.pinv(plant.C)))
+            self._mats = kalman.kernel_matrices(plant, kf)
             return nb.pack_params(**extra)
         return nb.pack_params(plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], kf.K[0, 0], kf.S_inv[0, 0], **extra)
 

@@ -138,9 +138,7 @@ class IMMDelayDetector(Detector):
         self._models = ModeModels(plant.A, plant.B, plant.C, plant.Q, plant.R)
         self._structure = ParsimoniousMixing(self.p0, self.p1, self.max_delay) if self.structured else None
         if self._nd:
-            k = self.kalman
-            self._nd_args = tuple(np.ascontiguousarray(m, dtype=float) for m in (
-                plant.A, plant.B, plant.C, k.K, k.S_inv, np.linalg.pinv(plant.C))) + (self.p0, self.p1)
+            self._mats = kalman.kernel_matrices(plant, self.kalman)
         elif self.backend == "numba":
             k = self.kalman
             self._par = imm_numba.pack_params(plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], k.K[0, 0],
@@ -258,8 +256,8 @@ class IMMDelayDetector(Detector):
             u = np.zeros((n, p.n_u))
         else:
             u = np.ascontiguousarray(as_step("u_prev", u_prev, n, p.n_u), dtype=float)
-        bad = imm_numba_nd.run_stream(self._state, self._time, u, y, *self._nd_args, self.transition, self.structured,
-                                      self.max_delay, self._log_out, self._out)
+        bad = imm_numba_nd.run_stream(self._state, self._time, u, y, *self._mats, self.p0, self.p1, self.transition,
+                                      self.structured, self.max_delay, self._log_out, self._out)
         if bad >= 0:
             name, value = ("y_t", y[bad]) if not np.isfinite(y[bad]).all() else ("u_prev", u[bad])
             raise ValueError(f"{name} contains {value.tolist()} at run {bad}, time {self._time[bad]}")
@@ -369,8 +367,8 @@ class IMMDelayDetector(Detector):
         bad = np.full(n_runs, -1, dtype=np.int64)
         t_before = self._time.copy()
         finite = bool(np.isfinite(y).all() and np.isfinite(u_prev[:, 1:] if (t_before == 0).all() else u_prev).all())
-        imm_numba_nd.run_batch(self._state, self._time, u_prev, y, *self._nd_args, self.transition, self.structured,
-                               self.max_delay, log_stat, statistic, bad, not finite)
+        imm_numba_nd.run_batch(self._state, self._time, u_prev, y, *self._mats, self.p0, self.p1, self.transition,
+                               self.structured, self.max_delay, log_stat, statistic, bad, not finite)
         if (bad >= 0).any():
             run = int(np.flatnonzero(bad >= 0)[0])
             k = int(bad[run])

@@ -6,6 +6,7 @@ States are ``(..., n_x)``, covariances ``(..., n_x, n_x)``; matrices broadcast a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -50,6 +51,24 @@ def stationary_kalman(plant: LinearPlant) -> StationaryKalman:
     P_filt = (np.eye(plant.n_x) - K @ plant.C) @ P
     sign, logdet = np.linalg.slogdet(2.0 * np.pi * S)
     return StationaryKalman(P, 0.5 * (P_filt + P_filt.T), S, K, S_inv, float(logdet))
+
+
+class KernelMatrices(NamedTuple):
+    """What the vector kernels need of a plant and its stationary filter, contiguous float64, in the order of
+    their arguments: ``A, B, C, K, S^-1, pinv(C)``."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    K: np.ndarray
+    S_inv: np.ndarray
+    C_pinv: np.ndarray
+
+
+def kernel_matrices(plant: LinearPlant, kalman: StationaryKalman) -> KernelMatrices:
+    """The :class:`KernelMatrices` of ``plant`` with its stationary filter ``kalman``."""
+    return KernelMatrices(*(np.ascontiguousarray(m, dtype=float) for m in (
+        plant.A, plant.B, plant.C, kalman.K, kalman.S_inv, np.linalg.pinv(plant.C))))
 
 
 def least_squares_state(plant: LinearPlant, y0: np.ndarray) -> np.ndarray:

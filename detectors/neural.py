@@ -2,7 +2,10 @@
 
 The network reads, per step, the features ``f_t = [e_t, y_t - ref, u_{t-1}]`` (``e_t`` the nominal stationary
 Kalman innovation, as the chi-square and CUSUM baselines use it; ``u_{-1} = 0``), standardised with the
-training set's mean and standard deviation, and returns the logit of "the attack has started". The statistic
+training set's mean and standard deviation; per step the GRU reads the standardised features of the last
+``window`` steps (the model config's ``"window"``, default 1; :func:`stack_window`, zeros before the first
+step), so that comparing ``y_t`` with the inputs of the delays in question is one linear map, and returns
+the logit of "the attack has started". The statistic
 is that probability, ``sigmoid(logit)``; the alarm fires when it reaches the threshold (``alarm_on_low`` is
 False), so the detector is calibrated like any other.
 
@@ -11,10 +14,11 @@ Training (torch) is ``python -m agents.train_detector``; inference needs no torc
 :meth:`update` and batched :meth:`run` give the same numbers, and a run's numbers do not depend on the
 other runs of the batch.
 
-Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H, F), ``weight_hh`` (3H, H),
-``bias_ih``, ``bias_hh``, gates ordered reset, update, new), the head ``head_weight`` (H,), ``head_bias`` (),
-the feature standardisation ``feature_mean``, ``feature_std`` (F,), and ``config``, a JSON string (training
-command, seeds, attack families, cost). The shipped model is :data:`SHIPPED_MODEL`.
+Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H, window F), ``weight_hh``
+(3H, H), ``bias_ih``, ``bias_hh``, gates ordered reset, update, new), the head ``head_weight`` (H,),
+``head_bias`` (), the standardisation of the F features per step ``feature_mean``, ``feature_std`` (F,), and
+``config``, a JSON string (window, training command, seeds, attack families, cost). The shipped model is
+:data:`SHIPPED_MODEL`.
 """
 
 from __future__ import annotations
@@ -59,11 +63,21 @@ class GRUModel:
 
     @property
     def n_features(self) -> int:
-        return self.weight_ih.shape[1]
+        """Features per step (before the window stacks the last :attr:`window` steps' features)."""
+        return self.feature_mean.shape[0]
+
+    @property
+    def window(self) -> int:
+        """Steps of standardised features the GRU reads per step (config ``"window"``, default 1)."""
+        return self.config.get("window", 1)
 
     def __post_init__(self) -> None:
-        hidden, features = self.weight_hh.shape[1], self.weight_ih.shape[1]
-        expected = {"weight_ih": (3 * hidden, features), "weight_hh": (3 * hidden, hidden), "bias_ih": (3 * hidden,),
+        window = self.config.get("window", 1)
+        if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+            raise ValueError(f"model config window must be an integer >= 1, got {window!r}")
+        hidden, features = self.weight_hh.shape[1], self.feature_mean.shape[0] if self.feature_mean.ndim == 1 else -1
+        expected = {"weight_ih": (3 * hidden, features * window), "weight_hh": (3 * hidden, hidden),
+                    "bias_ih": (3 * hidden,),
                     "bias_hh": (3 * hidden,), "head_weight": (hidden,), "head_bias": (),
                     "feature_mean": (features,), "feature_std": (features,)}
         for name, shape in expected.items():
@@ -123,8 +137,9 @@ class NeuralDelayDetector(_PlantDetector):
     """GRU delay-attack detector trained on simulated attacks (``python -m agents.train_detector``).
 
     Statistic: the network's probability that the attack has started, in (0, 1); alarm when it is
-    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` (module docstring); the model must have
-    been trained for a plant with the same dimensions (``2 n_y + n_u`` features).
+    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` over the model's window (module
+    docstring); the model must have been trained for a plant with the same dimensions (``2 n_y + n_u``
+    features per step).
 
     Parameters
     ----------
@@ -163,16 +178,21 @@ class NeuralDelayDetector(_PlantDetector):
     def _allocate(self, n_runs):
         self._filter.reset(n_runs)
         self._h = np.zeros((n_runs, self.model.hidden))
+        self._recent = np.zeros((n_runs, self.model.window * self.model.n_features))
 
     def _restart(self, runs, x0):
         self._filter.reset_runs(runs, x0)
         self._h[runs] = 0.0
+        self._recent[runs] = 0.0
 
     def _standardised(self, features: np.ndarray) -> np.ndarray:
         return (features - self.model.feature_mean) / self.model.feature_std
 
     def _update(self, u, y, t):
-        features = self._standardised(_step_features(self._filter, u, y, t, self.ref))
+        step = self._standardised(_step_features(self._filter, u, y, t, self.ref))
+        n = self.model.n_features
+        self._recent = np.concatenate([step, self._recent[:, :-n]], axis=1)  # newest first
+        features = self._recent
         if self.gru_backend == "numpy":
             self._h, logit = gru_step(self.model, self._h, features)
             return expit(logit)
@@ -190,7 +210,8 @@ class NeuralDelayDetector(_PlantDetector):
             return super().run(u, y, x0)
         u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
         self.reset(y.shape[0], x0)
-        features = self._standardised(_features_over(self._filter, u, y, self.ref))
+        features = stack_window(self._standardised(_features_over(self._filter, u, y, self.ref)), self.model.window)
+        self._recent = features[:, -1].copy()
         self._time = self._time + y.shape[1]
         statistic = self._compiled(features)
         return DetectionResult(statistic, self.alarm_from(statistic))
@@ -199,14 +220,26 @@ class NeuralDelayDetector(_PlantDetector):
         return f"NeuralDelayDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
 
 
+def stack_window(features: np.ndarray, window: int) -> np.ndarray:
+    """Each step's features followed by those of the ``window - 1`` steps before it (zeros before the first
+    step): (n, T, F) -> (n, T, F window), newest first."""
+    n_runs, n_steps, n_features = features.shape
+    stacked = np.zeros((n_runs, n_steps, n_features * window), dtype=features.dtype)
+    for lag in range(min(window, n_steps)):
+        stacked[:, lag:, lag * n_features:(lag + 1) * n_features] = features[:, :n_steps - lag]
+    return stacked
+
+
 def check_training_plant(config: dict, plant: LinearPlant, model_path: Path) -> None:
     """Raise unless ``plant`` is the one the model was trained on: its config's ``"plant"`` (the repr of a
     :class:`~delay_env.plant.LinearPlant`) or, when the config names none, the paper's car (what the
     training commands simulate)."""
     trained = config.get("plant", repr(cruise_control()))
     if repr(plant) != trained:
-        raise ValueError(f"model {str(model_path)!r} was trained on {trained}, not on {plant!r}: a learned detector "
-                         "knows only its training plant; retrain it on this one")
+        where = "the plant its config names" if "plant" in config else "the paper's car"
+        raise ValueError(f"model {str(model_path)!r} was trained on {where}, not on this plant (n_x={plant.n_x}, "
+                         f"n_y={plant.n_y}, n_u={plant.n_u}, dt={plant.dt}): a learned detector knows only its "
+                         "training plant; retrain it on this one")
 
 
 def _step_features(innovations: NominalInnovations, u, y, t, ref: float) -> np.ndarray:

@@ -7,10 +7,17 @@ import json
 import numpy as np
 import pytest
 
-from agents.train_detector import TRAIN_SEED, train, training_seeds
+from agents.train_detector import TRAIN_SEED, torch_window, train, training_seeds
 from delay_env import StepDelay, cruise_control, simulate
 from delay_env.plant import LinearPlant, family_loop
-from detectors.neural import SHIPPED_MODEL, GRUModel, NeuralDelayDetector, detector_features
+from detectors.neural import (
+    SHIPPED_MODEL,
+    WEIGHT_NAMES,
+    GRUModel,
+    NeuralDelayDetector,
+    detector_features,
+    stack_window,
+)
 from detectors.registry import load_detector
 from experiments.learned_detectors import check_disjoint, training_seeds_of_shipped_models
 
@@ -24,34 +31,48 @@ def _runs(n_runs=9, n_steps=150, seed=3):
     return traj.u[..., 0], traj.y[..., 0]
 
 
-def _random_model(path, hidden=5, seed=0):
+def _random_model(path, hidden=5, seed=0, window=1):
     rng = np.random.default_rng(seed)
-    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3)), "weight_hh": rng.normal(size=(3 * hidden, hidden)),
+    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window)) / np.sqrt(window),
+              "weight_hh": rng.normal(size=(3 * hidden, hidden)),
               "bias_ih": rng.normal(size=3 * hidden), "bias_hh": rng.normal(size=3 * hidden),
               "head_weight": rng.normal(size=hidden), "head_bias": np.asarray(0.3),
               "feature_mean": np.array([0.0, -3.0, 0.5]), "feature_std": np.array([1.0, 3.0, 0.4])}
-    return GRUModel(**arrays, config={"ref": 60.0}).save(path)
+    return GRUModel(**arrays, config={"ref": 60.0, **({"window": window} if window > 1 else {})}).save(path)
 
 
-def test_numpy_gru_equals_torch_gru(tmp_path):
+def test_window_stacking_in_torch_equals_numpy():
+    x = np.random.default_rng(0).normal(size=(3, 40, 3))
+    for window in (1, 2, 16, 50):
+        stacked = stack_window(x, window)
+        assert stacked.shape == (3, 40, 3 * window)
+        assert np.array_equal(torch_window(torch.from_numpy(x), window).numpy(), stacked)
+    assert np.array_equal(stack_window(x, 3)[:, 5, 3:6], x[:, 4])  # lag 1 follows lag 0
+    assert not stack_window(x, 3)[:, 0, 3:].any()  # zeros before the first step
+
+
+@pytest.mark.parametrize("window", [1, 4])
+def test_numpy_gru_equals_torch_gru(tmp_path, window):
     """The detector's numpy inference against torch's own GRU (float64) on the same features."""
-    path = _random_model(tmp_path / "m.npz")
+    path = _random_model(tmp_path / "m.npz", window=window)
     model = GRUModel.load(path)
+    assert model.window == window
     u, y = _runs()
     statistic = NeuralDelayDetector(model=path).run(u, y).statistic
-    gru = torch.nn.GRU(3, model.hidden, batch_first=True).double()
+    gru = torch.nn.GRU(3 * window, model.hidden, batch_first=True).double()
     with torch.no_grad():
         for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
             getattr(gru, f"{name}_l0").copy_(torch.from_numpy(getattr(model, name)))
         x = (detector_features(cruise_control(), u, y, 60.0) - model.feature_mean) / model.feature_std
-        hidden = gru(torch.from_numpy(x))[0].numpy()
+        hidden = gru(torch_window(torch.from_numpy(x), window))[0].numpy()
     expected = 1.0 / (1.0 + np.exp(-(hidden @ model.head_weight + model.head_bias)))
     np.testing.assert_allclose(statistic, expected, rtol=0, atol=1e-12)
     assert statistic.std() > 0.01  # not a constant: the comparison can fail
 
 
-def test_compiled_gru_equals_the_numpy_reference(tmp_path):
-    path = _random_model(tmp_path / "m.npz", hidden=7)
+@pytest.mark.parametrize("window", [1, 4])
+def test_compiled_gru_equals_the_numpy_reference(tmp_path, window):
+    path = _random_model(tmp_path / "m.npz", hidden=7, window=window)
     u, y = _runs()
     compiled = NeuralDelayDetector(model=path).run(u, y).statistic
     reference = NeuralDelayDetector(model=path, backend="numpy").run(u, y).statistic
@@ -60,9 +81,10 @@ def test_compiled_gru_equals_the_numpy_reference(tmp_path):
         NeuralDelayDetector(model=path, backend="cuda")
 
 
-@pytest.mark.parametrize("backend", ["numba", "numpy"])
-def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=0.7, backend=backend)
+@pytest.mark.parametrize(("backend", "window"), [("numba", 1), ("numpy", 1), ("numba", 4), ("numpy", 4)])
+def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend, window):
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=window), threshold=0.7,
+                                   backend=backend)
     u, y = _runs()
     batch = detector.run(u, y)
     detector.reset(u.shape[0])
@@ -74,7 +96,7 @@ def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend
 
 
 def test_reset_runs_restarts_only_the_selected_runs(tmp_path):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"))
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=4))
     u, y = _runs(n_runs=4)
     fresh = detector.run(u, y).statistic
     detector.reset(4)
@@ -134,6 +156,12 @@ def test_bad_models_and_plants_are_refused(tmp_path):
     plant = LinearPlant(A=np.eye(2), B=np.eye(2), C=np.eye(2), Q=np.eye(2), R=np.eye(2))
     with pytest.raises(ValueError, match="takes 3 features, the plant gives 6"):
         NeuralDelayDetector(plant=plant, model=_random_model(tmp_path / "m.npz"))
+    for window in (0, 2.5):
+        bad = GRUModel.load(_random_model(tmp_path / "m.npz"))
+        with pytest.raises(ValueError, match=f"window must be an integer >= 1, got {window}"):
+            GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config={"window": window})
+    with pytest.raises(ValueError, match=r"weight_ih has shape \(15, 3\), expected \(15, 6\)"):
+        GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config={"window": 2})
     with pytest.raises(ValueError, match="threshold must lie in"):
         NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=1.5)
     # a learned detector knows only its training plant (the car): another plant of the same shape is refused
