@@ -66,6 +66,7 @@ def run_scenario(reading: Reading, schedule: DelaySchedule, *, n_runs: int, n_st
         n_runs=n_runs, n_steps=n_steps, seed=seed, progress=progress, description=description,
         true_initial_estimate=reading.initial_estimate == "true", keep_statistic=keep_statistic,
         stop_when_all_alarmed=stop_when_all_alarmed, ignore_alarms_before=round(reading.alarm_from_s / plant.dt),
+        noise_after_channel=reading.noise_after_channel,
     )
 
 

@@ -35,6 +35,7 @@ def monte_carlo(
     true_initial_estimate: bool = True,
     keep_statistic: bool = False,
     ignore_alarms_before: int = 0,
+    noise_after_channel: bool = False,
     progress: bool = True,
     description: str = "runs",
 ) -> tuple[DetectionMetrics, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -52,6 +53,7 @@ def monte_carlo(
     keep_statistic : also return the statistic (n_runs, n_steps), NaN where not simulated.
     ignore_alarms_before : burn-in: alarms before this step are ignored and those steps are left out of
         the per-step false-alarm rate.
+    noise_after_channel : the sensor noise is added after the delay channel (``delay_env.simulate``).
     progress : show a progress bar.
 
     Returns
@@ -75,7 +77,7 @@ def monte_carlo(
         u_before = None
         done = 0
         for chunk in simulate_stream(plant, controller, schedule, n, n_steps, seed, x0, first_run=first,
-                                     chunk_steps=chunk_steps):
+                                     chunk_steps=chunk_steps, noise_after_channel=noise_after_channel):
             stat = detector.step_many(shift_inputs(chunk.u, u_before), chunk.y)
             u_before = chunk.u[:, -1]
             steps = slice(chunk.t0, chunk.t0 + chunk.n_steps)

@@ -25,23 +25,31 @@ P1_GRID = (0.0, 0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0
 ONSET_STEP = 2500  # 250 s
 
 
+def p1_rows(reading, *, n_runs: int, seed: int, p1s=P1_GRID, progress: bool = True) -> list[dict]:
+    """ADD and PFA of the Figs. 3/4 scenario, one dict per p1."""
+    n_steps = ONSET_STEP + round(reading.post_attack_s / reading.sim_plant().dt)
+    rows = []
+    for p1 in p1s:
+        m, *_ = run_scenario(reading, StepDelay(delay=2, start=ONSET_STEP), n_runs=n_runs, n_steps=n_steps,
+                             seed=seed, p1=p1, progress=progress, description=f"p1={p1}")
+        rows.append(dict(p1=p1, add_s=m.add, add_se_s=m.add_se, conditional_add_s=m.conditional_add,
+                         censored=m.n_censored, pfa=m.pfa, pfa_low=m.pfa_low, pfa_high=m.pfa_high,
+                         false_alarm_rate_per_step=m.false_alarm_rate_per_step, runs=m.n_runs))
+    return rows
+
+
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     """Run the command with ``argv`` (default ``sys.argv[1:]``); ``prog`` names it in usage lines."""
     args = parser_with_common_args(__doc__, runs=50, module="experiments.p1_sweep",
                                    files="p1_sweep_<reading>.csv and .png", prog=prog).parse_args(argv)
     reading = reading_of(args)
-    n_steps = ONSET_STEP + round(reading.post_attack_s / reading.sim_plant().dt)
-    rows = []
+    rows = p1_rows(reading, n_runs=args.runs, seed=args.seed, progress=not args.no_progress)
     print(f"ADD and PFA vs p1 (Figs. 3/4), reading '{args.reading}'; {args.runs} runs, 0.2 s delay at 250 s")
     print(f"{'p1':>5} {'ADD [s]':>15} {'E[tau-t*|tau>=t*]':>18} {'cens.':>6} {'PFA [95% CI]':>24} {'FA/step':>9}")
-    for p1 in P1_GRID:
-        m, *_ = run_scenario(reading, StepDelay(delay=2, start=ONSET_STEP), n_runs=args.runs, n_steps=n_steps,
-                             seed=args.seed, p1=p1, progress=not args.no_progress, description=f"p1={p1}")
-        rows.append(dict(p1=p1, add_s=m.add, add_se_s=m.add_se, conditional_add_s=m.conditional_add,
-                         censored=m.n_censored, pfa=m.pfa, pfa_low=m.pfa_low, pfa_high=m.pfa_high,
-                         false_alarm_rate_per_step=m.false_alarm_rate_per_step, runs=m.n_runs))
-        print(f"{p1:5.2f} {m.add:8.2f} ± {m.add_se:4.2f} {m.conditional_add:18.2f} {m.n_censored:6d} "
-              f"{m.pfa:6.3f} [{m.pfa_low:.3f}, {m.pfa_high:.3f}] {m.false_alarm_rate_per_step:9.2e}")
+    for r in rows:
+        print(f"{r['p1']:5.2f} {r['add_s']:8.2f} ± {r['add_se_s']:4.2f} {r['conditional_add_s']:18.2f} "
+              f"{r['censored']:6d} {r['pfa']:6.3f} [{r['pfa_low']:.3f}, {r['pfa_high']:.3f}] "
+              f"{r['false_alarm_rate_per_step']:9.2e}")
     csv_path = args.out / f"p1_sweep_{args.reading}.csv"
     write_csv(csv_path, rows)
     outputs = [csv_path]

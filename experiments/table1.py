@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from delay_env import StepDelay, paper
 from delay_env.arguments import run_command
 from delay_env.plotting import pyplot, save_figure
@@ -24,7 +26,10 @@ from experiments.common import (
     run_scenario,
     write_csv,
 )
-from experiments.fit_score import table1_score
+from experiments.fit_score import FIG6_ONSET, false_alarm_free, table1_score
+
+#: First step at which the IMM statistic can alarm (t = N + 1, ``docs/design.md``).
+FIRST_UPDATE = paper.MAX_DELAY + 1
 
 
 def table1_rows(reading, *, n_runs: int, seed: int, delays=paper.TABLE1_DELAYS, progress: bool = True) -> list[dict]:
@@ -34,13 +39,15 @@ def table1_rows(reading, *, n_runs: int, seed: int, delays=paper.TABLE1_DELAYS, 
     rows = []
     for steps in delays:
         delay_s = round(steps * dt, 1)
-        m, *_ = run_scenario(reading, StepDelay(delay=steps, start=paper.TABLE1_ONSETS), n_runs=n_runs, n_steps=n_steps,
-                             seed=seed, progress=progress, description=f"{delay_s} s")
+        m, tau, onset, _ = run_scenario(reading, StepDelay(delay=steps, start=paper.TABLE1_ONSETS), n_runs=n_runs,
+                                        n_steps=n_steps, seed=seed, progress=progress, description=f"{delay_s} s")
         paper_add, paper_pfa = paper.TABLE1[delay_s]
         rows.append(dict(delay_s=delay_s, paper_add_s=paper_add, add_s=m.add, add_se_s=m.add_se,
-                         conditional_add_s=m.conditional_add, censored=m.n_censored, paper_pfa=paper_pfa,
-                         pfa=m.pfa, pfa_low=m.pfa_low, pfa_high=m.pfa_high,
-                         false_alarm_rate_per_step=m.false_alarm_rate_per_step, runs=m.n_runs))
+                         conditional_add_s=m.conditional_add, conditional_add_se_s=m.conditional_add_se,
+                         censored=m.n_censored, paper_pfa=paper_pfa, pfa=m.pfa, pfa_low=m.pfa_low,
+                         pfa_high=m.pfa_high, false_alarm_rate_per_step=m.false_alarm_rate_per_step,
+                         pre_onset_steps=int(np.maximum(onset - FIRST_UPDATE, 0).sum()),
+                         no_false_alarm_200s=false_alarm_free(tau, onset, FIG6_ONSET), runs=m.n_runs))
     return rows
 
 
@@ -64,7 +71,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     outputs = [csv_path]
     if (plt := pyplot()) is not None:
         outputs.append(_plot(plt, rows, args.out / f"table1_{args.reading}.png", args.reading))
-    fit = table1_score(rows)
+    fit = table1_score(rows, reading)
     worst = fit["worst"]
     print(f"distance to Table I (experiments/fit_score.py; ~1 = within Monte Carlo and rounding error): "
           f"{fit['score']:.3g}, worst cell {worst['cell']} at {worst['delay_s']:.1f} s ({worst['term']:.3g})")

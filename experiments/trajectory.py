@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     reading = reading_of(args)
     plant = reading.sim_plant()
     n_steps = ONSET_STEP + round(reading.post_attack_s / plant.dt)
-    traj = simulate(plant, reading.controller(), StepDelay(delay=2, start=ONSET_STEP), 1, n_steps, args.seed)
+    traj = simulate(plant, reading.controller(), StepDelay(delay=2, start=ONSET_STEP), 1, n_steps, args.seed,
+                    noise_after_channel=reading.noise_after_channel)
     det = reading.detector()
     xi = det.threshold
     stat = det.run(traj.u, traj.y, x0=traj.x[:, 0] if reading.initial_estimate == "true" else None).statistic[0]

@@ -1,4 +1,5 @@
-"""The Table I fit score: hand cases of its parts, and that it ranks a near match above the literal reading."""
+"""The fit score: hand cases of its parts (G statistic against scipy, Kaplan-Meier by hand), that it ranks a
+near match above the literal reading, and the search's caching and optimiser."""
 
 import math
 
@@ -6,7 +7,18 @@ import numpy as np
 import pytest
 
 from delay_env import paper
-from experiments.fit_score import pfa_relative_se, stated_precision, table1_score, term
+from experiments.fit_score import (
+    attack_level_terms,
+    claim_terms,
+    false_alarm_free,
+    g_statistic,
+    pfa_cells_fitting,
+    pfa_relative_se,
+    stated_precision,
+    table1_score,
+    term,
+)
+from experiments.readings import Reading
 
 
 def test_stated_precision_is_half_the_last_printed_digit():
@@ -25,7 +37,9 @@ def test_term_and_pfa_error_by_hand():
 
 def rows_like_paper(factor_add: float, pfa: float, runs: int = 5000, se: float = 0.01) -> list[dict]:
     return [{"delay_s": d, "add_s": a * factor_add, "add_se_s": se * a, "paper_add_s": a, "censored": 0,
-             "pfa": pfa, "paper_pfa": f, "runs": runs} for d, (a, f) in paper.TABLE1.items()]
+             "conditional_add_s": a * factor_add, "conditional_add_se_s": se * a, "pfa": pfa, "paper_pfa": f,
+             "false_alarm_rate_per_step": pfa, "pre_onset_steps": 1500 * runs, "runs": runs}
+            for d, (a, f) in paper.TABLE1.items()]
 
 
 def test_score_is_small_for_the_paper_and_large_for_the_literal_reading():
@@ -35,6 +49,50 @@ def test_score_is_small_for_the_paper_and_large_for_the_literal_reading():
     assert literal["score"] > 100 * exact["score"] and literal["worst"]["cell"] == "PFA"
     slow = table1_score([{**r, "pfa": r["paper_pfa"]} for r in rows_like_paper(2.0, 0.0)])
     assert slow["worst"]["cell"] == "ADD" and slow["score"] > 10
+
+
+def test_paper_runs_and_conventions_change_the_comparison_not_the_numbers():
+    rows = rows_like_paper(1.0, 0.008)  # paper-fit's PFA, 1.5 times the paper's
+    text, caption = (table1_score(rows, Reading(paper_runs=n))["score"] for n in (5000, 500))
+    assert caption < text  # the caption's 500 runs: the paper's own PFA is less precise
+    per_step = table1_score(rows, Reading(pfa_convention="step"))  # the same numbers read as per-step rates
+    assert per_step["score"] != pytest.approx(text)
+    true_detections = [{**r, "add_s": 0.0, "pfa": r["paper_pfa"]}  # Def. 2 at 0, the true detections exact
+                       for r in rows_like_paper(1.0, 0.0)]
+    assert (table1_score(true_detections, Reading(add_convention="true_detections"))["score"]
+            < table1_score(true_detections)["score"] / 10)
+
+
+def test_pfa_column_comes_from_5000_runs_not_500():
+    assert pfa_cells_fitting(5000) == [d for d in paper.TABLE1 if d != 0.1]  # 0.0055 = 27.5 / 5000
+    assert pfa_cells_fitting(500) == [0.5, 1.2]  # 0.0040 = 2 / 500, 0.0060 = 3 / 500
+
+
+def test_g_statistic_matches_scipy_and_is_zero_for_equal_counts():
+    from scipy.stats import chi2_contingency
+
+    for k, n, kp, n_paper in ((3, 50, 0, 50), (40, 100, 0, 50), (7, 5000, 26, 5000), (0, 50, 0, 50)):
+        table = np.array([[k, n - k], [kp, n_paper - kp]])
+        expected = 0.0 if k == kp == 0 else chi2_contingency(table, correction=False, lambda_="log-likelihood")[0]
+        assert g_statistic(k, n, kp, n_paper) == pytest.approx(expected, abs=1e-12)
+    terms = claim_terms([{"p1": 0.5, "pfa": 0.0, "runs": 50}, {"p1": 0.99, "pfa": 1.0, "runs": 50}])
+    assert terms[0]["term"] == 0.0 and terms[1]["term"] > 100  # none vs none; all vs none
+
+
+def test_kaplan_meier_survival_by_hand():
+    # run 0: false alarm at 5; run 1: onset at 8 (censored); run 2: false alarm at 12; run 3: clean to 30
+    tau, onset = np.array([5, 40, 12, 40]), np.array([20, 8, 30, 30])
+    assert false_alarm_free(tau, onset, 10) == pytest.approx(3 / 4)
+    assert false_alarm_free(tau, onset, 20) == pytest.approx(3 / 4 * (1 - 1 / 2))  # 2 at risk at 12
+    assert false_alarm_free(tau, onset, 4) == 1.0
+
+
+def test_attack_level_terms_small_at_the_paper_values():
+    rng = np.random.default_rng(0)
+    near = np.clip(rng.normal(0.20, 0.035, 50), 0, 1)  # mean 0.20 and 99th percentile near 0.28
+    far = np.clip(rng.normal(0.79, 0.005, 50), 0, 1)  # the literal reading (docs/reproduction.md)
+    assert max(t["term"] for t in attack_level_terms(near)) < 5
+    assert min(t["term"] for t in attack_level_terms(far)) > 1000
 
 
 def test_search_candidates_cover_the_grid_and_run_cached(tmp_path, monkeypatch):
@@ -48,7 +106,9 @@ def test_search_candidates_cover_the_grid_and_run_cached(tmp_path, monkeypatch):
     assert [c.reading().controller_measurement for c in grid] == ["undelayed", "delayed"]
     cache = ResultCache(tmp_path)
     first = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
-    assert all(r["status"] == "ok" and r["score"] > 0 and len(r["rows"]) == 12 for r in first.values())
+    assert all(r["status"] == "ok" and r["score"] > 0 and len(r["measured"]["table1"]) == 12
+               and len(r["scores"]) == 4 and r["score"] == min(s["score"] for s in r["scores"])
+               for r in first.values())
     monkeypatch.setattr(fit_score, "run_candidate", lambda c: pytest.fail("recomputed a cached candidate"))
     again = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
     assert again == first
@@ -68,16 +128,35 @@ def test_optimiser_points_decode_encode_and_cma_finds_a_known_optimum():
 
     def run(batch, label):  # a known score: squared log-distance to the target (no simulation)
         seen.extend(batch)
-        return {c: {"status": "ok", "score": sum(np.log10(dict(c.fields)[k] / v) ** 2 for k, v in target.items())}
-                for c in batch}
+        distance = {c: sum(np.log10(dict(c.fields)[k] / v) ** 2 for k, v in target.items()) for c in batch}
+        return {c: {"status": "ok", "scores": [{"conventions": {"paper_runs": 500}, "score": 1e9},
+                                               {"conventions": scoring, "score": distance[c]}]} for c in batch}
 
-    evaluated, curve = optimise(base, 12, seed=0, run=run)
+    scoring = {"paper_runs": 5000}
+    evaluated, curve = optimise(base, scoring, 12, seed=0, run=run)
     assert len(evaluated) == 96 and [g["generation"] for g in curve] == list(range(1, 13))
-    best = min(evaluated, key=lambda c: evaluated[c]["score"])
-    assert evaluated[best]["score"] < curve[0]["best_score"] / 10  # it converges towards the target (5.6 at the start)
+    best = min(evaluated, key=lambda c: evaluated[c]["scores"][1]["score"])
+    # it converges towards the target (5.6 at the start)
+    assert evaluated[best]["scores"][1]["score"] < curve[0]["best_score"] / 10
     assert dict(best.fields)["controller_measurement"] == "delayed"  # the discrete readings stay fixed
     first = list(seen)
     seen.clear()
-    optimise(base, 12, seed=0, run=run)
+    optimise(base, scoring, 12, seed=0, run=run)
     assert seen == first  # deterministic: an interrupted search resumes from the cache
     assert set(CONTINUOUS) == set(target)
+
+
+def test_optimiser_starts_from_a_named_reading_or_the_grid_best():
+    from experiments.fit_readings import starting_point
+    from experiments.fit_score import Candidate
+    from experiments.readings import READINGS
+
+    grid_best = Candidate((("controller_measurement", "delayed"),), 100, 0)
+    result = {"scores": [{"conventions": {"add_convention": "true_detections", "pfa_convention": "episode"}}]}
+    assert starting_point(None, grid_best, result) == (grid_best, result["scores"][0]["conventions"])
+    base, scoring = starting_point("paper-fit", grid_best, result)
+    assert base.reading(scoring) == READINGS["paper-fit"]  # the reading rebuilt from the start's points
+    fields = dict(base.fields)
+    assert fields["controller_measurement"] == "delayed" and fields["delayed_modes"] == "sticky"
+    assert "p1_meaning" not in fields  # only the points where the reading differs from the literal one
+    assert scoring == {"add_convention": "def2", "pfa_convention": "episode"} and base.runs == 100
