@@ -17,6 +17,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from delay_env.arguments import command_parser, positive_int, provenance, run_command
 from delay_env.plotting import pyplot, save_figure
 from detectors.neural import SHIPPED_MODEL, GRUModel
@@ -131,6 +133,48 @@ def goals(table: dict) -> dict:
     }
 
 
+#: Runs of the per-delay bound (the board's bound row uses experiments.board.bound.BOUND_RUNS for all delays).
+PER_DELAY_BOUND_RUNS = 400
+
+
+def per_delay(data: dict, runs: int) -> list[dict]:
+    """Table I's scenario split by delay: the shipped neural detector's calibrated ADD (the board's runs and
+    threshold) beside the information bound of each delay (its own :data:`PER_DELAY_BOUND_RUNS` runs)."""
+    from delay_env import simulate
+    from detectors.metrics import mean_se
+    from detectors.registry import load_detector
+    from experiments.board.bound import BOUND_SEED_OFFSET, information_bound, loop_model
+    from experiments.board.suite import family_suite
+
+    scenario = next(s for s in family_suite("realistic") if s.name == "table1")
+    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == "neural" and r["scenario"] == "table1"
+                     and r["family"] == "realistic" and r["variant"] == "calibrated")
+    plant, controller, noise_after_channel = scenario.loop()
+
+    def runs_of(n: int, seed: int):
+        traj = simulate(plant, controller, scenario.schedule, n, scenario.n_steps, seed, scenario.model().x0,
+                        noise_after_channel=noise_after_channel)
+        delay = traj.delay[np.arange(n), np.minimum(traj.onset, scenario.n_steps - 1)]
+        return traj, delay
+
+    traj, delay = runs_of(runs, scenario.seed)  # the board's runs (Scenario.simulate)
+    alarm = load_detector("neural", plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
+    first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
+    add = np.maximum(first - traj.onset, 0) * plant.dt  # Def. 2: a false alarm counts 0, no alarm the horizon
+    bound_traj, bound_delay = runs_of(PER_DELAY_BOUND_RUNS, scenario.seed + BOUND_SEED_OFFSET)
+    model = loop_model(scenario)
+    out = []
+    for steps in np.unique(delay):
+        mine, theirs = delay == steps, bound_delay == steps
+        mean, se = mean_se(add[mine])
+        bound = information_bound(model, bound_traj.u[theirs], bound_traj.y[theirs], bound_traj.x[theirs],
+                                  bound_traj.delay[theirs], bound_traj.onset[theirs], budget=data["meta"]["fa_budget"],
+                                  dt=plant.dt)
+        out.append({"delay_s": round(float(steps) * plant.dt, 1), "runs": int(mine.sum()), "add_s": mean,
+                    "add_se_s": se, "bound_s": bound["add_s"], "bound_runs": int(theirs.sum())})
+    return out
+
+
 def training_costs() -> dict:
     """Training cost and provenance of each shipped learned model (from the configs stored with them)."""
     keys = ("command", "training_seconds", "simulation_seconds", "episodes", "steps", "iterations", "hidden",
@@ -152,7 +196,8 @@ def adaptive(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
     return rows, f"from {path} ({data['meta'].get('command')}), attack delays up to {top} steps"
 
 
-def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_note: str, command: str) -> str:
+def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_note: str, command: str,
+             delays: list[dict] = ()) -> str:
     labels = [*LEARNED, *BASELINES]
     lines = [f"Command: `{command}`", "",
              "Calibrated ADD (Def. 2) in s, standard error, detection rate; realistic family. Bound: the "
@@ -181,7 +226,15 @@ def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_no
                       default=None) for label in labels}
     lines += ["", "Largest upper 95 % bound of the held-out PFA over the attacked scenarios: " +
               ", ".join(f"{k} {v:.3f}" for k, v in pfa.items() if v is not None) + ".", "",
-              "Goals: " + _goal_text(goal), "", "Training cost (shipped models):", ""]
+              "Goals: " + _goal_text(goal), ""]
+    if delays:
+        lines += ["Table I per delay: the neural detector's calibrated ADD (the board's runs and threshold) and the "
+                  "bound of each delay:", "", "| delay [s] | runs | neural [s] | bound [s] | ratio |",
+                  "| ---: | ---: | ---: | ---: | ---: |"]
+        lines += [f"| {d['delay_s']:.1f} | {d['runs']} | {d['add_s']:.2f} ± {d['add_se_s']:.2f} | {d['bound_s']:.2f} | "
+                  f"{d['add_s'] / d['bound_s']:.1f} |" for d in delays]
+        lines.append("")
+    lines += ["Training cost (shipped models):", ""]
     for label, c in costs.items():
         lines.append(f"- {label}: {c['training_seconds']:.0f} s on the 2-core machine (`{c['command']}`)")
     us = {label: [e["detectors"][label]["us_per_step"] for e in table.values() if e["detectors"][label]]
@@ -256,13 +309,14 @@ def main(argv: list[str] | None = None) -> None:
     data = board(args.runs, args.out / "board", not args.no_progress)
     table = compare(data)
     goal = goals(table)
+    delays = per_delay(data, args.runs)
     stress, note = adaptive()
     result = {"command": command, "board_command": data["meta"]["command"], "runs": args.runs,
-              "fa_budget": data["meta"]["fa_budget"], "scenarios": table, "goals": goal,
+              "fa_budget": data["meta"]["fa_budget"], "scenarios": table, "goals": goal, "table1_per_delay": delays,
               "training": training_costs(), "adaptive": stress, "adaptive_note": note}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "learned_detectors.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
-    text = markdown(table, goal, result["training"], stress, note, command)
+    text = markdown(table, goal, result["training"], stress, note, command, delays)
     (args.out / "learned_detectors.md").write_text(text)
     figure = plot(table, args.out / "learned_detectors.png", command)
     print(text)
