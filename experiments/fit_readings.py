@@ -34,6 +34,7 @@ from experiments.fit_score import (
     CONTINUOUS,
     GRID,
     SCORING_GRID,
+    TARGETS,
     Candidate,
     candidates,
     decode,
@@ -88,7 +89,8 @@ def _row(stage: str, candidate: Candidate, result: dict, columns: list[str], sco
     row = {"stage": stage, **{k: dict(candidate.fields).get(k, defaults[k]) for k in columns}, "runs": candidate.runs,
            "status": result["status"], "error": result["error"]}
     if result["status"] != "ok":
-        return {**row, **dict.fromkeys(SCORING_GRID), "score": None, "worst": None}
+        return {**row, **dict.fromkeys(SCORING_GRID), "score": None,
+                **{f"score_{target}": None for target in TARGETS}, "worst": None}
     fit = next(s for s in result["scores"] if scoring is None or s["conventions"] == scoring)
     worst = fit["worst"]
     where = worst.get("delay_s", worst.get("p1", ""))

@@ -54,6 +54,8 @@ FIGURE_RUNS = 50
 FIG6_ONSET = 2000
 #: Resamples of the bootstrap error of the 99th percentile.
 BOOTSTRAP = 400
+#: The targets of the score (the ``target`` of its terms).
+TARGETS = ("table1", "figs3-4", "sec6b", "fig6")
 
 
 def stated_precision(value: float, figures: int) -> float:

@@ -160,3 +160,17 @@ def test_optimiser_starts_from_a_named_reading_or_the_grid_best():
     assert fields["controller_measurement"] == "delayed" and fields["delayed_modes"] == "sticky"
     assert "p1_meaning" not in fields  # only the points where the reading differs from the literal one
     assert scoring == {"add_convention": "def2", "pfa_convention": "episode"} and base.runs == 100
+
+
+def test_report_rows_of_failed_and_scored_candidates_have_the_same_columns():
+    from experiments.fit_readings import _row
+    from experiments.fit_score import Candidate
+
+    scored = {"status": "ok", "error": None, "scores": [
+        {"conventions": {"add_convention": "def2", "pfa_convention": "episode"}, "score": 1.0,
+         "by_target": {"table1": 1.0, "figs3-4": 0.0, "sec6b": 2.0, "fig6": 0.0},
+         "worst": {"target": "sec6b", "cell": "q99"}}]}
+    failed = {"status": "failed", "error": "ValueError: x"}
+    good, bad = (_row("grid", Candidate((), 5, 0), r, ["controller_gain"]) for r in (scored, failed))
+    assert list(good) == list(bad)  # one CSV, whichever row comes first
+    assert good["worst"] == "sec6b q99" and bad["score"] is None and bad["error"] == "ValueError: x"
