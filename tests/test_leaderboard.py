@@ -1,6 +1,7 @@
 """Leaderboard: failures stay local, the cache resumes and is verified, calibration meets its budget,
 pool == Dask, and the command survives misbehaving detectors end to end."""
 
+import functools
 import json
 import os
 import signal
@@ -327,7 +328,9 @@ def test_ctrl_c_stops_quickly_and_the_rerun_resumes(tmp_path):
     args = [sys.executable, "-m", "experiments.leaderboard", "--no-progress", "--runs", "40", "--calibration-runs",
             "40", "--chunk-runs", "10", "--family", "paper", "--scenario", "table1", "--out", str(tmp_path),
             "--detector", "cusum", "--detector", f"{PLUGINS}:Sleeps"]
-    process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               # a shell's background job ignores SIGINT, and its children would inherit that
+                               preexec_fn=functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL))
     cache = tmp_path / "cache"
     deadline = time.monotonic() + 120
     while not (cache.exists() and len(list(cache.glob("*.json"))) >= 2) and time.monotonic() < deadline:

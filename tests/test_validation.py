@@ -4,6 +4,7 @@ provenance line, Ctrl-C, constructors that name the bad field, divergence and ov
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import inspect
 import os
@@ -163,7 +164,8 @@ def test_ctrl_c_in_a_running_command_exits_130_without_traceback(tmp_path):
     # the console script's entry point, mid-way through a Monte Carlo run (its progress bar has started)
     process = subprocess.Popen(
         [sys.executable, "-m", "experiments.cli", "table1", "--runs", "20000", "--out", str(tmp_path)],
-        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+        preexec_fn=functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL))  # even if run from `cmd &`
     try:
         while process.stderr.read(1) not in ("%", ""):  # tqdm's bar ("  0%|"): main is running
             pass
