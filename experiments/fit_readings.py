@@ -33,6 +33,7 @@ from experiments.common import write_csv
 from experiments.fit_score import (
     CONTINUOUS,
     GRID,
+    LITERAL,
     SCORING_GRID,
     TARGETS,
     Candidate,
@@ -42,7 +43,7 @@ from experiments.fit_score import (
     run_candidate,
     score_under,
 )
-from experiments.readings import READINGS, SCORING_FIELDS, Reading
+from experiments.readings import READINGS, SCORING_FIELDS
 
 FAILED_SCORE = 1e12  # what the optimiser is told for a candidate that cannot run
 
@@ -77,15 +78,15 @@ def starting_point(name: str | None, best: Candidate, result: dict) -> tuple[Can
     conventions."""
     if name is None:
         return best, result["scores"][0]["conventions"]
-    reading, literal = READINGS[name], Reading()
-    fields = tuple(sorted((f, getattr(reading, f)) for f in vars(literal)
-                          if f not in SCORING_FIELDS and getattr(reading, f) != getattr(literal, f)))
+    reading = READINGS[name]
+    fields = tuple(sorted((f, getattr(reading, f)) for f in vars(LITERAL)
+                          if f not in SCORING_FIELDS and getattr(reading, f) != getattr(LITERAL, f)))
     return Candidate(fields, best.runs, best.seed), {f: getattr(reading, f) for f in SCORING_GRID}
 
 
 def _row(stage: str, candidate: Candidate, result: dict, columns: list[str], scoring: dict | None = None) -> dict:
     """One CSV row: the candidate's readings, its conventions (``scoring``, default its best) and scores."""
-    defaults = {name: getattr(Reading(), name) for name in columns}
+    defaults = {name: getattr(LITERAL, name) for name in columns}
     row = {"stage": stage, **{k: dict(candidate.fields).get(k, defaults[k]) for k in columns}, "runs": candidate.runs,
            "status": result["status"], "error": result["error"]}
     if result["status"] != "ok":
