@@ -8,7 +8,8 @@ intermittent, replay, beyond-N, the ramps the stress test's search finds stronge
 without attack; 3 of the 20 simulation groups with the cruise controller engaged at 10, 30 or 60 s), from
 training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
 ``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
-network (:mod:`detectors.neural`) learns the per-step probability that the attack has started (binary
+network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]`` and the lag differences
+``|y_t - y_{t-d}|``, d = 1 ... 20) learns the per-step probability that the attack has started (binary
 cross-entropy on ``t >= onset``). Deterministic for a seed (one torch thread, deterministic algorithms).
 Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
 training throughput.
@@ -19,6 +20,7 @@ Retrain the shipped model (``load_detector("neural")``) with
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,7 +40,14 @@ from delay_env import (
     paper,
     simulate,
 )
-from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
+from delay_env.arguments import (
+    command_parser,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    provenance,
+    run_command,
+)
 from delay_env.attacks import DelaySchedule
 from delay_env.plant import PAPER_SPEED, family_loop
 from delay_env.validation import integer, probability
@@ -58,6 +67,16 @@ VALIDATION_EPISODES = 256
 #: Steps of features the GRU reads per step (:func:`detectors.neural.stack_window`): the last 1.6 s, longer
 #: than Table I's delays, so that comparing ``y`` with the inputs of the delays in question is one linear map.
 WINDOW = 16
+#: Lag-difference features ``|y_t - y_{t-d}|``, d = 1 ... 20 (:func:`detectors.neural.lag_differences`): under a
+#: delay of d steps the d-th falls to the noise level; 20 steps cover Table I's delays and those beyond N.
+LAG_DIFFERENCES = 20
+
+
+def onset_weights(label: np.ndarray, weight: float, steps: int) -> np.ndarray:
+    """Per-step loss weights (n, T): ``weight`` on the first ``steps`` attacked steps of each run (where a
+    detector's speed is decided), 1 elsewhere."""
+    since_onset = np.cumsum(label, axis=1)  # 1 at the onset, 2 one step later, ...; 0 before
+    return np.where((label > 0) & (since_onset <= steps), weight, 1.0).astype(np.float32)
 
 
 def attack_schedules(n_steps: int, hold_out: Sequence[str] = ()) -> dict[str, DelaySchedule]:
@@ -109,7 +128,7 @@ class Data:
 
 
 def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
-                  closed_loop_share: float = 0.15, mean=None, std=None) -> Data:
+                  closed_loop_share: float = 0.15, lags: int = 0, mean=None, std=None) -> Data:
     """Simulate ``episodes`` runs split over ``seeds`` (one group each; the last groups with the cruise
     controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own)."""
     plant = cruise_control()
@@ -123,7 +142,7 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
         closing = None if group < len(seeds) - closed_groups else CLOSING_STEPS[group % len(CLOSING_STEPS)]
         controller, noise_after_channel = family_loop("realistic", closed_loop_from=closing)
         traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
-        features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED))
+        features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags))
         labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
     raw = np.concatenate(features)
     if mean is None:
@@ -132,19 +151,22 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
     return Data(standardised, np.concatenate(labels).astype(np.float32), mean, std)
 
 
-def build_network(n_features: int, hidden: int, window: int = 1):
-    """The torch network: the GRU over each step's stacked window of ``n_features`` features, and a linear
-    head giving the logit."""
+def build_network(n_features: int, hidden: int, window: int = 1, windowed: int | None = None):
+    """The torch network: the GRU over each step's input (the first ``windowed`` of the ``n_features``
+    features over the window, then the others: :func:`detectors.neural.gru_inputs`), and a linear head giving
+    the logit."""
+    windowed = n_features if windowed is None else windowed
     import torch
 
     class Network(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.gru = torch.nn.GRU(n_features * window, hidden, batch_first=True)
+            self.gru = torch.nn.GRU(windowed * window + n_features - windowed, hidden, batch_first=True)
             self.head = torch.nn.Linear(hidden, 1)
 
         def forward(self, x):
-            return self.head(self.gru(torch_window(x, window))[0])[..., 0]
+            inputs = torch.cat([torch_window(x[..., :windowed], window), x[..., windowed:]], dim=-1)
+            return self.head(self.gru(inputs)[0])[..., 0]
 
     return Network()
 
@@ -172,7 +194,8 @@ def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel
 
 def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
-          window: int = WINDOW, command: str = "", progress: bool = True) -> GRUModel:
+          window: int = WINDOW, lags: int = LAG_DIFFERENCES, onset_weight: float = 1.0, onset_steps: int = 20,
+          command: str = "", progress: bool = True) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
     from tqdm import tqdm
@@ -183,12 +206,18 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     integer("hidden", hidden, minimum=1)
     integer("batch", batch, minimum=1)
     integer("window", window, minimum=1)
+    integer("lags", lags, minimum=0)
+    integer("onset_steps", onset_steps, minimum=1)
+    if not (math.isfinite(onset_weight) and onset_weight > 0):
+        raise ValueError(f"onset_weight must be a finite number > 0, got {onset_weight!r}")
     probability("closed_loop_share", closed_loop_share)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
     start = time.perf_counter()
-    data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share)
+    data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share,
+                         lags=lags)
     validation = simulate_data(seeds[20:], VALIDATION_EPISODES, n_steps, hold_out=hold_out, closed_loop_share=0.0,
-                               mean=data.mean, std=data.std)
+                               lags=lags, mean=data.mean, std=data.std)
+    windowed = data.features.shape[2] - lags  # the car: n_y = 1
     simulated = time.perf_counter() - start
 
     torch.manual_seed(seed)
@@ -196,10 +225,11 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the same parameters on every machine
     try:
-        network = build_network(data.features.shape[2], hidden, window)
+        network = build_network(data.features.shape[2], hidden, window, windowed)
         optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, iterations)
         x, label = torch.from_numpy(data.features), torch.from_numpy(data.label)
+        weight = torch.from_numpy(onset_weights(data.label, onset_weight, onset_steps))
         x_val, label_val = torch.from_numpy(validation.features), torch.from_numpy(validation.label)
         generator = torch.Generator().manual_seed(seed)
         loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
@@ -207,7 +237,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         bar = tqdm(range(iterations), desc="training", unit="it", disable=not progress)
         for it in bar:
             rows = torch.randint(0, x.shape[0], (batch,), generator=generator)
-            loss = loss_fn(network(x[rows]), label[rows])
+            loss = loss_fn(network(x[rows]), label[rows], weight=weight[rows])
             optimiser.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(network.parameters(), 1.0)
@@ -222,11 +252,13 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         torch.set_num_threads(threads)
     seconds = time.perf_counter() - start
     config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
-              "iterations": iterations, "hidden": hidden, "window": window, "batch": batch,
+              "iterations": iterations, "hidden": hidden, "window": window, "windowed_features": windowed,
+              "lag_differences": lags, "onset_weight": onset_weight, "onset_steps": onset_steps, "batch": batch,
               "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
               "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
-              "ref": PAPER_SPEED, "features": ["innovation", "y - ref", "u_prev"],
+              "ref": PAPER_SPEED,
+              "features": ["innovation", "y - ref", "u_prev", *(f"|y - y(t-{d})|" for d in range(1, lags + 1))],
               "simulation_seconds": round(simulated, 1), "training_seconds": round(seconds, 1),
               "loss_curve": curve, "torch": torch.__version__}
     return export(network, data.mean, data.std, config)
@@ -242,6 +274,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hidden", type=positive_int, default=64, help="GRU units")
     parser.add_argument("--batch", type=positive_int, default=64, help="runs per optimiser step")
     parser.add_argument("--window", type=positive_int, default=WINDOW, help="steps of features per GRU step")
+    parser.add_argument("--lag-differences", type=non_negative_int, default=LAG_DIFFERENCES,
+                        help="lag-difference features |y_t - y_{t-d}|, d = 1 ... D (0: none)")
+    parser.add_argument("--onset-weight", type=positive_float, default=1.0,
+                        help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
+    parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")
     parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,
                         help="attack family left out of training (repeatable), for generalisation tests")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -249,7 +286,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.steps < 60:
         parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
     model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
-                  hidden=args.hidden, batch=args.batch, window=args.window, hold_out=args.hold_out,
+                  hidden=args.hidden, batch=args.batch, window=args.window, lags=args.lag_differences,
+                  onset_weight=args.onset_weight, onset_steps=args.onset_steps,
+                  hold_out=args.hold_out,
                   command=provenance("agents.train_detector", argv), progress=not args.no_progress)
     path = model.save(args.out)
     c = model.config

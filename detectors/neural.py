@@ -1,11 +1,13 @@
 """A learned delay-attack detector: a small GRU on what every detector receives.
 
 The network reads, per step, the features ``f_t = [e_t, y_t - ref, u_{t-1}]`` (``e_t`` the nominal stationary
-Kalman innovation, as the chi-square and CUSUM baselines use it; ``u_{-1} = 0``), standardised with the
-training set's mean and standard deviation; per step the GRU reads the standardised features of the last
-``window`` steps (the model config's ``"window"``, default 1; :func:`stack_window`, zeros before the first
-step), so that comparing ``y_t`` with the inputs of the delays in question is one linear map, and returns
-the logit of "the attack has started". The statistic
+Kalman innovation, as the chi-square and CUSUM baselines use it; ``u_{-1} = 0``) and, if the model config's
+``"lag_differences"`` D is > 0, the lag differences ``|y_t - y_{t-d}|``, d = 1 ... D
+(:func:`lag_differences`), all standardised with the training set's mean and standard deviation. Per step
+the GRU reads the standardised ``f`` of the last ``window`` steps (the config's ``"window"``, default 1;
+:func:`stack_window`, zeros before the first step), so that comparing ``y_t`` with the inputs of the delays
+in question is one linear map, then the current lag differences (:func:`gru_inputs`), and returns the logit
+of "the attack has started". The statistic
 is that probability, ``sigmoid(logit)``; the alarm fires when it reaches the threshold (``alarm_on_low`` is
 False), so the detector is calibrated like any other.
 
@@ -14,10 +16,11 @@ Training (torch) is ``python -m agents.train_detector``; inference needs no torc
 :meth:`update` and batched :meth:`run` give the same numbers, and a run's numbers do not depend on the
 other runs of the batch.
 
-Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H, window F), ``weight_hh``
+Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H, window Fw + F - Fw), ``weight_hh``
 (3H, H), ``bias_ih``, ``bias_hh``, gates ordered reset, update, new), the head ``head_weight`` (H,),
 ``head_bias`` (), the standardisation of the F features per step ``feature_mean``, ``feature_std`` (F,), and
-``config``, a JSON string (window, training command, seeds, attack families, cost). The shipped model is
+``config``, a JSON string (window, ``windowed_features`` (the first features, those the window stacks;
+default all), ``lag_differences``, training command, seeds, attack families, cost). The shipped model is
 :data:`SHIPPED_MODEL`.
 """
 
@@ -71,12 +74,26 @@ class GRUModel:
         """Steps of standardised features the GRU reads per step (config ``"window"``, default 1)."""
         return self.config.get("window", 1)
 
+    @property
+    def windowed(self) -> int:
+        """The first features, those the window stacks (config ``"windowed_features"``, default all); the
+        others (the lag differences) are read at the current step only."""
+        return self.config.get("windowed_features", self.n_features)
+
+    @property
+    def lag_differences(self) -> int:
+        """``D`` of the lag-difference features ``|y_t - y_{t-d}|``, d = 1 ... D (config, default 0: none)."""
+        return self.config.get("lag_differences", 0)
+
     def __post_init__(self) -> None:
-        window = self.config.get("window", 1)
-        if not isinstance(window, int) or isinstance(window, bool) or window < 1:
-            raise ValueError(f"model config window must be an integer >= 1, got {window!r}")
-        hidden, features = self.weight_hh.shape[1], self.feature_mean.shape[0] if self.feature_mean.ndim == 1 else -1
-        expected = {"weight_ih": (3 * hidden, features * window), "weight_hh": (3 * hidden, hidden),
+        features = self.feature_mean.shape[0] if self.feature_mean.ndim == 1 else -1
+        window = _config_int(self.config, "window", 1, 1)
+        windowed = _config_int(self.config, "windowed_features", features, 1)
+        _config_int(self.config, "lag_differences", 0, 0)
+        if windowed > features:
+            raise ValueError(f"model config windowed_features must be <= {features} features, got {windowed}")
+        hidden, inputs = self.weight_hh.shape[1], windowed * window + features - windowed
+        expected = {"weight_ih": (3 * hidden, inputs), "weight_hh": (3 * hidden, hidden),
                     "bias_ih": (3 * hidden,),
                     "bias_hh": (3 * hidden,), "head_weight": (hidden,), "head_bias": (),
                     "feature_mean": (features,), "feature_std": (features,)}
@@ -120,8 +137,16 @@ class GRUModel:
         return cls(**arrays, config=config)
 
 
+def _config_int(config: dict, name: str, default: int, minimum: int) -> int:
+    value = config.get(name, default)
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"model config {name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
 def gru_step(model: GRUModel, h: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One GRU step (torch's equations) on standardised features (n, F): returns ``(h', logit)``."""
+    """One GRU step (torch's equations) on the step's input (n, window Fw + F - Fw; :func:`gru_inputs`):
+    returns ``(h', logit)``."""
     n_hidden = model.hidden
     # einsum, not BLAS: a run's numbers must not depend on how many runs share the batch
     gi = np.einsum("bi,ji->bj", features, model.weight_ih) + model.bias_ih
@@ -137,9 +162,9 @@ class NeuralDelayDetector(_PlantDetector):
     """GRU delay-attack detector trained on simulated attacks (``python -m agents.train_detector``).
 
     Statistic: the network's probability that the attack has started, in (0, 1); alarm when it is
-    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` over the model's window (module
-    docstring); the model must have been trained for a plant with the same dimensions (``2 n_y + n_u``
-    features per step).
+    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` over the model's window and the lag
+    differences ``|y_t - y_{t-d}|`` (module docstring); the model must have been trained for this plant
+    (``2 n_y + n_u`` windowed features and ``n_y`` per lag difference).
 
     Parameters
     ----------
@@ -159,10 +184,12 @@ class NeuralDelayDetector(_PlantDetector):
         plant = self._set_plant(cruise_control() if plant is None else plant)
         self.model_path = Path(SHIPPED_MODEL if model is None else model)
         self.model = GRUModel.load(self.model_path)
-        expected = 2 * plant.n_y + plant.n_u
-        if self.model.n_features != expected:
-            raise ValueError(f"model {str(self.model_path)!r} takes {self.model.n_features} features, the plant "
-                             f"gives {expected} (2 n_y + n_u)")
+        base = 2 * plant.n_y + plant.n_u
+        expected = base + self.model.lag_differences * plant.n_y
+        if (self.model.n_features, self.model.windowed) != (expected, base):
+            raise ValueError(f"model {str(self.model_path)!r} takes {self.model.n_features} features "
+                             f"({self.model.windowed} windowed), the plant gives {expected} ({base}): 2 n_y + n_u "
+                             "windowed, then n_y per lag difference")
         check_training_plant(self.model.config, plant, self.model_path)
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
@@ -176,31 +203,41 @@ class NeuralDelayDetector(_PlantDetector):
                                 m.bias_ih, m.bias_hh, m.head_weight, float(m.head_bias))
 
     def _allocate(self, n_runs):
+        m = self.model
         self._filter.reset(n_runs)
-        self._h = np.zeros((n_runs, self.model.hidden))
-        self._recent = np.zeros((n_runs, self.model.window * self.model.n_features))
+        self._h = np.zeros((n_runs, m.hidden))
+        self._recent = np.zeros((n_runs, m.window - 1, m.windowed))  # standardised windowed features, oldest first
+        self._y_recent = np.zeros((n_runs, m.lag_differences, self.plant.n_y))  # y of the last D steps, newest first
 
     def _restart(self, runs, x0):
         self._filter.reset_runs(runs, x0)
         self._h[runs] = 0.0
-        self._recent[runs] = 0.0
+        self._recent[runs] = 0.0  # self._y_recent is refilled at the run's first step
 
     def _standardised(self, features: np.ndarray) -> np.ndarray:
         return (features - self.model.feature_mean) / self.model.feature_std
 
     def _update(self, u, y, t):
-        step = self._standardised(_step_features(self._filter, u, y, t, self.ref))
-        n = self.model.n_features
-        self._recent = np.concatenate([step, self._recent[:, :-n]], axis=1)  # newest first
-        features = self._recent
+        m = self.model
+        raw = _step_features(self._filter, u, y, t, self.ref)
+        if m.lag_differences:
+            self._y_recent[t == 0] = y[t == 0][:, None]  # y_{t-d} = y_0 before the first step
+            differences = np.abs(y[:, None] - self._y_recent).reshape(y.shape[0], -1)
+            self._y_recent = np.concatenate([y[:, None], self._y_recent[:, :-1]], axis=1)
+            raw = np.concatenate([raw, differences], axis=1)
+        step = self._standardised(raw)
+        history = np.concatenate([self._recent, step[:, None, :m.windowed]], axis=1)  # the window, oldest first
+        self._recent = history[:, 1:]
         if self.gru_backend == "numpy":
-            self._h, logit = gru_step(self.model, self._h, features)
+            inputs = np.concatenate([history[:, ::-1].reshape(y.shape[0], -1), step[:, m.windowed:]], axis=1)
+            self._h, logit = gru_step(m, self._h, inputs)
             return expit(logit)
-        return self._compiled(features[:, None, :])[:, 0]
+        return self._compiled(history, step[:, None, m.windowed:])[:, 0]
 
-    def _compiled(self, features: np.ndarray) -> np.ndarray:
-        probability = np.empty(features.shape[:2])
-        gru_steps(self._h, np.ascontiguousarray(features), *self._kernel_weights, probability)
+    def _compiled(self, lagged: np.ndarray, current: np.ndarray) -> np.ndarray:
+        probability = np.empty(current.shape[:2])
+        gru_steps(self._h, np.ascontiguousarray(lagged), np.ascontiguousarray(current), *self._kernel_weights,
+                  probability)
         return probability
 
     def run(self, u, y, x0=None) -> DetectionResult:
@@ -208,12 +245,16 @@ class NeuralDelayDetector(_PlantDetector):
         streaming :meth:`update`."""
         if self.gru_backend == "numpy":
             return super().run(u, y, x0)
+        m = self.model
         u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
         self.reset(y.shape[0], x0)
-        features = stack_window(self._standardised(_features_over(self._filter, u, y, self.ref)), self.model.window)
-        self._recent = features[:, -1].copy()
+        features = self._standardised(_raw_features(self._filter, u, y, self.ref, m.lag_differences))
+        lagged = np.concatenate([self._recent, features[:, :, :m.windowed]], axis=1)
+        self._recent = lagged[:, lagged.shape[1] - (m.window - 1):].copy()
+        before = _y_before(y, m.lag_differences)
+        self._y_recent = before[:, before.shape[1] - m.lag_differences:][:, ::-1].copy()
         self._time = self._time + y.shape[1]
-        statistic = self._compiled(features)
+        statistic = self._compiled(lagged, features[:, :, m.windowed:])
         return DetectionResult(statistic, self.alarm_from(statistic))
 
     def __repr__(self) -> str:
@@ -228,6 +269,29 @@ def stack_window(features: np.ndarray, window: int) -> np.ndarray:
     for lag in range(min(window, n_steps)):
         stacked[:, lag:, lag * n_features:(lag + 1) * n_features] = features[:, :n_steps - lag]
     return stacked
+
+
+def gru_inputs(features: np.ndarray, window: int, windowed: int) -> np.ndarray:
+    """The GRU's input per step from standardised features (n, T, F): the first ``windowed`` features over
+    the window (:func:`stack_window`), then the others of the current step."""
+    return np.concatenate([stack_window(features[:, :, :windowed], window), features[:, :, windowed:]], axis=2)
+
+
+def _y_before(y: np.ndarray, lags: int) -> np.ndarray:
+    """``y`` (n, T, n_y) preceded by ``lags`` copies of ``y_0``."""
+    return np.concatenate([np.repeat(y[:, :1], lags, axis=1), y], axis=1)
+
+
+def lag_differences(y: np.ndarray, lags: int) -> np.ndarray:
+    """``|y_t - y_{t-d}|`` for d = 1 ... ``lags`` (``y_{t-d} = y_0`` before the first step):
+    (n, T, n_y) -> (n, T, n_y lags), d-major. Under a delay of d steps from the onset on, ``y_t`` repeats the
+    state of ``y_{t-d}`` (fresh noise), so the d-th difference falls to the noise level."""
+    n_runs, n_steps, n_y = y.shape
+    before = _y_before(y, lags)
+    differences = np.empty((n_runs, n_steps, n_y * lags))
+    for d in range(1, lags + 1):
+        differences[:, :, (d - 1) * n_y:d * n_y] = np.abs(y - before[:, lags - d:lags - d + n_steps])
+    return differences
 
 
 def check_training_plant(config: dict, plant: LinearPlant, model_path: Path) -> None:
@@ -259,11 +323,19 @@ def _features_over(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray
     return features
 
 
-def detector_features(plant: LinearPlant, u: np.ndarray, y: np.ndarray, ref: float = PAPER_SPEED) -> np.ndarray:
-    """The raw (unstandardised) features of runs ``u``, ``y`` (n_runs, T[, dim]): (n_runs, T, 2 n_y + n_u),
+def _raw_features(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray, ref: float, lags: int) -> np.ndarray:
+    """:func:`_features_over`, then the ``lags`` lag differences."""
+    features = _features_over(innovations, u, y, ref)
+    return np.concatenate([features, lag_differences(y, lags)], axis=2) if lags else features
+
+
+def detector_features(plant: LinearPlant, u: np.ndarray, y: np.ndarray, ref: float = PAPER_SPEED,
+                      lags: int = 0) -> np.ndarray:
+    """The raw (unstandardised) features of runs ``u``, ``y`` (n_runs, T[, dim]): (n_runs, T, 2 n_y + n_u
+    + lags n_y), ``[e_t, y_t - ref, u_{t-1}]`` and the ``lags`` lag differences (:func:`lag_differences`),
     exactly those :class:`NeuralDelayDetector` computes step by step (used for training)."""
     u, y = as_batch(u, y, n_u=plant.n_u, n_y=plant.n_y)
     innovations = NominalInnovations(plant)
     innovations.reset(y.shape[0])
     innovations.reset_runs(np.arange(y.shape[0]), None)
-    return _features_over(innovations, u, y, ref)
+    return _raw_features(innovations, u, y, ref, lags)

@@ -20,25 +20,40 @@ def _sigmoid(x):
 
 
 @numba.njit(cache=True)
-def gru_steps(h, features, weight_ih_t, weight_hh_t, bias_ih, bias_hh, head_weight, head_bias, probability):
-    """Advance every run over ``features`` (n_runs, T, F) from its hidden state ``h`` (n_runs, H), in place;
-    write ``sigmoid(logit)`` to ``probability`` (n_runs, T). Weights transposed: (F, 3H) and (H, 3H)."""
-    n_runs, n_steps, n_features = features.shape
+def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, head_weight, head_bias, probability):
+    """Advance every run over T steps from its hidden state ``h`` (n_runs, H), in place; write
+    ``sigmoid(logit)`` to ``probability`` (n_runs, T).
+
+    The input of step t is the window of ``lagged`` (n_runs, T + window - 1, Fw) ending at step t, newest
+    first, then ``current[:, t]`` (n_runs, T, Fc): :func:`detectors.neural.gru_inputs`' order, read in place
+    instead of stacked. Weights transposed: (window Fw + Fc, 3H) and (H, 3H)."""
+    n_runs, n_steps, n_current = current.shape
+    n_windowed = lagged.shape[2]
+    window = lagged.shape[1] - n_steps + 1
     n_hidden = h.shape[1]
-    gi = np.empty(3 * n_hidden)
-    gh = np.empty(3 * n_hidden)
+    n_gates = 3 * n_hidden
+    gi = np.empty(n_gates)
+    gh = np.empty(n_gates)
     for r in range(n_runs):
         for t in range(n_steps):
             gi[:] = bias_ih
-            for k in range(n_features):
-                xk = features[r, t, k]
-                for j in range(3 * n_hidden):
-                    gi[j] += weight_ih_t[k, j] * xk
+            for lag in range(window):
+                for f in range(n_windowed):
+                    xk = lagged[r, t + window - 1 - lag, f]
+                    w = weight_ih_t[lag * n_windowed + f]
+                    for j in range(n_gates):
+                        gi[j] += w[j] * xk
+            for f in range(n_current):
+                xk = current[r, t, f]
+                w = weight_ih_t[window * n_windowed + f]
+                for j in range(n_gates):
+                    gi[j] += w[j] * xk
             gh[:] = bias_hh
             for k in range(n_hidden):
                 hk = h[r, k]
-                for j in range(3 * n_hidden):
-                    gh[j] += weight_hh_t[k, j] * hk
+                w = weight_hh_t[k]
+                for j in range(n_gates):
+                    gh[j] += w[j] * hk
             logit = head_bias
             for j in range(n_hidden):
                 reset = _sigmoid(gi[j] + gh[j])

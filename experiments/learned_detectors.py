@@ -137,9 +137,10 @@ def goals(table: dict) -> dict:
 PER_DELAY_BOUND_RUNS = 400
 
 
-def per_delay(data: dict, runs: int) -> list[dict]:
-    """Table I's scenario split by delay: the shipped neural detector's calibrated ADD (the board's runs and
-    threshold) beside the information bound of each delay (its own :data:`PER_DELAY_BOUND_RUNS` runs)."""
+def per_delay(data: dict, runs: int, detector: str = "neural") -> list[dict]:
+    """Table I's scenario split by delay: the calibrated ADD of ``detector`` (default the shipped neural
+    detector; the board's runs and threshold) beside the information bound of each delay (its own
+    :data:`PER_DELAY_BOUND_RUNS` runs)."""
     from delay_env import simulate
     from detectors.metrics import mean_se
     from detectors.registry import load_detector
@@ -147,7 +148,7 @@ def per_delay(data: dict, runs: int) -> list[dict]:
     from experiments.board.suite import family_suite
 
     scenario = next(s for s in family_suite("realistic") if s.name == "table1")
-    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == "neural" and r["scenario"] == "table1"
+    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == detector and r["scenario"] == "table1"
                      and r["family"] == "realistic" and r["variant"] == "calibrated")
     plant, controller, noise_after_channel = scenario.loop()
 
@@ -158,7 +159,7 @@ def per_delay(data: dict, runs: int) -> list[dict]:
         return traj, delay
 
     traj, delay = runs_of(runs, scenario.seed)  # the board's runs (Scenario.simulate)
-    alarm = load_detector("neural", plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
+    alarm = load_detector(detector, plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
     first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
     add = np.maximum(first - traj.onset, 0) * plant.dt  # Def. 2: a false alarm counts 0, no alarm the horizon
     bound_traj, bound_delay = runs_of(PER_DELAY_BOUND_RUNS, scenario.seed + BOUND_SEED_OFFSET)

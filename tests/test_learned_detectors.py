@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from agents.train_detector import TRAIN_SEED, torch_window, train, training_seeds
+from agents.train_detector import TRAIN_SEED, build_network, torch_window, train, training_seeds
 from delay_env import StepDelay, cruise_control, simulate
 from delay_env.plant import LinearPlant, family_loop
 from detectors.neural import (
@@ -16,6 +16,8 @@ from detectors.neural import (
     GRUModel,
     NeuralDelayDetector,
     detector_features,
+    gru_inputs,
+    lag_differences,
     stack_window,
 )
 from detectors.registry import load_detector
@@ -31,14 +33,26 @@ def _runs(n_runs=9, n_steps=150, seed=3):
     return traj.u[..., 0], traj.y[..., 0]
 
 
-def _random_model(path, hidden=5, seed=0, window=1):
+def _random_model(path, hidden=5, seed=0, window=1, lags=0):
     rng = np.random.default_rng(seed)
-    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window)) / np.sqrt(window),
+    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window + lags)) / np.sqrt(window + lags),
               "weight_hh": rng.normal(size=(3 * hidden, hidden)),
               "bias_ih": rng.normal(size=3 * hidden), "bias_hh": rng.normal(size=3 * hidden),
               "head_weight": rng.normal(size=hidden), "head_bias": np.asarray(0.3),
-              "feature_mean": np.array([0.0, -3.0, 0.5]), "feature_std": np.array([1.0, 3.0, 0.4])}
-    return GRUModel(**arrays, config={"ref": 60.0, **({"window": window} if window > 1 else {})}).save(path)
+              "feature_mean": np.array([0.0, -3.0, 0.5, *[0.2] * lags]),
+              "feature_std": np.array([1.0, 3.0, 0.4, *[0.3] * lags])}
+    config = {"ref": 60.0, **({"window": window} if window > 1 else {}),
+              **({"lag_differences": lags, "windowed_features": 3} if lags else {})}
+    return GRUModel(**arrays, config=config).save(path)
+
+
+def test_lag_differences_by_hand():
+    y = np.array([[[1.0], [4.0], [2.0], [7.0]]])
+    expected = np.array([[0, 0], [3, 3], [2, 1], [5, 3]], dtype=float)  # |y_t - y_{t-1}|, |y_t - y_{t-2}|
+    np.testing.assert_array_equal(lag_differences(y, 2)[0], expected)  # y_{t-d} = y_0 before the first step
+    assert lag_differences(y, 0).shape == (1, 4, 0)
+    two = np.concatenate([y, 10 * y], axis=2)  # n_y = 2: d-major
+    np.testing.assert_array_equal(lag_differences(two, 2)[0, 3], [5, 50, 3, 30])
 
 
 def test_window_stacking_in_torch_equals_numpy():
@@ -49,30 +63,39 @@ def test_window_stacking_in_torch_equals_numpy():
         assert np.array_equal(torch_window(torch.from_numpy(x), window).numpy(), stacked)
     assert np.array_equal(stack_window(x, 3)[:, 5, 3:6], x[:, 4])  # lag 1 follows lag 0
     assert not stack_window(x, 3)[:, 0, 3:].any()  # zeros before the first step
+    features = np.random.default_rng(1).normal(size=(2, 30, 5)).astype(np.float32)
+    network = build_network(5, 4, window=3, windowed=3)
+    inputs = gru_inputs(features, 3, 3)
+    assert inputs.shape == (2, 30, 11) and np.array_equal(inputs[..., 9:], features[..., 3:])
+    gru, head = network.gru, network.head
+    with torch.no_grad():  # the network's forward pass reads exactly gru_inputs
+        expected = head(gru(torch.from_numpy(inputs))[0])[..., 0]
+        assert torch.equal(network(torch.from_numpy(features)), expected)
 
 
-@pytest.mark.parametrize("window", [1, 4])
-def test_numpy_gru_equals_torch_gru(tmp_path, window):
+@pytest.mark.parametrize(("window", "lags"), [(1, 0), (4, 0), (4, 3)])
+def test_numpy_gru_equals_torch_gru(tmp_path, window, lags):
     """The detector's numpy inference against torch's own GRU (float64) on the same features."""
-    path = _random_model(tmp_path / "m.npz", window=window)
+    path = _random_model(tmp_path / "m.npz", window=window, lags=lags)
     model = GRUModel.load(path)
-    assert model.window == window
+    assert (model.window, model.lag_differences) == (window, lags)
     u, y = _runs()
     statistic = NeuralDelayDetector(model=path).run(u, y).statistic
-    gru = torch.nn.GRU(3 * window, model.hidden, batch_first=True).double()
+    gru = torch.nn.GRU(3 * window + lags, model.hidden, batch_first=True).double()
     with torch.no_grad():
         for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
             getattr(gru, f"{name}_l0").copy_(torch.from_numpy(getattr(model, name)))
-        x = (detector_features(cruise_control(), u, y, 60.0) - model.feature_mean) / model.feature_std
-        hidden = gru(torch_window(torch.from_numpy(x), window))[0].numpy()
+        x = (detector_features(cruise_control(), u, y, 60.0, lags) - model.feature_mean) / model.feature_std
+        x = torch.from_numpy(x)
+        hidden = gru(torch.cat([torch_window(x[..., :3], window), x[..., 3:]], dim=-1))[0].numpy()
     expected = 1.0 / (1.0 + np.exp(-(hidden @ model.head_weight + model.head_bias)))
     np.testing.assert_allclose(statistic, expected, rtol=0, atol=1e-12)
     assert statistic.std() > 0.01  # not a constant: the comparison can fail
 
 
-@pytest.mark.parametrize("window", [1, 4])
-def test_compiled_gru_equals_the_numpy_reference(tmp_path, window):
-    path = _random_model(tmp_path / "m.npz", hidden=7, window=window)
+@pytest.mark.parametrize(("window", "lags"), [(1, 0), (4, 0), (4, 3)])
+def test_compiled_gru_equals_the_numpy_reference(tmp_path, window, lags):
+    path = _random_model(tmp_path / "m.npz", hidden=7, window=window, lags=lags)
     u, y = _runs()
     compiled = NeuralDelayDetector(model=path).run(u, y).statistic
     reference = NeuralDelayDetector(model=path, backend="numpy").run(u, y).statistic
@@ -81,22 +104,27 @@ def test_compiled_gru_equals_the_numpy_reference(tmp_path, window):
         NeuralDelayDetector(model=path, backend="cuda")
 
 
-@pytest.mark.parametrize(("backend", "window"), [("numba", 1), ("numpy", 1), ("numba", 4), ("numpy", 4)])
-def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend, window):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=window), threshold=0.7,
-                                   backend=backend)
+@pytest.mark.parametrize(("backend", "window", "lags"),
+                         [("numba", 1, 0), ("numpy", 1, 0), ("numba", 4, 0), ("numpy", 4, 0), ("numba", 4, 3),
+                          ("numpy", 4, 3)])
+def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend, window, lags):
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=window, lags=lags),
+                                   threshold=0.7, backend=backend)
     u, y = _runs()
     batch = detector.run(u, y)
     detector.reset(u.shape[0])
     stream = np.stack([detector.update(u[:, t - 1] if t else None, y[:, t])[0] for t in range(y.shape[1])], axis=1)
     assert np.array_equal(stream, batch.statistic)
+    detector.run(u[:, :100], y[:, :100])  # streaming goes on where a batch run stopped
+    rest = np.stack([detector.update(u[:, t - 1], y[:, t])[0] for t in range(100, y.shape[1])], axis=1)
+    assert np.array_equal(rest, batch.statistic[:, 100:])
     assert np.array_equal(batch.alarm, batch.statistic >= 0.7)
     for rows in (slice(0, 1), slice(2, 3), slice(4, 9)):
         assert np.array_equal(detector.run(u[rows], y[rows]).statistic, batch.statistic[rows])
 
 
 def test_reset_runs_restarts_only_the_selected_runs(tmp_path):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=4))
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=4, lags=3))
     u, y = _runs(n_runs=4)
     fresh = detector.run(u, y).statistic
     detector.reset(4)
@@ -115,6 +143,8 @@ def test_training_is_deterministic_for_a_seed():
         assert np.array_equal(getattr(first, name), getattr(again, name)), name
     assert not np.array_equal(first.weight_hh, other.weight_hh)
     assert first.config["data_seeds"] == training_seeds(1, 21)
+    assert (first.lag_differences, first.windowed, first.window) == (20, 3, 16)  # the shipped recipe
+    assert len(first.config["features"]) == first.n_features == 23
 
 
 def test_training_seeds_never_meet_the_board_or_the_stress_test():
@@ -154,14 +184,21 @@ def test_bad_models_and_plants_are_refused(tmp_path):
     with pytest.raises(ValueError, match="cannot read model file"):
         NeuralDelayDetector(model=tmp_path / "broken.npz")
     plant = LinearPlant(A=np.eye(2), B=np.eye(2), C=np.eye(2), Q=np.eye(2), R=np.eye(2))
-    with pytest.raises(ValueError, match="takes 3 features, the plant gives 6"):
+    with pytest.raises(ValueError, match=r"takes 3 features \(3 windowed\), the plant gives 6 \(6\)"):
         NeuralDelayDetector(plant=plant, model=_random_model(tmp_path / "m.npz"))
+    with pytest.raises(ValueError, match=r"takes 5 features \(3 windowed\), the plant gives 10 \(6\)"):
+        NeuralDelayDetector(plant=plant, model=_random_model(tmp_path / "m.npz", lags=2))
     for window in (0, 2.5):
         bad = GRUModel.load(_random_model(tmp_path / "m.npz"))
         with pytest.raises(ValueError, match=f"window must be an integer >= 1, got {window}"):
             GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config={"window": window})
     with pytest.raises(ValueError, match=r"weight_ih has shape \(15, 3\), expected \(15, 6\)"):
         GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config={"window": 2})
+    for config, message in [({"lag_differences": -1}, "lag_differences must be an integer >= 0, got -1"),
+                            ({"windowed_features": 4}, "windowed_features must be <= 3 features, got 4"),
+                            ({"windowed_features": "2"}, "windowed_features must be an integer >= 1, got '2'")]:
+        with pytest.raises(ValueError, match=message):
+            GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config=config)
     with pytest.raises(ValueError, match="threshold must lie in"):
         NeuralDelayDetector(model=_random_model(tmp_path / "m.npz"), threshold=1.5)
     # a learned detector knows only its training plant (the car): another plant of the same shape is refused
@@ -257,3 +294,17 @@ def test_rl_detector_training_is_deterministic_for_a_seed(sb3_model):
     first, second = model.policy.state_dict(), again.policy.state_dict()
     assert all(torch.equal(first[k], second[k]) for k in first)
     assert config["env_seeds"][0] == TRAIN_SEED + 500
+
+
+def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
+    from agents.select_detector import SCENARIOS, score, selection_suite
+
+    suite = selection_suite()
+    seeds = [s.seed for s in suite.values()]
+    check_disjoint(seeds)  # not the board's nor the stress test's ...
+    assert len(set(seeds)) == len(seeds) and max(seeds) < TRAIN_SEED  # ... nor any training seed's
+    result = score(_random_model(tmp_path / "m.npz", window=4, lags=3), runs=24, calibration_runs=20)
+    assert 0 < result["threshold"] <= 1 and list(result["scenarios"]) == list(SCENARIOS)
+    for name, (add, se) in result["scenarios"].items():
+        assert 0 <= add <= suite[name].n_steps * 0.1 and se >= 0
+    assert set(result["table1_per_delay"]) <= {round(0.1 * d, 1) for d in range(1, 13)}

@@ -1,0 +1,110 @@
+"""Compare trained neural detectors on selection seeds, before one is shipped or put on the board.
+
+    python -m agents.select_detector MODEL.npz [MODEL.npz ...] [--runs 500] [--calibration-runs 1000]
+
+Choosing among training recipes by their leaderboard numbers would tune the network to the board's own
+seeds. This command scores candidates on the board's realistic scenarios (the same schedules, horizons and
+loops) re-seeded from :data:`SELECTION_SEED` on, below every training seed and far from the board's and the
+stress test's (checked by ``experiments.learned_detectors.check_disjoint``): the threshold is set so that at
+most ``--fa-budget`` of the clean calibration runs raise a false alarm (empirical, no confidence bound: a
+proxy of the board's calibration), then each attacked scenario's ADD (Def. 2: a false alarm counts 0, no
+alarm the horizon) with its standard error, and Table I's ADD per delay. Prints a table per model and the
+run-steps per second of inference; ``--json PATH`` also writes the scores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from agents.train_detector import TRAIN_SEED
+from delay_env.arguments import command_parser, open_unit_float, positive_int, provenance, run_command
+
+#: First selection seed: scenario ``i`` of the suite is re-seeded with ``SELECTION_SEED + i``.
+SELECTION_SEED = TRAIN_SEED - 1000
+SCENARIOS = ("table1", "ramp", "random", "intermittent", "replay", "beyond-N")
+
+
+def selection_suite() -> dict:
+    """The realistic family's calibration scenario and open-loop attacked scenarios, re-seeded."""
+    from experiments.board.suite import CALIBRATION, family_suite
+
+    suite = {s.name: s for s in family_suite("realistic")}
+    names = (CALIBRATION, *SCENARIOS)
+    return {name: dataclasses.replace(suite[name], seed=SELECTION_SEED + i) for i, name in enumerate(names)}
+
+
+def _simulate(scenario, runs: int):
+    from delay_env import simulate
+
+    plant, controller, noise_after_channel = scenario.loop()
+    return simulate(plant, controller, scenario.schedule, runs, scenario.n_steps, scenario.seed, scenario.model().x0,
+                    noise_after_channel=noise_after_channel)  # = scenario.simulate(0, runs), with the delays
+
+
+def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000, fa_budget: float = 0.01) -> dict:
+    """One model's selection scores: threshold, ADD [s] and its SE per scenario, Table I's ADD per delay."""
+    from detectors.metrics import mean_se
+    from detectors.neural import NeuralDelayDetector
+
+    suite = selection_suite()
+    detector = NeuralDelayDetector(model=model)
+    dt = detector.plant.dt
+    start, steps = time.perf_counter(), 0
+    clean = _simulate(suite["calibration"], calibration_runs)
+    peaks = detector.run(clean.u, clean.y).statistic.max(axis=1)
+    steps += clean.y.size
+    threshold = float(np.nextafter(np.quantile(peaks, 1.0 - fa_budget, method="higher"), 1.0))
+    config = detector.model.config
+    result: dict = {"model": str(model), "training_command": config.get("command"),
+                    "validation_loss": config["loss_curve"][-1][2] if config.get("loss_curve") else None,
+                    "threshold": threshold, "scenarios": {}, "table1_per_delay": {}}
+    for name in SCENARIOS:
+        scenario = suite[name]
+        traj = _simulate(scenario, runs)
+        steps += traj.y.size
+        alarm = detector.run(traj.u, traj.y).statistic >= threshold
+        first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
+        add = np.maximum(first - traj.onset, 0) * dt
+        result["scenarios"][name] = mean_se(add)
+        if name == "table1":
+            delay = traj.delay[np.arange(runs), np.minimum(traj.onset, scenario.n_steps - 1)]
+            result["table1_per_delay"] = {round(float(d) * dt, 1): mean_se(add[delay == d])[0]
+                                          for d in np.unique(delay)}
+    result["run_steps_per_s"] = steps / (time.perf_counter() - start)
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = command_parser(__doc__, prog="python -m agents.select_detector")
+    parser.add_argument("models", nargs="+", type=Path, help="model files (.npz)")
+    parser.add_argument("--runs", type=positive_int, default=500, help="runs per attacked scenario")
+    parser.add_argument("--calibration-runs", type=positive_int, default=1000, help="clean runs for the threshold")
+    parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm budget per run")
+    parser.add_argument("--json", type=Path, default=None, help="also write the scores to this JSON file")
+    args = parser.parse_args(argv)
+    from experiments.learned_detectors import check_disjoint
+
+    check_disjoint([s.seed for s in selection_suite().values()])
+    results = []
+    for model in args.models:
+        r = score(model, runs=args.runs, calibration_runs=args.calibration_runs, fa_budget=args.fa_budget)
+        results.append(r)
+        cells = "  ".join(f"{name} {m:.2f}±{se:.2f}" for name, (m, se) in r["scenarios"].items())
+        delays = " ".join(f"{d}:{m:.2f}" for d, m in r["table1_per_delay"].items())
+        print(f"{model}: threshold {r['threshold']:.4f}; ADD [s] {cells}\n  table1 per delay [s] {delays}\n"
+              f"  {r['run_steps_per_s']:,.0f} run-steps/s")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        command = provenance("agents.select_detector", argv)
+        args.json.write_text(json.dumps({"command": command, "results": results}, indent=1))
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    run_command(main)
