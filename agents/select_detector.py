@@ -8,7 +8,8 @@ loops) re-seeded from :data:`SELECTION_SEED` on, below every training seed and f
 stress test's (checked by ``experiments.learned_detectors.check_disjoint``): the threshold is set so that at
 most ``--fa-budget`` of the clean calibration runs raise a false alarm (empirical, no confidence bound: a
 proxy of the board's calibration), then each attacked scenario's ADD (Def. 2: a false alarm counts 0, no
-alarm the horizon) with its standard error, and Table I's ADD per delay. Prints a table per model and the
+alarm the horizon) with its standard error, its difference from the first model's on the same runs (paired
+standard error), and Table I's ADD per delay. Prints a table per model and the
 run-steps per second of inference; ``--json PATH`` also writes the scores.
 """
 
@@ -28,6 +29,10 @@ from delay_env.arguments import command_parser, open_unit_float, positive_int, p
 #: First selection seed: scenario ``i`` of the suite is re-seeded with ``SELECTION_SEED + i``.
 SELECTION_SEED = TRAIN_SEED - 1000
 SCENARIOS = ("table1", "ramp", "random", "intermittent", "replay", "beyond-N")
+#: Training options a model's config records, reported with its scores (a command line depends on the defaults
+#: of the day, the config does not).
+RECIPE_KEYS = ("episodes", "steps", "iterations", "hidden", "batch", "learning_rate", "window", "lag_differences",
+               "onset_weight", "onset_steps", "hold_out", "seed")
 
 
 def selection_suite() -> dict:
@@ -47,8 +52,10 @@ def _simulate(scenario, runs: int):
                     noise_after_channel=noise_after_channel)  # = scenario.simulate(0, runs), with the delays
 
 
-def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000, fa_budget: float = 0.01) -> dict:
-    """One model's selection scores: threshold, ADD [s] and its SE per scenario, Table I's ADD per delay."""
+def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
+          fa_budget: float = 0.01) -> tuple[dict, dict[str, np.ndarray]]:
+    """One model's selection scores (threshold, ADD [s] and its SE per scenario, Table I's ADD per delay) and
+    the ADD of every run per scenario (the same runs for every model: compare them pairwise)."""
     from detectors.metrics import mean_se
     from detectors.neural import NeuralDelayDetector
 
@@ -61,9 +68,11 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000, f
     steps += clean.y.size
     threshold = float(np.nextafter(np.quantile(peaks, 1.0 - fa_budget, method="higher"), 1.0))
     config = detector.model.config
-    result: dict = {"model": str(model), "training_command": config.get("command"),
+    recipe = {key: config[key] for key in RECIPE_KEYS if key in config}
+    result: dict = {"model": str(model), "training_command": config.get("command"), "recipe": recipe,
                     "validation_loss": config["loss_curve"][-1][2] if config.get("loss_curve") else None,
                     "threshold": threshold, "scenarios": {}, "table1_per_delay": {}}
+    adds = {}
     for name in SCENARIOS:
         scenario = suite[name]
         traj = _simulate(scenario, runs)
@@ -72,12 +81,13 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000, f
         first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
         add = np.maximum(first - traj.onset, 0) * dt
         result["scenarios"][name] = mean_se(add)
+        adds[name] = add
         if name == "table1":
             delay = traj.delay[np.arange(runs), np.minimum(traj.onset, scenario.n_steps - 1)]
             result["table1_per_delay"] = {round(float(d) * dt, 1): mean_se(add[delay == d])[0]
                                           for d in np.unique(delay)}
     result["run_steps_per_s"] = steps / (time.perf_counter() - start)
-    return result
+    return result, adds
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -88,17 +98,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm budget per run")
     parser.add_argument("--json", type=Path, default=None, help="also write the scores to this JSON file")
     args = parser.parse_args(argv)
+    from detectors.metrics import mean_se
     from experiments.learned_detectors import check_disjoint
 
     check_disjoint([s.seed for s in selection_suite().values()])
-    results = []
+    results, first = [], None
     for model in args.models:
-        r = score(model, runs=args.runs, calibration_runs=args.calibration_runs, fa_budget=args.fa_budget)
+        r, adds = score(model, runs=args.runs, calibration_runs=args.calibration_runs, fa_budget=args.fa_budget)
+        first = adds if first is None else first
+        r["minus_first"] = {name: mean_se(adds[name] - first[name]) for name in SCENARIOS}
         results.append(r)
         cells = "  ".join(f"{name} {m:.2f}±{se:.2f}" for name, (m, se) in r["scenarios"].items())
+        paired = "  ".join(f"{name} {m:+.2f}±{se:.2f}" for name, (m, se) in r["minus_first"].items())
         delays = " ".join(f"{d}:{m:.2f}" for d, m in r["table1_per_delay"].items())
-        print(f"{model}: threshold {r['threshold']:.4f}; ADD [s] {cells}\n  table1 per delay [s] {delays}\n"
-              f"  {r['run_steps_per_s']:,.0f} run-steps/s")
+        print(f"{model}: threshold {r['threshold']:.4f}; ADD [s] {cells}\n  minus the first model (paired) {paired}"
+              f"\n  table1 per delay [s] {delays}\n  {r['run_steps_per_s']:,.0f} run-steps/s")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         command = provenance("agents.select_detector", argv)

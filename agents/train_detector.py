@@ -8,9 +8,12 @@ intermittent, replay, beyond-N, the ramps the stress test's search finds stronge
 without attack; 3 of the 20 simulation groups with the cruise controller engaged at 10, 30 or 60 s), from
 training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
 ``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
-network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]`` and the lag differences
-``|y_t - y_{t-d}|``, d = 1 ... 20) learns the per-step probability that the attack has started (binary
-cross-entropy on ``t >= onset``). Deterministic for a seed (one torch thread, deterministic algorithms).
+network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]``) learns the per-step
+probability that the attack has started (binary cross-entropy on ``t >= onset``). Two options were measured
+and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
+``|y_t - y_{t-d}|``, d = 1 ... D; ``--onset-weight W`` weights the loss of the first ``--onset-steps``
+attacked steps of each run by W. ``python -m agents.select_detector`` compares trained candidates on seeds
+of their own. Deterministic for a seed (one torch thread, deterministic algorithms).
 Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
 training throughput.
 
@@ -67,9 +70,6 @@ VALIDATION_EPISODES = 256
 #: Steps of features the GRU reads per step (:func:`detectors.neural.stack_window`): the last 1.6 s, longer
 #: than Table I's delays, so that comparing ``y`` with the inputs of the delays in question is one linear map.
 WINDOW = 16
-#: Lag-difference features ``|y_t - y_{t-d}|``, d = 1 ... 20 (:func:`detectors.neural.lag_differences`): under a
-#: delay of d steps the d-th falls to the noise level; 20 steps cover Table I's delays and those beyond N.
-LAG_DIFFERENCES = 20
 
 
 def onset_weights(label: np.ndarray, weight: float, steps: int) -> np.ndarray:
@@ -194,7 +194,7 @@ def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel
 
 def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
-          window: int = WINDOW, lags: int = LAG_DIFFERENCES, onset_weight: float = 1.0, onset_steps: int = 20,
+          window: int = WINDOW, lags: int = 0, onset_weight: float = 1.0, onset_steps: int = 20,
           command: str = "", progress: bool = True) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
@@ -274,8 +274,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hidden", type=positive_int, default=64, help="GRU units")
     parser.add_argument("--batch", type=positive_int, default=64, help="runs per optimiser step")
     parser.add_argument("--window", type=positive_int, default=WINDOW, help="steps of features per GRU step")
-    parser.add_argument("--lag-differences", type=non_negative_int, default=LAG_DIFFERENCES,
-                        help="lag-difference features |y_t - y_{t-d}|, d = 1 ... D (0: none)")
+    parser.add_argument("--lag-differences", type=non_negative_int, default=0,
+                        help="also the lag differences |y_t - y_{t-d}|, d = 1 ... D, as features (0: none)")
     parser.add_argument("--onset-weight", type=positive_float, default=1.0,
                         help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
     parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")

@@ -137,10 +137,15 @@ def goals(table: dict) -> dict:
 PER_DELAY_BOUND_RUNS = 400
 
 
-def per_delay(data: dict, runs: int, detector: str = "neural") -> list[dict]:
+#: Detectors whose per-delay ADD the report shows beside the neural detector's (the best baselines of table1).
+PER_DELAY_BASELINES = ("glr", "shiryaev")
+
+
+def per_delay(data: dict, runs: int, detector: str = "neural",
+              others: tuple[str, ...] = PER_DELAY_BASELINES) -> list[dict]:
     """Table I's scenario split by delay: the calibrated ADD of ``detector`` (default the shipped neural
-    detector; the board's runs and threshold) beside the information bound of each delay (its own
-    :data:`PER_DELAY_BOUND_RUNS` runs)."""
+    detector; the board's runs and threshold) and of each of ``others`` (``"others"``: mean and SE) beside
+    the information bound of each delay (its own :data:`PER_DELAY_BOUND_RUNS` runs)."""
     from delay_env import simulate
     from detectors.metrics import mean_se
     from detectors.registry import load_detector
@@ -148,8 +153,6 @@ def per_delay(data: dict, runs: int, detector: str = "neural") -> list[dict]:
     from experiments.board.suite import family_suite
 
     scenario = next(s for s in family_suite("realistic") if s.name == "table1")
-    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == detector and r["scenario"] == "table1"
-                     and r["family"] == "realistic" and r["variant"] == "calibrated")
     plant, controller, noise_after_channel = scenario.loop()
 
     def runs_of(n: int, seed: int):
@@ -159,9 +162,15 @@ def per_delay(data: dict, runs: int, detector: str = "neural") -> list[dict]:
         return traj, delay
 
     traj, delay = runs_of(runs, scenario.seed)  # the board's runs (Scenario.simulate)
-    alarm = load_detector(detector, plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
-    first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
-    add = np.maximum(first - traj.onset, 0) * plant.dt  # Def. 2: a false alarm counts 0, no alarm the horizon
+
+    def add_of(spec: str) -> np.ndarray:
+        threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == spec and r["scenario"] == "table1"
+                         and r["family"] == "realistic" and r["variant"] == "calibrated")
+        alarm = load_detector(spec, plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
+        first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
+        return np.maximum(first - traj.onset, 0) * plant.dt  # Def. 2: a false alarm counts 0, no alarm the horizon
+
+    add, other_adds = add_of(detector), {spec: add_of(spec) for spec in others}
     bound_traj, bound_delay = runs_of(PER_DELAY_BOUND_RUNS, scenario.seed + BOUND_SEED_OFFSET)
     model = loop_model(scenario)
     out = []
@@ -172,7 +181,8 @@ def per_delay(data: dict, runs: int, detector: str = "neural") -> list[dict]:
                                   bound_traj.delay[theirs], bound_traj.onset[theirs], budget=data["meta"]["fa_budget"],
                                   dt=plant.dt)
         out.append({"delay_s": round(float(steps) * plant.dt, 1), "runs": int(mine.sum()), "add_s": mean,
-                    "add_se_s": se, "bound_s": bound["add_s"], "bound_runs": int(theirs.sum())})
+                    "add_se_s": se, "bound_s": bound["add_s"], "bound_runs": int(theirs.sum()),
+                    "others": {spec: mean_se(a[mine]) for spec, a in other_adds.items()}})
     return out
 
 
@@ -229,11 +239,15 @@ def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_no
               ", ".join(f"{k} {v:.3f}" for k, v in pfa.items() if v is not None) + ".", "",
               "Goals: " + _goal_text(goal), ""]
     if delays:
-        lines += ["Table I per delay: the neural detector's calibrated ADD (the board's runs and threshold) and the "
-                  "bound of each delay:", "", "| delay [s] | runs | neural [s] | bound [s] | ratio |",
-                  "| ---: | ---: | ---: | ---: | ---: |"]
+        others = list(delays[0].get("others", {}))
+        lines += ["Table I per delay: the neural detector's calibrated ADD (the board's runs and threshold), the "
+                  "bound of each delay and the ADD of " + ", ".join(others) + ":", "",
+                  "| delay [s] | runs | neural [s] | bound [s] | ratio | " + " | ".join(f"{o} [s]" for o in others)
+                  + " |", "| ---: | ---: | ---: | ---: | ---: |" + " ---: |" * len(others)]
         lines += [f"| {d['delay_s']:.1f} | {d['runs']} | {d['add_s']:.2f} ± {d['add_se_s']:.2f} | {d['bound_s']:.2f} | "
-                  f"{d['add_s'] / d['bound_s']:.1f} |" for d in delays]
+                  f"{d['add_s'] / d['bound_s']:.1f} | " + " | ".join(f"{m:.2f} ± {se:.2f}" for m, se in
+                                                                     d.get("others", {}).values()) + " |"
+                  for d in delays]
         lines.append("")
     lines += ["Training cost (shipped models):", ""]
     for label, c in costs.items():

@@ -143,8 +143,12 @@ def test_training_is_deterministic_for_a_seed():
         assert np.array_equal(getattr(first, name), getattr(again, name)), name
     assert not np.array_equal(first.weight_hh, other.weight_hh)
     assert first.config["data_seeds"] == training_seeds(1, 21)
-    assert (first.lag_differences, first.windowed, first.window) == (20, 3, 16)  # the shipped recipe
-    assert len(first.config["features"]) == first.n_features == 23
+    assert (first.lag_differences, first.windowed, first.window) == (0, 3, 16)  # the shipped recipe
+    lagged = train(seed=1, lags=2, onset_weight=5.0, **kwargs)
+    assert (lagged.lag_differences, lagged.windowed, lagged.n_features) == (2, 3, 5)
+    assert lagged.config["features"][3:] == ["|y - y(t-1)|", "|y - y(t-2)|"] and lagged.config["onset_weight"] == 5.0
+    with pytest.raises(ValueError, match="onset_weight must be a finite number > 0, got 0"):
+        train(seed=1, onset_weight=0.0, **kwargs)
 
 
 def test_training_seeds_never_meet_the_board_or_the_stress_test():
@@ -303,7 +307,8 @@ def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
     seeds = [s.seed for s in suite.values()]
     check_disjoint(seeds)  # not the board's nor the stress test's ...
     assert len(set(seeds)) == len(seeds) and max(seeds) < TRAIN_SEED  # ... nor any training seed's
-    result = score(_random_model(tmp_path / "m.npz", window=4, lags=3), runs=24, calibration_runs=20)
+    result, adds = score(_random_model(tmp_path / "m.npz", window=4, lags=3), runs=24, calibration_runs=20)
+    assert [adds[name].mean() for name in SCENARIOS] == [result["scenarios"][name][0] for name in SCENARIOS]
     assert 0 < result["threshold"] <= 1 and list(result["scenarios"]) == list(SCENARIOS)
     for name, (add, se) in result["scenarios"].items():
         assert 0 <= add <= suite[name].n_steps * 0.1 and se >= 0
