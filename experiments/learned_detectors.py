@@ -7,7 +7,8 @@ detector, the same network trained with the replay family held out, the shipped 
 baselines, all calibrated to the common false-alarm budget. Writes ``learned_detectors.md`` and
 ``.json`` (ADD of Def. 2 per scenario with its standard error and detection rate, the held-out PFA, the
 ratio to the bound and to the best baseline, the generalisation check on the held-out family, training
-and inference cost) and ``learned_detectors.png``. With a stress-test JSON computed by this code
+and inference cost, the neural detector's onset response) and ``learned_detectors.png``,
+``onset_response.png``. With a stress-test JSON computed by this code
 (``python -m experiments.stress_test``), it adds the adaptive attacks' stealth per detector.
 """
 
@@ -186,6 +187,64 @@ def per_delay(data: dict, runs: int, detector: str = "neural",
     return out
 
 
+#: Onset response: step delays shown, runs per delay, the onset step, steps shown around it, seed offset
+#: (from the selection seeds of agents.select_detector, disjoint from the board's).
+RESPONSE_DELAYS = (1, 4, 12)
+RESPONSE_RUNS = 200
+RESPONSE_ONSET = 600
+RESPONSE_STEPS = (-5, 40)
+RESPONSE_SEED_OFFSET = 100
+
+
+def onset_response(data: dict, runs: int = RESPONSE_RUNS) -> dict:
+    """How the shipped neural detector's logit answers a step delay: per delay of :data:`RESPONSE_DELAYS`
+    (onset at :data:`RESPONSE_ONSET`, realistic table1 loop, selection seeds), the median logit per step
+    relative to the onset and the median steps to the board's calibrated table1 threshold."""
+    from agents.select_detector import SELECTION_SEED
+    from delay_env import StepDelay, simulate
+    from detectors.registry import load_detector
+    from experiments.board.suite import family_suite
+
+    scenario = next(s for s in family_suite("realistic") if s.name == "table1")
+    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == "neural" and r["scenario"] == "table1"
+                     and r["family"] == "realistic" and r["variant"] == "calibrated")
+    plant, controller, noise_after_channel = scenario.loop()
+    detector = load_detector("neural", plant=plant)
+    first, last = RESPONSE_STEPS
+    out = {"threshold": threshold, "threshold_logit": math.log(threshold / (1 - threshold)),
+           "steps": list(range(first, last + 1)), "delays": {}}
+    for delay in RESPONSE_DELAYS:
+        schedule = StepDelay(delay, (RESPONSE_ONSET, RESPONSE_ONSET + 1))
+        traj = simulate(plant, controller, schedule, runs, RESPONSE_ONSET + last + 1,
+                        SELECTION_SEED + RESPONSE_SEED_OFFSET + delay, scenario.model().x0,
+                        noise_after_channel=noise_after_channel)
+        p = detector.run(traj.u[..., 0], traj.y[..., 0]).statistic[:, RESPONSE_ONSET + first:]
+        above = p[:, -first:] >= threshold
+        steps_to = np.where(above.any(axis=1), above.argmax(axis=1), above.shape[1])
+        out["delays"][f"{delay * plant.dt:.1f}"] = {
+            "median_logit": np.median(np.log(p) - np.log1p(-p), axis=0).round(3).tolist(),
+            "median_steps_to_threshold": float(np.median(steps_to)), "censored": int((~above.any(axis=1)).sum())}
+    return out
+
+
+def plot_response(response: dict, path: Path, command: str) -> Path | None:
+    plt = pyplot()
+    if plt is None:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for delay, r in response["delays"].items():
+        ax.plot(response["steps"], r["median_logit"], label=f"{delay} s delay "
+                f"(median {r['median_steps_to_threshold']:.0f} steps to the threshold)")
+    ax.axhline(response["threshold_logit"], color="black", lw=0.8, ls="--", label="calibrated threshold (table1)")
+    ax.axvline(0, color="grey", lw=0.6)
+    ax.set_xlabel("steps after the onset (0.1 s)")
+    ax.set_ylabel("median logit of the neural detector")
+    ax.set_title("Onset response of the shipped GRU (realistic loop, 200 runs per delay)", fontsize=10)
+    ax.legend(fontsize=7)
+    fig.text(0.01, 0.01, command, fontsize=7, color="grey")
+    return save_figure(plt, fig, path)
+
+
 def training_costs() -> dict:
     """Training cost and provenance of each shipped learned model (from the configs stored with them)."""
     keys = ("command", "training_seconds", "simulation_seconds", "episodes", "steps", "iterations", "hidden",
@@ -325,17 +384,19 @@ def main(argv: list[str] | None = None) -> None:
     table = compare(data)
     goal = goals(table)
     delays = per_delay(data, args.runs)
+    response = onset_response(data)
     stress, note = adaptive()
     result = {"command": command, "board_command": data["meta"]["command"], "runs": args.runs,
               "fa_budget": data["meta"]["fa_budget"], "scenarios": table, "goals": goal, "table1_per_delay": delays,
-              "training": training_costs(), "adaptive": stress, "adaptive_note": note}
+              "onset_response": response, "training": training_costs(), "adaptive": stress, "adaptive_note": note}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "learned_detectors.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
     text = markdown(table, goal, result["training"], stress, note, command, delays)
     (args.out / "learned_detectors.md").write_text(text)
-    figure = plot(table, args.out / "learned_detectors.png", command)
+    figures = [plot(table, args.out / "learned_detectors.png", command),
+               plot_response(response, args.out / "onset_response.png", command)]
     print(text)
-    print(f"wrote {args.out / 'learned_detectors.md'}, .json" + (f", {figure}" if figure else ""))
+    print(f"wrote {args.out / 'learned_detectors.md'}, .json" + "".join(f", {f}" for f in figures if f))
 
 
 if __name__ == "__main__":
