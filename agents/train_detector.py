@@ -12,7 +12,7 @@ network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}
 probability that the attack has started (binary cross-entropy on ``t >= onset``). Two options were measured
 and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
 ``|y_t - y_{t-d}|``, d = 1 ... D; ``--onset-weight W`` weights the loss of the first ``--onset-steps``
-attacked steps of each run by W. ``python -m agents.select_detector`` compares trained candidates on seeds
+attacked steps of each run by W. ``python -m experiments.select_detector`` compares trained candidates on seeds
 of their own. Deterministic for a seed (one torch thread, deterministic algorithms).
 Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
 training throughput.

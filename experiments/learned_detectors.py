@@ -188,7 +188,7 @@ def per_delay(data: dict, runs: int, detector: str = "neural",
 
 
 #: Onset response: step delays shown, runs per delay, the onset step, steps shown around it, seed offset
-#: (from the selection seeds of agents.select_detector, disjoint from the board's).
+#: (from the selection seeds of experiments.select_detector, disjoint from the board's).
 RESPONSE_DELAYS = (1, 4, 12)
 RESPONSE_RUNS = 200
 RESPONSE_ONSET = 600
@@ -200,10 +200,10 @@ def onset_response(data: dict, runs: int = RESPONSE_RUNS) -> dict:
     """How the shipped neural detector's logit answers a step delay: per delay of :data:`RESPONSE_DELAYS`
     (onset at :data:`RESPONSE_ONSET`, realistic table1 loop, selection seeds), the median logit per step
     relative to the onset and the median steps to the board's calibrated table1 threshold."""
-    from agents.select_detector import SELECTION_SEED
     from delay_env import StepDelay, simulate
     from detectors.registry import load_detector
     from experiments.board.suite import family_suite
+    from experiments.select_detector import SELECTION_SEED
 
     scenario = next(s for s in family_suite("realistic") if s.name == "table1")
     threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == "neural" and r["scenario"] == "table1"

@@ -301,7 +301,7 @@ def test_rl_detector_training_is_deterministic_for_a_seed(sb3_model):
 
 
 def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
-    from agents.select_detector import SCENARIOS, score, selection_suite
+    from experiments.select_detector import SCENARIOS, score, selection_suite
 
     suite = selection_suite()
     seeds = [s.seed for s in suite.values()]

@@ -1,6 +1,6 @@
 """Compare trained neural detectors on selection seeds, before one is shipped or put on the board.
 
-    python -m agents.select_detector MODEL.npz [MODEL.npz ...] [--runs 500] [--calibration-runs 1000]
+    python -m experiments.select_detector MODEL.npz [MODEL.npz ...] [--runs 500] [--calibration-runs 1000]
 
 Choosing among training recipes by their leaderboard numbers would tune the network to the board's own
 seeds. This command scores candidates on the board's realistic scenarios (the same schedules, horizons and
@@ -91,7 +91,7 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m agents.select_detector")
+    parser = command_parser(__doc__, prog="python -m experiments.select_detector")
     parser.add_argument("models", nargs="+", type=Path, help="model files (.npz)")
     parser.add_argument("--runs", type=positive_int, default=500, help="runs per attacked scenario")
     parser.add_argument("--calibration-runs", type=positive_int, default=1000, help="clean runs for the threshold")
@@ -115,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"\n  table1 per delay [s] {delays}\n  {r['run_steps_per_s']:,.0f} run-steps/s")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        command = provenance("agents.select_detector", argv)
+        command = provenance("experiments.select_detector", argv)
         args.json.write_text(json.dumps({"command": command, "results": results}, indent=1))
         print(f"wrote {args.json}")
 
