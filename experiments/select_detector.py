@@ -99,9 +99,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the scores to this JSON file")
     args = parser.parse_args(argv)
     from detectors.metrics import mean_se
+    from detectors.neural import NeuralDelayDetector
     from experiments.learned_detectors import check_disjoint
 
     check_disjoint([s.seed for s in selection_suite().values()])
+    for model in args.models:
+        try:
+            NeuralDelayDetector(model=model)
+        except ValueError as err:
+            parser.error(f"models: {err}")
     results, first = [], None
     for model in args.models:
         r, adds = score(model, runs=args.runs, calibration_runs=args.calibration_runs, fa_budget=args.fa_budget)

@@ -313,3 +313,11 @@ def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
     for name, (add, se) in result["scenarios"].items():
         assert 0 <= add <= suite[name].n_steps * 0.1 and se >= 0
     assert set(result["table1_per_delay"]) <= {round(0.1 * d, 1) for d in range(1, 13)}
+
+
+def test_selection_command_refuses_a_missing_model(tmp_path, capsys):
+    from experiments.select_detector import main
+
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path / "missing.npz")])
+    assert stop.value.code == 2 and "missing.npz' does not exist" in capsys.readouterr().err
