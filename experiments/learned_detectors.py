@@ -138,6 +138,18 @@ def goals(table: dict) -> dict:
 PER_DELAY_BOUND_RUNS = 400
 
 
+def _table1():
+    from experiments.board.suite import family_suite
+
+    return next(s for s in family_suite("realistic") if s.name == "table1")
+
+
+def _table1_threshold(data: dict, spec: str) -> float:
+    """The threshold the board calibrated for ``spec`` on realistic/table1."""
+    return next(r["threshold"] for r in data["rows"] if r["detector"] == spec and r["scenario"] == "table1"
+                and r["family"] == "realistic" and r["variant"] == "calibrated")
+
+
 #: Detectors whose per-delay ADD the report shows beside the neural detector's (the best baselines of table1).
 PER_DELAY_BASELINES = ("glr", "shiryaev")
 
@@ -147,29 +159,24 @@ def per_delay(data: dict, runs: int, detector: str = "neural",
     """Table I's scenario split by delay: the calibrated ADD of ``detector`` (default the shipped neural
     detector; the board's runs and threshold) and of each of ``others`` (``"others"``: mean and SE) beside
     the information bound of each delay (its own :data:`PER_DELAY_BOUND_RUNS` runs)."""
-    from delay_env import simulate
     from detectors.metrics import mean_se
     from detectors.registry import load_detector
     from experiments.board.bound import BOUND_SEED_OFFSET, information_bound, loop_model
-    from experiments.board.suite import family_suite
+    from experiments.select_detector import run_delays, simulate_scenario
 
-    scenario = next(s for s in family_suite("realistic") if s.name == "table1")
-    plant, controller, noise_after_channel = scenario.loop()
+    scenario = _table1()
+    plant = scenario.loop().plant
 
     def runs_of(n: int, seed: int):
-        traj = simulate(plant, controller, scenario.schedule, n, scenario.n_steps, seed, scenario.model().x0,
-                        noise_after_channel=noise_after_channel)
+        traj = simulate_scenario(scenario, n, seed)
         delay = traj.delay[np.arange(n), np.minimum(traj.onset, scenario.n_steps - 1)]
         return traj, delay
 
     traj, delay = runs_of(runs, scenario.seed)  # the board's runs (Scenario.simulate)
 
     def add_of(spec: str) -> np.ndarray:
-        threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == spec and r["scenario"] == "table1"
-                         and r["family"] == "realistic" and r["variant"] == "calibrated")
-        alarm = load_detector(spec, plant=plant, threshold=threshold).run(traj.u[..., 0], traj.y[..., 0]).alarm
-        first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
-        return np.maximum(first - traj.onset, 0) * plant.dt  # Def. 2: a false alarm counts 0, no alarm the horizon
+        detector = load_detector(spec, plant=plant, threshold=_table1_threshold(data, spec))
+        return run_delays(detector.run(traj.u[..., 0], traj.y[..., 0]).alarm, traj.onset, plant.dt)
 
     add, other_adds = add_of(detector), {spec: add_of(spec) for spec in others}
     bound_traj, bound_delay = runs_of(PER_DELAY_BOUND_RUNS, scenario.seed + BOUND_SEED_OFFSET)
@@ -202,12 +209,10 @@ def onset_response(data: dict, runs: int = RESPONSE_RUNS) -> dict:
     relative to the onset and the median steps to the board's calibrated table1 threshold."""
     from delay_env import StepDelay, simulate
     from detectors.registry import load_detector
-    from experiments.board.suite import family_suite
     from experiments.select_detector import SELECTION_SEED
 
-    scenario = next(s for s in family_suite("realistic") if s.name == "table1")
-    threshold = next(r["threshold"] for r in data["rows"] if r["detector"] == "neural" and r["scenario"] == "table1"
-                     and r["family"] == "realistic" and r["variant"] == "calibrated")
+    scenario = _table1()
+    threshold = _table1_threshold(data, "neural")
     plant, controller, noise_after_channel = scenario.loop()
     detector = load_detector("neural", plant=plant)
     first, last = RESPONSE_STEPS

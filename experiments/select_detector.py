@@ -44,12 +44,23 @@ def selection_suite() -> dict:
     return {name: dataclasses.replace(suite[name], seed=SELECTION_SEED + i) for i, name in enumerate(names)}
 
 
-def _simulate(scenario, runs: int):
+def simulate_scenario(scenario, runs: int, seed: int | None = None):
+    """The trajectory of runs ``0 ... runs - 1`` of ``scenario`` (its seed unless ``seed``): what
+    ``scenario.simulate(0, runs)`` returns, with the delay paths."""
     from delay_env import simulate
 
     plant, controller, noise_after_channel = scenario.loop()
-    return simulate(plant, controller, scenario.schedule, runs, scenario.n_steps, scenario.seed, scenario.model().x0,
-                    noise_after_channel=noise_after_channel)  # = scenario.simulate(0, runs), with the delays
+    return simulate(plant, controller, scenario.schedule, runs, scenario.n_steps,
+                    scenario.seed if seed is None else seed, scenario.model().x0,
+                    noise_after_channel=noise_after_channel)
+
+
+def run_delays(alarm: np.ndarray, onset: np.ndarray, dt: float) -> np.ndarray:
+    """Def. 2's delay of every run, ``max(0, tau - t*)`` in s (a false alarm counts 0, no alarm the horizon),
+    of attacked runs' alarms (n_runs, n_steps)."""
+    from detectors.metrics import first_alarm
+
+    return np.maximum(first_alarm(alarm)[0] - onset, 0) * dt
 
 
 def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
@@ -63,7 +74,7 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
     detector = NeuralDelayDetector(model=model)
     dt = detector.plant.dt
     start, steps = time.perf_counter(), 0
-    clean = _simulate(suite["calibration"], calibration_runs)
+    clean = simulate_scenario(suite["calibration"], calibration_runs)
     peaks = detector.run(clean.u, clean.y).statistic.max(axis=1)
     steps += clean.y.size
     threshold = float(np.nextafter(np.quantile(peaks, 1.0 - fa_budget, method="higher"), 1.0))
@@ -75,11 +86,9 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
     adds = {}
     for name in SCENARIOS:
         scenario = suite[name]
-        traj = _simulate(scenario, runs)
+        traj = simulate_scenario(scenario, runs)
         steps += traj.y.size
-        alarm = detector.run(traj.u, traj.y).statistic >= threshold
-        first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), scenario.n_steps)
-        add = np.maximum(first - traj.onset, 0) * dt
+        add = run_delays(detector.run(traj.u, traj.y).statistic >= threshold, traj.onset, dt)
         result["scenarios"][name] = mean_se(add)
         adds[name] = add
         if name == "table1":
