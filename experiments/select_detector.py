@@ -10,7 +10,7 @@ most ``--fa-budget`` of the clean calibration runs raise a false alarm (empirica
 proxy of the board's calibration), then each attacked scenario's ADD (Def. 2: a false alarm counts 0, no
 alarm the horizon) with its standard error, its difference from the first model's on the same runs (paired
 standard error), and Table I's ADD per delay. Prints a table per model and the
-run-steps per second of inference; ``--json PATH`` also writes the scores.
+run-steps per second of inference; ``--json PATH`` also writes the scores (after every model).
 """
 
 from __future__ import annotations
@@ -128,12 +128,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         delays = " ".join(f"{d}:{m:.2f}" for d, m in r["table1_per_delay"].items())
         print(f"{model}: threshold {r['threshold']:.4f}; ADD [s] {cells}\n  minus the first model (paired) {paired}"
               f"\n  table1 per delay [s] {delays}\n  {r['run_steps_per_s']:,.0f} run-steps/s")
+        if args.json is not None:  # after every model: an interrupted run keeps the finished ones
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            command = provenance("experiments.select_detector", argv)
+            args.json.write_text(json.dumps({"command": command, "results": results}, indent=1))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        command = provenance("experiments.select_detector", argv)
-        args.json.write_text(json.dumps({"command": command, "results": results}, indent=1))
         print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":
-    run_command(main)
+    run_command(main, note="the --json file holds the models scored so far; a rerun scores every model again")

@@ -321,3 +321,22 @@ def test_selection_command_refuses_a_missing_model(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         main([str(tmp_path / "missing.npz")])
     assert stop.value.code == 2 and "missing.npz' does not exist" in capsys.readouterr().err
+
+
+def test_selection_command_keeps_the_scored_models_when_interrupted(tmp_path, monkeypatch):
+    import experiments.select_detector as select
+
+    calls = []
+
+    def fake_score(model, **kwargs):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(model)
+        return {"model": str(model), "scenarios": {}, "table1_per_delay": {}, "threshold": 0.5,
+                "run_steps_per_s": 1.0}, {name: np.zeros(3) for name in select.SCENARIOS}
+
+    monkeypatch.setattr(select, "score", fake_score)
+    out = tmp_path / "scores.json"
+    with pytest.raises(KeyboardInterrupt):
+        select.main([str(SHIPPED_MODEL), str(SHIPPED_MODEL), "--json", str(out)])
+    assert [r["model"] for r in json.loads(out.read_text())["results"]] == [str(SHIPPED_MODEL)]
