@@ -9,10 +9,11 @@ without attack; 3 of the 20 simulation groups with the cruise controller engaged
 training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
 ``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
 network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]``) learns the per-step
-probability that the attack has started (binary cross-entropy on ``t >= onset``). Two options were measured
+probability that the attack has started (binary cross-entropy on ``t >= onset``). Three options were measured
 and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
-``|y_t - y_{t-d}|``, d = 1 ... D; ``--onset-weight W`` weights the loss of the first ``--onset-steps``
-attacked steps of each run by W. ``python -m experiments.select_detector`` compares trained candidates on seeds
+``|y_t - y_{t-d}|``, d = 1 ... D; ``--loop-bank D`` adds the per-delay CUSUMs ``log(1 + S_d)`` of
+:mod:`detectors.loop_bank`; ``--onset-weight W`` weights the loss of the first ``--onset-steps`` attacked
+steps of each run by W. ``python -m experiments.select_detector`` compares trained candidates on seeds
 of their own. Deterministic for a seed (one torch thread, deterministic algorithms).
 Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
 training throughput.
@@ -128,7 +129,7 @@ class Data:
 
 
 def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
-                  closed_loop_share: float = 0.15, lags: int = 0, mean=None, std=None) -> Data:
+                  closed_loop_share: float = 0.15, lags: int = 0, loop_bank: int = 0, mean=None, std=None) -> Data:
     """Simulate ``episodes`` runs split over ``seeds`` (one group each; the last groups with the cruise
     controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own)."""
     plant = cruise_control()
@@ -142,7 +143,7 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
         closing = None if group < len(seeds) - closed_groups else CLOSING_STEPS[group % len(CLOSING_STEPS)]
         controller, noise_after_channel = family_loop("realistic", closed_loop_from=closing)
         traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
-        features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags))
+        features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags, loop_bank))
         labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
     raw = np.concatenate(features)
     if mean is None:
@@ -194,7 +195,7 @@ def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel
 
 def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
-          window: int = WINDOW, lags: int = 0, onset_weight: float = 1.0, onset_steps: int = 20,
+          window: int = WINDOW, lags: int = 0, loop_bank: int = 0, onset_weight: float = 1.0, onset_steps: int = 20,
           command: str = "", progress: bool = True) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
@@ -207,6 +208,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     integer("batch", batch, minimum=1)
     integer("window", window, minimum=1)
     integer("lags", lags, minimum=0)
+    integer("loop_bank", loop_bank, minimum=0)
     integer("onset_steps", onset_steps, minimum=1)
     if not (math.isfinite(onset_weight) and onset_weight > 0):
         raise ValueError(f"onset_weight must be a finite number > 0, got {onset_weight!r}")
@@ -214,10 +216,10 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
     start = time.perf_counter()
     data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share,
-                         lags=lags)
+                         lags=lags, loop_bank=loop_bank)
     validation = simulate_data(seeds[20:], VALIDATION_EPISODES, n_steps, hold_out=hold_out, closed_loop_share=0.0,
-                               lags=lags, mean=data.mean, std=data.std)
-    windowed = data.features.shape[2] - lags  # the car: n_y = 1
+                               lags=lags, loop_bank=loop_bank, mean=data.mean, std=data.std)
+    windowed = data.features.shape[2] - lags - loop_bank  # the car: n_y = 1
     simulated = time.perf_counter() - start
 
     torch.manual_seed(seed)
@@ -253,12 +255,13 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     seconds = time.perf_counter() - start
     config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
               "iterations": iterations, "hidden": hidden, "window": window, "windowed_features": windowed,
-              "lag_differences": lags, "onset_weight": onset_weight, "onset_steps": onset_steps, "batch": batch,
-              "learning_rate": learning_rate,
+              "lag_differences": lags, "loop_bank": loop_bank, "onset_weight": onset_weight,
+              "onset_steps": onset_steps, "batch": batch, "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
               "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
               "ref": PAPER_SPEED,
-              "features": ["innovation", "y - ref", "u_prev", *(f"|y - y(t-{d})|" for d in range(1, lags + 1))],
+              "features": ["innovation", "y - ref", "u_prev", *(f"|y - y(t-{d})|" for d in range(1, lags + 1)),
+                           *(f"log(1 + S_{d})" for d in range(1, loop_bank + 1))],
               "simulation_seconds": round(simulated, 1), "training_seconds": round(seconds, 1),
               "loss_curve": curve, "torch": torch.__version__}
     return export(network, data.mean, data.std, config)
@@ -276,6 +279,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=positive_int, default=WINDOW, help="steps of features per GRU step")
     parser.add_argument("--lag-differences", type=non_negative_int, default=0,
                         help="also the lag differences |y_t - y_{t-d}|, d = 1 ... D, as features (0: none)")
+    parser.add_argument("--loop-bank", type=non_negative_int, default=0,
+                        help="also the loop bank's per-delay CUSUMs log(1 + S_d), d = 1 ... D, as features (0: none)")
     parser.add_argument("--onset-weight", type=positive_float, default=1.0,
                         help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
     parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")
@@ -287,6 +292,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
     model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
                   hidden=args.hidden, batch=args.batch, window=args.window, lags=args.lag_differences,
+                  loop_bank=args.loop_bank,
                   onset_weight=args.onset_weight, onset_steps=args.onset_steps,
                   hold_out=args.hold_out,
                   command=provenance("agents.train_detector", argv), progress=not args.no_progress)

@@ -3,12 +3,13 @@
 The network reads, per step, the features ``f_t = [e_t, y_t - ref, u_{t-1}]`` (``e_t`` the nominal stationary
 Kalman innovation, as the chi-square and CUSUM baselines use it; ``u_{-1} = 0``) and, if the model config's
 ``"lag_differences"`` D is > 0, the lag differences ``|y_t - y_{t-d}|``, d = 1 ... D
-(:func:`lag_differences`), all standardised with the training set's mean and standard deviation. Per step
-the GRU reads the standardised ``f`` of the last ``window`` steps (the config's ``"window"``, default 1;
-:func:`stack_window`, zeros before the first step), so that comparing ``y_t`` with the inputs of the delays
-in question is one linear map, then the current lag differences (:func:`gru_inputs`), and returns the logit
-of "the attack has started". The statistic
-is that probability, ``sigmoid(logit)``; the alarm fires when it reaches the threshold (``alarm_on_low`` is
+(:func:`lag_differences`), and if ``"loop_bank"`` D' is > 0, ``log(1 + S_d(t))``, d = 1 ... D', the per-delay
+CUSUMs of :mod:`detectors.loop_bank` (a model of the realistic family's driver), all standardised with the
+training set's mean and standard deviation. Per step the GRU reads the standardised ``f`` of the last
+``window`` steps (the config's ``"window"``, default 1; :func:`stack_window`, zeros before the first step), so
+that comparing ``y_t`` with the inputs of the delays in question is one linear map, then the current lag
+differences and bank statistics (:func:`gru_inputs`), and returns the logit of "the attack has started". The
+statistic is that probability, ``sigmoid(logit)``; the alarm fires when it reaches the threshold (``alarm_on_low`` is
 False), so the detector is calibrated like any other.
 
 Training (torch) is ``python -m agents.train_detector``; inference needs no torch: a compiled GRU
@@ -20,8 +21,8 @@ Model files are ``.npz``: the GRU's arrays in torch's layout (``weight_ih`` (3H,
 (3H, H), ``bias_ih``, ``bias_hh``, gates ordered reset, update, new), the head ``head_weight`` (H,),
 ``head_bias`` (), the standardisation of the F features per step ``feature_mean``, ``feature_std`` (F,), and
 ``config``, a JSON string (window, ``windowed_features`` (the first features, those the window stacks;
-default all), ``lag_differences``, training command, seeds, attack families, cost). The shipped model is
-:data:`SHIPPED_MODEL`.
+default all), ``lag_differences``, ``loop_bank``, training command, seeds, attack families, cost). The shipped
+model is :data:`SHIPPED_MODEL`.
 """
 
 from __future__ import annotations
@@ -34,10 +35,11 @@ from pathlib import Path
 import numpy as np
 from scipy.special import expit
 
-from delay_env.plant import PAPER_SPEED, LinearPlant, cruise_control
+from delay_env.plant import PAPER_SPEED, HumanDriver, LinearPlant, cruise_control
 from delay_env.validation import finite_float
 from detectors.base import DetectionResult, as_batch, check_threshold, shift_inputs
 from detectors.baselines import BACKENDS, NominalInnovations, _PlantDetector
+from detectors.loop_bank import LoopBank
 from detectors.neural_numba import gru_steps
 
 #: The trained model that ships with the package (``load_detector("neural")``).
@@ -85,11 +87,18 @@ class GRUModel:
         """``D`` of the lag-difference features ``|y_t - y_{t-d}|``, d = 1 ... D (config, default 0: none)."""
         return self.config.get("lag_differences", 0)
 
+    @property
+    def loop_bank(self) -> int:
+        """The largest delay of the loop-bank features ``log(1 + S_d(t))``, d = 1 ... (config ``"loop_bank"``,
+        default 0: none; :mod:`detectors.loop_bank`)."""
+        return self.config.get("loop_bank", 0)
+
     def __post_init__(self) -> None:
         features = self.feature_mean.shape[0] if self.feature_mean.ndim == 1 else -1
         window = _config_int(self.config, "window", 1, 1)
         windowed = _config_int(self.config, "windowed_features", features, 1)
         _config_int(self.config, "lag_differences", 0, 0)
+        _config_int(self.config, "loop_bank", 0, 0)
         if windowed > features:
             raise ValueError(f"model config windowed_features must be <= {features} features, got {windowed}")
         hidden, inputs = self.weight_hh.shape[1], windowed * window + features - windowed
@@ -162,9 +171,10 @@ class NeuralDelayDetector(_PlantDetector):
     """GRU delay-attack detector trained on simulated attacks (``python -m agents.train_detector``).
 
     Statistic: the network's probability that the attack has started, in (0, 1); alarm when it is
-    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` over the model's window and the lag
-    differences ``|y_t - y_{t-d}|`` (module docstring); the model must have been trained for this plant
-    (``2 n_y + n_u`` windowed features and ``n_y`` per lag difference).
+    ``>= threshold``. The features are ``[e_t, y_t - ref, u_{t-1}]`` over the model's window, the lag
+    differences ``|y_t - y_{t-d}|`` and the loop bank's ``log(1 + S_d)`` (module docstring); the model must
+    have been trained for this plant (``2 n_y + n_u`` windowed features, ``n_y`` per lag difference, one per
+    bank delay).
 
     Parameters
     ----------
@@ -185,14 +195,15 @@ class NeuralDelayDetector(_PlantDetector):
         self.model_path = Path(SHIPPED_MODEL if model is None else model)
         self.model = GRUModel.load(self.model_path)
         base = 2 * plant.n_y + plant.n_u
-        expected = base + self.model.lag_differences * plant.n_y
+        expected = base + self.model.lag_differences * plant.n_y + self.model.loop_bank
         if (self.model.n_features, self.model.windowed) != (expected, base):
             raise ValueError(f"model {str(self.model_path)!r} takes {self.model.n_features} features "
                              f"({self.model.windowed} windowed), the plant gives {expected} ({base}): 2 n_y + n_u "
-                             "windowed, then n_y per lag difference")
+                             "windowed, then n_y per lag difference and one per loop-bank delay")
         check_training_plant(self.model.config, plant, self.model_path)
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
+        self._bank = loop_bank(plant, self.ref, self.model.loop_bank)
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.gru_backend = "numpy" if backend == "numpy" else "numba"
@@ -208,6 +219,8 @@ class NeuralDelayDetector(_PlantDetector):
         self._h = np.zeros((n_runs, m.hidden))
         self._recent = np.zeros((n_runs, m.window - 1, m.windowed))  # standardised windowed features, oldest first
         self._y_recent = np.zeros((n_runs, m.lag_differences, self.plant.n_y))  # y of the last D steps, newest first
+        if self._bank is not None:
+            self._bank.reset(n_runs)
 
     def _restart(self, runs, x0):
         self._filter.reset_runs(runs, x0)
@@ -225,6 +238,13 @@ class NeuralDelayDetector(_PlantDetector):
             differences = np.abs(y[:, None] - self._y_recent).reshape(y.shape[0], -1)
             self._y_recent = np.concatenate([y[:, None], self._y_recent[:, :-1]], axis=1)
             raw = np.concatenate([raw, differences], axis=1)
+        if self._bank is not None:
+            if self.gru_backend == "numpy":
+                cusum = self._bank.step(u, y, t)
+            else:
+                u_prev = np.zeros_like(y[:, :self.plant.n_u]) if u is None else u
+                cusum = self._bank.steps(u_prev[:, None], y[:, None], t)[:, 0]
+            raw = np.concatenate([raw, np.log1p(cusum)], axis=1)
         step = self._standardised(raw)
         history = np.concatenate([self._recent, step[:, None, :m.windowed]], axis=1)  # the window, oldest first
         self._recent = history[:, 1:]
@@ -248,7 +268,7 @@ class NeuralDelayDetector(_PlantDetector):
         m = self.model
         u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
         self.reset(y.shape[0], x0)
-        features = self._standardised(_raw_features(self._filter, u, y, self.ref, m.lag_differences))
+        features = self._standardised(_raw_features(self._filter, u, y, self.ref, m.lag_differences, self._bank))
         lagged = np.concatenate([self._recent, features[:, :, :m.windowed]], axis=1)
         self._recent = lagged[:, lagged.shape[1] - (m.window - 1):].copy()
         before = _y_before(y, m.lag_differences)
@@ -323,19 +343,33 @@ def _features_over(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray
     return features
 
 
-def _raw_features(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray, ref: float, lags: int) -> np.ndarray:
-    """:func:`_features_over`, then the ``lags`` lag differences."""
-    features = _features_over(innovations, u, y, ref)
-    return np.concatenate([features, lag_differences(y, lags)], axis=2) if lags else features
+def loop_bank(plant: LinearPlant, ref: float, max_delay: int) -> LoopBank | None:
+    """The loop bank of the realistic family's driver (:class:`~delay_env.plant.HumanDriver` with its
+    defaults, reference ``ref``) with delays 1 ... ``max_delay``; None for 0."""
+    return LoopBank(plant, HumanDriver(ref=ref), max_delay) if max_delay else None
+
+
+def _raw_features(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray, ref: float, lags: int,
+                  bank: LoopBank | None = None) -> np.ndarray:
+    """:func:`_features_over`, then the ``lags`` lag differences and the loop bank's ``log(1 + S_d)``
+    (the bank reset to ``y.shape[0]`` fresh runs)."""
+    features = [_features_over(innovations, u, y, ref)]
+    if lags:
+        features.append(lag_differences(y, lags))
+    if bank is not None:
+        bank.reset(y.shape[0])
+        features.append(np.log1p(bank.steps(shift_inputs(u), y, np.zeros(y.shape[0], dtype=np.int64))))
+    return np.concatenate(features, axis=2) if len(features) > 1 else features[0]
 
 
 def detector_features(plant: LinearPlant, u: np.ndarray, y: np.ndarray, ref: float = PAPER_SPEED,
-                      lags: int = 0) -> np.ndarray:
+                      lags: int = 0, bank: int = 0) -> np.ndarray:
     """The raw (unstandardised) features of runs ``u``, ``y`` (n_runs, T[, dim]): (n_runs, T, 2 n_y + n_u
-    + lags n_y), ``[e_t, y_t - ref, u_{t-1}]`` and the ``lags`` lag differences (:func:`lag_differences`),
-    exactly those :class:`NeuralDelayDetector` computes step by step (used for training)."""
+    + lags n_y + bank), ``[e_t, y_t - ref, u_{t-1}]``, the ``lags`` lag differences (:func:`lag_differences`)
+    and the ``log(1 + S_d)`` of a loop bank with delays 1 ... ``bank`` (:func:`loop_bank`), exactly those
+    :class:`NeuralDelayDetector` computes step by step (used for training)."""
     u, y = as_batch(u, y, n_u=plant.n_u, n_y=plant.n_y)
     innovations = NominalInnovations(plant)
     innovations.reset(y.shape[0])
     innovations.reset_runs(np.arange(y.shape[0]), None)
-    return _raw_features(innovations, u, y, ref, lags)
+    return _raw_features(innovations, u, y, ref, lags, loop_bank(plant, ref, bank))

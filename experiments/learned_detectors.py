@@ -40,7 +40,10 @@ def _relative(path: Path) -> str:
 #: Learned detectors: label -> registry spec.
 LEARNED = {"neural": "neural", f"neural ({HOLDOUT_FAMILY} held out)": f"neural:{_relative(HOLDOUT_MODEL)}",
            "PPO detector": "ppo-detector"}
-BASELINES = ("glr", "shiryaev", "cusum", "chi2", "imm", "mht")
+#: Model-based detectors: label -> registry spec. ``loop-cusum`` (:mod:`detectors.loop_bank`, not a board default)
+#: also knows the driver model: what a model of the human is worth.
+BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
+             "loop-cusum": "detectors.loop_bank:LoopCUSUMDetector"}
 GOAL_RATIO = 1.5  # the neural detector's target: ADD within 1.5x of the bound on table1
 
 
@@ -78,7 +81,7 @@ def board(runs: int, out: Path, progress: bool) -> dict:
     from experiments import leaderboard
 
     argv = ["--family", "realistic", "--runs", str(runs), "--out", str(out)]
-    for spec in (*LEARNED.values(), *BASELINES):
+    for spec in (*LEARNED.values(), *BASELINES.values()):
         argv += ["--detector", spec]
     leaderboard.main(argv + ([] if progress else ["--no-progress"]))
     return json.loads((out / "leaderboard.json").read_text())
@@ -98,7 +101,7 @@ def compare(data: dict) -> dict:
     for scenario in scenarios:
         bound = rows[("bound", scenario)]["add_s"]
         cells = {}
-        for label, spec in (*LEARNED.items(), *((b, b) for b in BASELINES)):
+        for label, spec in (*LEARNED.items(), *BASELINES.items()):
             r = rows.get((spec, scenario))
             cells[label] = None if r is None or r["status"] != "ok" else {
                 "add_s": r["add_s"], "add_se_s": r["add_se_s"], "detection_rate": r["detection_rate"],
@@ -151,13 +154,14 @@ def _table1_threshold(data: dict, spec: str) -> float:
 
 
 #: Detectors whose per-delay ADD the report shows beside the neural detector's (the best baselines of table1).
-PER_DELAY_BASELINES = ("glr", "shiryaev")
+PER_DELAY_BASELINES = ("glr", "shiryaev", "loop-cusum")
 
 
 def per_delay(data: dict, runs: int, detector: str = "neural",
               others: tuple[str, ...] = PER_DELAY_BASELINES) -> list[dict]:
     """Table I's scenario split by delay: the calibrated ADD of ``detector`` (default the shipped neural
-    detector; the board's runs and threshold) and of each of ``others`` (``"others"``: mean and SE) beside
+    detector; the board's runs and threshold) and of each of ``others`` (labels of :data:`BASELINES` or specs;
+    ``"others"``: mean and SE) beside
     the information bound of each delay (its own :data:`PER_DELAY_BOUND_RUNS` runs)."""
     from detectors.metrics import mean_se
     from detectors.registry import load_detector
@@ -178,7 +182,7 @@ def per_delay(data: dict, runs: int, detector: str = "neural",
         detector = load_detector(spec, plant=plant, threshold=_table1_threshold(data, spec))
         return run_delays(detector.run(traj.u[..., 0], traj.y[..., 0]).alarm, traj.onset, plant.dt)
 
-    add, other_adds = add_of(detector), {spec: add_of(spec) for spec in others}
+    add, other_adds = add_of(detector), {label: add_of(BASELINES.get(label, label)) for label in others}
     bound_traj, bound_delay = runs_of(PER_DELAY_BOUND_RUNS, scenario.seed + BOUND_SEED_OFFSET)
     model = loop_model(scenario)
     out = []
@@ -266,7 +270,7 @@ def adaptive(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
     path, data = usable
     summary = data["summary"]
     top = max(s["max_attack_delay"] for s in summary)
-    wanted = set(LEARNED.values()) | set(BASELINES)
+    wanted = set(LEARNED.values()) | set(BASELINES.values())
     rows = [s for s in summary if s["detector"] in wanted and s["max_attack_delay"] == top]
     return rows, f"from {path} ({data['meta'].get('command')}), attack delays up to {top} steps"
 
@@ -351,7 +355,7 @@ def plot(table: dict, path: Path, command: str) -> Path | None:
     plt = pyplot()
     if plt is None:
         return None
-    labels = [*LEARNED, "glr", "shiryaev", "cusum"]
+    labels = [*LEARNED, "loop-cusum", "glr", "shiryaev"]
     scenarios = list(table)
     fig, ax = plt.subplots(figsize=(10, 4.4))
     width = 0.8 / (len(labels) + 1)

@@ -1,6 +1,6 @@
 """Compare trained neural detectors on selection seeds, before one is shipped or put on the board.
 
-    python -m experiments.select_detector MODEL.npz [MODEL.npz ...] [--runs 500] [--calibration-runs 1000]
+    python -m experiments.select_detector MODEL.npz [MODEL.npz | SPEC ...] [--runs 500] [--calibration-runs 1000]
 
 Choosing among training recipes by their leaderboard numbers would tune the network to the board's own
 seeds. This command scores candidates on the board's realistic scenarios (the same schedules, horizons and
@@ -10,7 +10,9 @@ most ``--fa-budget`` of the clean calibration runs raise a false alarm (empirica
 proxy of the board's calibration), then each attacked scenario's ADD (Def. 2: a false alarm counts 0, no
 alarm the horizon) with its standard error, its difference from the first model's on the same runs (paired
 standard error), and Table I's ADD per delay. Prints a table per model and the
-run-steps per second of inference; ``--json PATH`` also writes the scores (after every model).
+run-steps per second of inference; ``--json PATH`` also writes the scores (after every model). A candidate
+is a model file or any detector spec of ``load_detector`` whose alarm fires on a high statistic (e.g.
+``detectors.loop_bank:LoopCUSUMDetector``, as a reference).
 """
 
 from __future__ import annotations
@@ -29,10 +31,12 @@ from delay_env.arguments import command_parser, open_unit_float, positive_int, p
 #: First selection seed: scenario ``i`` of the suite is re-seeded with ``SELECTION_SEED + i``.
 SELECTION_SEED = TRAIN_SEED - 1000
 SCENARIOS = ("table1", "ramp", "random", "intermittent", "replay", "beyond-N")
+#: Quantiles of the clean calibration runs' peak statistic that are reported (the threshold is the 1 - budget one).
+PEAK_QUANTILES = (0.5, 0.9, 0.99)
 #: Training options a model's config records, reported with its scores (a command line depends on the defaults
 #: of the day, the config does not).
 RECIPE_KEYS = ("episodes", "steps", "iterations", "hidden", "batch", "learning_rate", "window", "lag_differences",
-               "onset_weight", "onset_steps", "hold_out", "seed")
+               "loop_bank", "onset_weight", "onset_steps", "hold_out", "seed")
 
 
 def selection_suite() -> dict:
@@ -63,26 +67,38 @@ def run_delays(alarm: np.ndarray, onset: np.ndarray, dt: float) -> np.ndarray:
     return np.maximum(first_alarm(alarm)[0] - onset, 0) * dt
 
 
+def candidate(model: str | Path):
+    """The detector of a candidate: a ``.npz`` model file (``neural:`` implied) or a ``load_detector`` spec."""
+    from detectors.registry import load_detector, model_file
+
+    spec = str(model)
+    if Path(spec).suffix == ".npz" and model_file(spec) is None:
+        spec = f"neural:{spec}"
+    return load_detector(spec)
+
+
 def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
           fa_budget: float = 0.01) -> tuple[dict, dict[str, np.ndarray]]:
-    """One model's selection scores (threshold, ADD [s] and its SE per scenario, Table I's ADD per delay) and
-    the ADD of every run per scenario (the same runs for every model: compare them pairwise)."""
+    """One candidate's selection scores (threshold, ADD [s] and its SE per scenario, Table I's ADD per delay)
+    and the ADD of every run per scenario (the same runs for every candidate: compare them pairwise)."""
     from detectors.metrics import mean_se
-    from detectors.neural import NeuralDelayDetector
 
     suite = selection_suite()
-    detector = NeuralDelayDetector(model=model)
-    dt = detector.plant.dt
+    detector = candidate(model)
+    dt = suite["calibration"].loop()[0].dt
     start, steps = time.perf_counter(), 0
     clean = simulate_scenario(suite["calibration"], calibration_runs)
     peaks = detector.run(clean.u, clean.y).statistic.max(axis=1)
     steps += clean.y.size
-    threshold = float(np.nextafter(np.quantile(peaks, 1.0 - fa_budget, method="higher"), 1.0))
-    config = detector.model.config
+    threshold = float(np.nextafter(np.quantile(peaks, 1.0 - fa_budget, method="higher"), np.inf))
+    config = detector.model.config if hasattr(detector, "model") else {}
     recipe = {key: config[key] for key in RECIPE_KEYS if key in config}
     result: dict = {"model": str(model), "training_command": config.get("command"), "recipe": recipe,
                     "validation_loss": config["loss_curve"][-1][2] if config.get("loss_curve") else None,
-                    "threshold": threshold, "scenarios": {}, "table1_per_delay": {}}
+                    "threshold": threshold,
+                    "clean_peak_quantiles": dict(zip(PEAK_QUANTILES, np.quantile(peaks, PEAK_QUANTILES).tolist(),
+                                                     strict=True)),
+                    "scenarios": {}, "table1_per_delay": {}}
     adds = {}
     for name in SCENARIOS:
         scenario = suite[name]
@@ -101,20 +117,19 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = command_parser(__doc__, prog="python -m experiments.select_detector")
-    parser.add_argument("models", nargs="+", type=Path, help="model files (.npz)")
+    parser.add_argument("models", nargs="+", help="model files (.npz) or detector specs")
     parser.add_argument("--runs", type=positive_int, default=500, help="runs per attacked scenario")
     parser.add_argument("--calibration-runs", type=positive_int, default=1000, help="clean runs for the threshold")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm budget per run")
     parser.add_argument("--json", type=Path, default=None, help="also write the scores to this JSON file")
     args = parser.parse_args(argv)
     from detectors.metrics import mean_se
-    from detectors.neural import NeuralDelayDetector
     from experiments.learned_detectors import check_disjoint
 
     check_disjoint([s.seed for s in selection_suite().values()])
     for model in args.models:
         try:
-            NeuralDelayDetector(model=model)
+            candidate(model)
         except ValueError as err:
             parser.error(f"models: {err}")
     results, first = [], None
@@ -126,7 +141,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         cells = "  ".join(f"{name} {m:.2f}±{se:.2f}" for name, (m, se) in r["scenarios"].items())
         paired = "  ".join(f"{name} {m:+.2f}±{se:.2f}" for name, (m, se) in r["minus_first"].items())
         delays = " ".join(f"{d}:{m:.2f}" for d, m in r["table1_per_delay"].items())
-        print(f"{model}: threshold {r['threshold']:.4f}; ADD [s] {cells}\n  minus the first model (paired) {paired}"
+        peaks = ", ".join(f"{q:g}: {v:.7g}" for q, v in r["clean_peak_quantiles"].items())
+        print(f"{model}: threshold {r['threshold']:.7g} (clean peak quantiles {peaks}); ADD [s] {cells}"
+              f"\n  minus the first model (paired) {paired}"
               f"\n  table1 per delay [s] {delays}\n  {r['run_steps_per_s']:,.0f} run-steps/s")
         if args.json is not None:  # after every model: an interrupted run keeps the finished ones
             args.json.parent.mkdir(parents=True, exist_ok=True)

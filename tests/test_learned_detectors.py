@@ -33,16 +33,18 @@ def _runs(n_runs=9, n_steps=150, seed=3):
     return traj.u[..., 0], traj.y[..., 0]
 
 
-def _random_model(path, hidden=5, seed=0, window=1, lags=0):
+def _random_model(path, hidden=5, seed=0, window=1, lags=0, bank=0):
     rng = np.random.default_rng(seed)
-    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window + lags)) / np.sqrt(window + lags),
+    current = lags + bank
+    arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window + current)) / np.sqrt(window + current),
               "weight_hh": rng.normal(size=(3 * hidden, hidden)),
               "bias_ih": rng.normal(size=3 * hidden), "bias_hh": rng.normal(size=3 * hidden),
               "head_weight": rng.normal(size=hidden), "head_bias": np.asarray(0.3),
-              "feature_mean": np.array([0.0, -3.0, 0.5, *[0.2] * lags]),
-              "feature_std": np.array([1.0, 3.0, 0.4, *[0.3] * lags])}
+              "feature_mean": np.array([0.0, -3.0, 0.5, *[0.2] * lags, *[1.0] * bank]),
+              "feature_std": np.array([1.0, 3.0, 0.4, *[0.3] * lags, *[0.8] * bank])}
     config = {"ref": 60.0, **({"window": window} if window > 1 else {}),
-              **({"lag_differences": lags, "windowed_features": 3} if lags else {})}
+              **({"lag_differences": lags, "windowed_features": 3} if lags else {}),
+              **({"loop_bank": bank, "windowed_features": 3} if bank else {})}
     return GRUModel(**arrays, config=config).save(path)
 
 
@@ -73,19 +75,19 @@ def test_window_stacking_in_torch_equals_numpy():
         assert torch.equal(network(torch.from_numpy(features)), expected)
 
 
-@pytest.mark.parametrize(("window", "lags"), [(1, 0), (4, 0), (4, 3)])
-def test_numpy_gru_equals_torch_gru(tmp_path, window, lags):
+@pytest.mark.parametrize(("window", "lags", "bank"), [(1, 0, 0), (4, 0, 0), (4, 3, 0), (4, 2, 5)])
+def test_numpy_gru_equals_torch_gru(tmp_path, window, lags, bank):
     """The detector's numpy inference against torch's own GRU (float64) on the same features."""
-    path = _random_model(tmp_path / "m.npz", window=window, lags=lags)
+    path = _random_model(tmp_path / "m.npz", window=window, lags=lags, bank=bank)
     model = GRUModel.load(path)
-    assert (model.window, model.lag_differences) == (window, lags)
+    assert (model.window, model.lag_differences, model.loop_bank) == (window, lags, bank)
     u, y = _runs()
     statistic = NeuralDelayDetector(model=path).run(u, y).statistic
-    gru = torch.nn.GRU(3 * window + lags, model.hidden, batch_first=True).double()
+    gru = torch.nn.GRU(3 * window + lags + bank, model.hidden, batch_first=True).double()
     with torch.no_grad():
         for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
             getattr(gru, f"{name}_l0").copy_(torch.from_numpy(getattr(model, name)))
-        x = (detector_features(cruise_control(), u, y, 60.0, lags) - model.feature_mean) / model.feature_std
+        x = (detector_features(cruise_control(), u, y, 60.0, lags, bank) - model.feature_mean) / model.feature_std
         x = torch.from_numpy(x)
         hidden = gru(torch.cat([torch_window(x[..., :3], window), x[..., 3:]], dim=-1))[0].numpy()
     expected = 1.0 / (1.0 + np.exp(-(hidden @ model.head_weight + model.head_bias)))
@@ -93,9 +95,9 @@ def test_numpy_gru_equals_torch_gru(tmp_path, window, lags):
     assert statistic.std() > 0.01  # not a constant: the comparison can fail
 
 
-@pytest.mark.parametrize(("window", "lags"), [(1, 0), (4, 0), (4, 3)])
-def test_compiled_gru_equals_the_numpy_reference(tmp_path, window, lags):
-    path = _random_model(tmp_path / "m.npz", hidden=7, window=window, lags=lags)
+@pytest.mark.parametrize(("window", "lags", "bank"), [(1, 0, 0), (4, 0, 0), (4, 3, 0), (4, 2, 5)])
+def test_compiled_gru_equals_the_numpy_reference(tmp_path, window, lags, bank):
+    path = _random_model(tmp_path / "m.npz", hidden=7, window=window, lags=lags, bank=bank)
     u, y = _runs()
     compiled = NeuralDelayDetector(model=path).run(u, y).statistic
     reference = NeuralDelayDetector(model=path, backend="numpy").run(u, y).statistic
@@ -104,11 +106,11 @@ def test_compiled_gru_equals_the_numpy_reference(tmp_path, window, lags):
         NeuralDelayDetector(model=path, backend="cuda")
 
 
-@pytest.mark.parametrize(("backend", "window", "lags"),
-                         [("numba", 1, 0), ("numpy", 1, 0), ("numba", 4, 0), ("numpy", 4, 0), ("numba", 4, 3),
-                          ("numpy", 4, 3)])
-def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend, window, lags):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=window, lags=lags),
+@pytest.mark.parametrize(("backend", "window", "lags", "bank"),
+                         [("numba", 1, 0, 0), ("numpy", 1, 0, 0), ("numba", 4, 0, 0), ("numpy", 4, 0, 0),
+                          ("numba", 4, 3, 0), ("numpy", 4, 3, 0), ("numba", 4, 2, 5), ("numpy", 4, 2, 5)])
+def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend, window, lags, bank):
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=window, lags=lags, bank=bank),
                                    threshold=0.7, backend=backend)
     u, y = _runs()
     batch = detector.run(u, y)
@@ -124,7 +126,7 @@ def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend
 
 
 def test_reset_runs_restarts_only_the_selected_runs(tmp_path):
-    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=4, lags=3))
+    detector = NeuralDelayDetector(model=_random_model(tmp_path / "m.npz", window=4, lags=3, bank=4))
     u, y = _runs(n_runs=4)
     fresh = detector.run(u, y).statistic
     detector.reset(4)
@@ -144,9 +146,10 @@ def test_training_is_deterministic_for_a_seed():
     assert not np.array_equal(first.weight_hh, other.weight_hh)
     assert first.config["data_seeds"] == training_seeds(1, 21)
     assert (first.lag_differences, first.windowed, first.window) == (0, 3, 16)  # the shipped recipe
-    lagged = train(seed=1, lags=2, onset_weight=5.0, **kwargs)
-    assert (lagged.lag_differences, lagged.windowed, lagged.n_features) == (2, 3, 5)
-    assert lagged.config["features"][3:] == ["|y - y(t-1)|", "|y - y(t-2)|"] and lagged.config["onset_weight"] == 5.0
+    lagged = train(seed=1, lags=2, loop_bank=2, onset_weight=5.0, **kwargs)
+    assert (lagged.lag_differences, lagged.loop_bank, lagged.windowed, lagged.n_features) == (2, 2, 3, 7)
+    assert lagged.config["features"][3:] == ["|y - y(t-1)|", "|y - y(t-2)|", "log(1 + S_1)", "log(1 + S_2)"]
+    assert lagged.config["onset_weight"] == 5.0
     with pytest.raises(ValueError, match="onset_weight must be a finite number > 0, got 0"):
         train(seed=1, onset_weight=0.0, **kwargs)
 
@@ -199,6 +202,7 @@ def test_bad_models_and_plants_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"weight_ih has shape \(15, 3\), expected \(15, 6\)"):
         GRUModel(**{n: getattr(bad, n) for n in WEIGHT_NAMES}, config={"window": 2})
     for config, message in [({"lag_differences": -1}, "lag_differences must be an integer >= 0, got -1"),
+                            ({"loop_bank": 1.5}, "loop_bank must be an integer >= 0, got 1.5"),
                             ({"windowed_features": 4}, "windowed_features must be <= 3 features, got 4"),
                             ({"windowed_features": "2"}, "windowed_features must be an integer >= 1, got '2'")]:
         with pytest.raises(ValueError, match=message):
@@ -313,6 +317,11 @@ def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
     for name, (add, se) in result["scenarios"].items():
         assert 0 <= add <= suite[name].n_steps * 0.1 and se >= 0
     assert set(result["table1_per_delay"]) <= {round(0.1 * d, 1) for d in range(1, 13)}
+    quantiles = list(result["clean_peak_quantiles"].values())
+    assert quantiles == sorted(quantiles) and result["threshold"] > quantiles[-1]  # 99 % of 20 runs: the highest
+    # any spec is a candidate, e.g. the loop bank (a log-likelihood ratio: its threshold is not a probability)
+    reference, _ = score("detectors.loop_bank:LoopCUSUMDetector", runs=24, calibration_runs=20)
+    assert reference["threshold"] > 1 and reference["recipe"] == {} and reference["validation_loss"] is None
 
 
 def test_selection_command_refuses_a_missing_model(tmp_path, capsys):
@@ -333,7 +342,7 @@ def test_selection_command_keeps_the_scored_models_when_interrupted(tmp_path, mo
             raise KeyboardInterrupt
         calls.append(model)
         return {"model": str(model), "scenarios": {}, "table1_per_delay": {}, "threshold": 0.5,
-                "run_steps_per_s": 1.0}, {name: np.zeros(3) for name in select.SCENARIOS}
+                "clean_peak_quantiles": {}, "run_steps_per_s": 1.0}, {name: np.zeros(3) for name in select.SCENARIOS}
 
     monkeypatch.setattr(select, "score", fake_score)
     out = tmp_path / "scores.json"
