@@ -172,6 +172,11 @@ class LoopBank:
             self._start(np.flatnonzero(fresh), y[fresh])
         return statistic
 
+    def step_compiled(self, u_prev: np.ndarray | None, y: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """:meth:`step` by the compiled kernel (the numbers of :meth:`steps`, one step at a time)."""
+        u = np.zeros_like(y) if u_prev is None else u_prev
+        return self.steps(u[:, None], y[:, None], t)[:, 0]
+
     def steps(self, u_prev: np.ndarray, y: np.ndarray, t0: np.ndarray) -> np.ndarray:
         """Continue every run over T steps (compiled): ``u_prev`` (n_runs, T, 1), ``y`` (n_runs, T, 1), each
         run's step at the first of them ``t0`` (n_runs,); returns ``S_d`` (n_runs, T, max_delay), the numbers of
@@ -219,10 +224,8 @@ class LoopCUSUMDetector(_PlantDetector):
         pass  # a restarted run's clock is 0: the bank starts it afresh from y_0
 
     def _update(self, u, y, t):
-        if self.bank_backend == "numpy":
-            return self.bank.step(u, y, t).max(axis=1)
-        u_prev = np.zeros_like(y) if u is None else u
-        return self.bank.steps(u_prev[:, None], y[:, None], t)[:, 0].max(axis=1)
+        step = self.bank.step if self.bank_backend == "numpy" else self.bank.step_compiled
+        return step(u, y, t).max(axis=1)
 
     def run(self, u, y, x0=None) -> DetectionResult:
         """Whole horizons at once (compiled); the same numbers as streaming :meth:`update`."""

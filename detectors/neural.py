@@ -239,12 +239,8 @@ class NeuralDelayDetector(_PlantDetector):
             self._y_recent = np.concatenate([y[:, None], self._y_recent[:, :-1]], axis=1)
             raw = np.concatenate([raw, differences], axis=1)
         if self._bank is not None:
-            if self.gru_backend == "numpy":
-                cusum = self._bank.step(u, y, t)
-            else:
-                u_prev = np.zeros_like(y[:, :self.plant.n_u]) if u is None else u
-                cusum = self._bank.steps(u_prev[:, None], y[:, None], t)[:, 0]
-            raw = np.concatenate([raw, np.log1p(cusum)], axis=1)
+            bank_step = self._bank.step if self.gru_backend == "numpy" else self._bank.step_compiled
+            raw = np.concatenate([raw, np.log1p(bank_step(u, y, t))], axis=1)
         step = self._standardised(raw)
         history = np.concatenate([self._recent, step[:, None, :m.windowed]], axis=1)  # the window, oldest first
         self._recent = history[:, 1:]
