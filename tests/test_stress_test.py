@@ -215,3 +215,30 @@ def test_each_objective_is_calibrated_on_its_own_loop():
     assert delay.closed_loop_from is None and not delay.attacked and delay.n_steps >= HORIZON
     # damage: the loop closes at the setting's earliest closing step (the most closed-loop exposure)
     assert damage.closed_loop_from == CLOSING[0] and not damage.attacked and damage.n_steps >= HORIZON
+
+
+def test_learned_attacker_training_is_deterministic_for_a_seed():
+    """Same seed, same curve and parameters (twice in one process); another seed differs (not vacuous)."""
+    import torch
+
+    from experiments.stress.learned import train_attacker
+    from experiments.stress.retrain import first_difference
+
+    def trained(seed):
+        policies, curve, _ = train_attacker("ppo", Setting(horizon=200), "cusum", 8.0, True, timesteps=4096,
+                                            seed=seed, snapshots=1)
+        return curve, torch.nn.utils.parameters_to_vector(policies[-1][1].parameters()).detach()
+
+    (curve, params), (again, params_again), (other, params_other) = trained(0), trained(0), trained(1)
+    assert len(curve) == 2 and first_difference(again, curve) is None
+    assert torch.equal(params, params_again)
+    assert not torch.equal(params, params_other) and first_difference(other, curve) == 0
+
+
+def test_first_difference_of_training_curves():
+    from experiments.stress.retrain import first_difference
+
+    a = [{"steps": 1, "mean_return": 1.0}, {"steps": 2, "mean_return": 2.0}]
+    assert first_difference(a, list(a)) is None
+    assert first_difference(a, [a[0], {"steps": 2, "mean_return": 2.5}]) == 1
+    assert first_difference(a, a[:1]) == 1
