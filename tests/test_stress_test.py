@@ -242,3 +242,12 @@ def test_first_difference_of_training_curves():
     assert first_difference(a, list(a)) is None
     assert first_difference(a, [a[0], {"steps": 2, "mean_return": 2.5}]) == 1
     assert first_difference(a, a[:1]) == 1
+
+
+def test_retrain_names_a_missing_row_or_report(capsys):
+    from experiments.stress.retrain import main
+
+    for argv in (["nope", "delay", "ppo", "0"], ["cusum", "delay", "ppo", "0", "--json", "/no/such.json"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert "argument --json" in capsys.readouterr().err

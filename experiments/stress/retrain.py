@@ -57,11 +57,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=positive_int, default=1, help="trainings in this process")
     parser.add_argument("--json", type=Path, default=Path("docs/data/stress_test.json"), help="stress-test report")
     args = parser.parse_args(argv)
-    report = json.loads(args.json.read_text())
     try:
+        report = json.loads(args.json.read_text())
         row = committed_row(report, args.detector, args.objective, args.attacker, args.seed)
-    except ValueError as err:
-        parser.error(str(err))
+    except (OSError, ValueError, KeyError) as err:
+        parser.error(f"argument --json: {args.json}: {err!r}")
     for repeat in range(args.repeats):
         start = time.perf_counter()
         curve = retrain(report, row)
