@@ -80,6 +80,31 @@ def onset_weights(label: np.ndarray, weight: float, steps: int) -> np.ndarray:
     return np.where((label > 0) & (since_onset <= steps), weight, 1.0).astype(np.float32)
 
 
+def segment_loss(logit, label, generator, max_length: int, per_run: int):
+    """The "cusum" objective: the logits are per-step evidence, and the sum over a segment is trained as the
+    logit of "attacked from the segment's start" against "clean" (balanced cross-entropy), so that it
+    approximates the segment's log likelihood ratio. Per run, ``per_run`` segments from the onset (lengths
+    uniform on 1 ... ``max_length``, cut at the horizon) and ``per_run`` clean ones before it."""
+    import torch
+
+    n_runs, n_steps = logit.shape
+    attacked = label.any(dim=1)
+    onset = torch.where(attacked, label.argmax(dim=1), torch.full((n_runs,), n_steps))
+    total = torch.nn.functional.pad(torch.cumsum(logit, dim=1), (1, 0))  # total[:, k] = sum of steps < k
+
+    def lengths():
+        return torch.randint(1, max_length + 1, (n_runs, per_run), generator=generator)
+
+    start = onset[:, None].expand(-1, per_run).clamp(max=n_steps)
+    end = torch.minimum(start + lengths(), torch.tensor(n_steps))
+    evidence_attacked = (total.gather(1, end) - total.gather(1, start))[attacked]
+    length = torch.minimum(lengths(), onset[:, None])
+    clean_start = (torch.rand((n_runs, per_run), generator=generator) * (onset[:, None] - length + 1)).floor().long()
+    evidence_clean = total.gather(1, clean_start + length) - total.gather(1, clean_start)
+    softplus = torch.nn.functional.softplus
+    return softplus(-evidence_attacked).mean() + softplus(evidence_clean).mean()
+
+
 def attack_schedules(n_steps: int, hold_out: Sequence[str] = ()) -> dict[str, DelaySchedule]:
     """The training attack of each family of :data:`ATTACK_FAMILIES` not in ``hold_out``, onsets uniform
     on [50, n_steps - 1]; the parameters are those of the leaderboard's scenarios (``experiments.board.suite``)
@@ -196,7 +221,8 @@ def export(network, mean: np.ndarray, std: np.ndarray, config: dict) -> GRUModel
 def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iterations: int = 3000, hidden: int = 64,
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
           window: int = WINDOW, lags: int = 0, loop_bank: int = 0, onset_weight: float = 1.0, onset_steps: int = 20,
-          command: str = "", progress: bool = True) -> GRUModel:
+          objective: str = "posterior", segment_steps: int = 64, command: str = "",
+          progress: bool = True) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
     from tqdm import tqdm
@@ -213,6 +239,9 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     if not (math.isfinite(onset_weight) and onset_weight > 0):
         raise ValueError(f"onset_weight must be a finite number > 0, got {onset_weight!r}")
     probability("closed_loop_share", closed_loop_share)
+    if objective not in ("posterior", "cusum"):
+        raise ValueError(f"objective must be 'posterior' or 'cusum', got {objective!r}")
+    integer("segment_steps", segment_steps, minimum=1)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
     start = time.perf_counter()
     data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share,
@@ -234,7 +263,13 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         weight = torch.from_numpy(onset_weights(data.label, onset_weight, onset_steps))
         x_val, label_val = torch.from_numpy(validation.features), torch.from_numpy(validation.label)
         generator = torch.Generator().manual_seed(seed)
-        loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
+        if objective == "posterior":
+            loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
+        else:
+            validation_generator = torch.Generator()
+
+            def loss_fn(logit, label, weight=None, generator=generator):
+                return segment_loss(logit, label, generator, segment_steps, 8)
         curve = []
         bar = tqdm(range(iterations), desc="training", unit="it", disable=not progress)
         for it in bar:
@@ -247,7 +282,11 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
             schedule.step()
             if (it + 1) % max(iterations // 20, 1) == 0 or it + 1 == iterations:
                 with torch.no_grad():
-                    val = float(loss_fn(network(x_val), label_val))
+                    if objective == "posterior":
+                        val = float(loss_fn(network(x_val), label_val))
+                    else:
+                        validation_generator.manual_seed(seed + 1)
+                        val = float(loss_fn(network(x_val), label_val, generator=validation_generator))
                 curve.append([it + 1, round(float(loss.detach()), 5), round(val, 5)])
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}", validation=f"{val:.4f}")
     finally:
@@ -256,7 +295,8 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
               "iterations": iterations, "hidden": hidden, "window": window, "windowed_features": windowed,
               "lag_differences": lags, "loop_bank": loop_bank, "onset_weight": onset_weight,
-              "onset_steps": onset_steps, "batch": batch, "learning_rate": learning_rate,
+              "onset_steps": onset_steps, "statistic": objective, "segment_steps": segment_steps,
+              "batch": batch, "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
               "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
               "ref": PAPER_SPEED,
@@ -284,6 +324,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--onset-weight", type=positive_float, default=1.0,
                         help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
     parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")
+    parser.add_argument("--objective", choices=("posterior", "cusum"), default="posterior",
+                        help="posterior: per-step cross-entropy of 'attack started'; cusum: per-step evidence "
+                             "whose segment sums are trained as log likelihood ratios, summed by Page's CUSUM")
+    parser.add_argument("--segment-steps", type=positive_int, default=64,
+                        help="longest segment of the cusum objective")
     parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,
                         help="attack family left out of training (repeatable), for generalisation tests")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -294,7 +339,7 @@ def main(argv: list[str] | None = None) -> None:
                   hidden=args.hidden, batch=args.batch, window=args.window, lags=args.lag_differences,
                   loop_bank=args.loop_bank,
                   onset_weight=args.onset_weight, onset_steps=args.onset_steps,
-                  hold_out=args.hold_out,
+                  hold_out=args.hold_out, objective=args.objective, segment_steps=args.segment_steps,
                   command=provenance("agents.train_detector", argv), progress=not args.no_progress)
     path = model.save(args.out)
     c = model.config

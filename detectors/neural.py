@@ -201,7 +201,9 @@ class NeuralDelayDetector(_PlantDetector):
                              f"({self.model.windowed} windowed), the plant gives {expected} ({base}): 2 n_y + n_u "
                              "windowed, then n_y per lag difference and one per loop-bank delay")
         check_training_plant(self.model.config, plant, self.model_path)
-        self.threshold = check_threshold(threshold, unit_interval=True)
+        #: "cusum" models give per-step evidence (a log likelihood ratio), summed by Page's CUSUM
+        self.cusum = self.model.config.get("statistic", "posterior") == "cusum"
+        self.threshold = check_threshold(threshold, unit_interval=not self.cusum)
         self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
         self._bank = loop_bank(plant, self.ref, self.model.loop_bank)
         if backend not in BACKENDS:
@@ -217,6 +219,7 @@ class NeuralDelayDetector(_PlantDetector):
         m = self.model
         self._filter.reset(n_runs)
         self._h = np.zeros((n_runs, m.hidden))
+        self._sum = np.zeros(n_runs)
         self._recent = np.zeros((n_runs, m.window - 1, m.windowed))  # standardised windowed features, oldest first
         self._y_recent = np.zeros((n_runs, m.lag_differences, self.plant.n_y))  # y of the last D steps, newest first
         if self._bank is not None:
@@ -225,6 +228,7 @@ class NeuralDelayDetector(_PlantDetector):
     def _restart(self, runs, x0):
         self._filter.reset_runs(runs, x0)
         self._h[runs] = 0.0
+        self._sum[runs] = 0.0
         self._recent[runs] = 0.0  # self._y_recent is refilled at the run's first step
 
     def _standardised(self, features: np.ndarray) -> np.ndarray:
@@ -247,8 +251,21 @@ class NeuralDelayDetector(_PlantDetector):
         if self.gru_backend == "numpy":
             inputs = np.concatenate([history[:, ::-1].reshape(y.shape[0], -1), step[:, m.windowed:]], axis=1)
             self._h, logit = gru_step(m, self._h, inputs)
-            return expit(logit)
-        return self._compiled(history, step[:, None, m.windowed:])[:, 0]
+            return self._accumulate(expit(logit)[:, None])[:, 0]
+        return self._accumulate(self._compiled(history, step[:, None, m.windowed:]))[:, 0]
+
+    def _accumulate(self, probability: np.ndarray) -> np.ndarray:
+        """The statistic of steps (n, T): the probability, or for a "cusum" model Page's CUSUM of the logits."""
+        if not self.cusum:
+            return probability
+        evidence = np.log(probability) - np.log1p(-probability)
+        statistic = np.empty_like(evidence)
+        total = self._sum
+        for k in range(evidence.shape[1]):
+            total = np.maximum(total + evidence[:, k], 0.0)
+            statistic[:, k] = total
+        self._sum = total
+        return statistic
 
     def _compiled(self, lagged: np.ndarray, current: np.ndarray) -> np.ndarray:
         probability = np.empty(current.shape[:2])
@@ -270,7 +287,7 @@ class NeuralDelayDetector(_PlantDetector):
         before = _y_before(y, m.lag_differences)
         self._y_recent = before[:, before.shape[1] - m.lag_differences:][:, ::-1].copy()
         self._time = self._time + y.shape[1]
-        statistic = self._compiled(lagged, features[:, :, m.windowed:])
+        statistic = self._accumulate(self._compiled(lagged, features[:, :, m.windowed:]))
         return DetectionResult(statistic, self.alarm_from(statistic))
 
     def __repr__(self) -> str:

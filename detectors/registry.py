@@ -21,7 +21,9 @@ from detectors.baselines import (
     ShiryaevDelayDetector,
 )
 from detectors.imm import IMMDelayDetector
+from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import NeuralDelayDetector
+from detectors.neural_bank import NeuralBankDetector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
@@ -32,9 +34,12 @@ BUILTIN = {
     "mht": MultipleHypothesisDetector,
     "shiryaev": ShiryaevDelayDetector,
     "glr": GLRDelayDetector,
-    # learned: the shipped GRU (detectors/models/neural_gru.npz) and PPO policy (needs stable-baselines3)
+    # learned: the shipped GRU (detectors/models/neural_gru.npz), PPO policy (needs stable-baselines3),
+    # likelihood-ratio bank (detectors/models/learned_bank.npz) and the GRU and bank together
     "neural": NeuralDelayDetector,
     "ppo-detector": ShippedPPODetector,
+    "learned-bank": LearnedBankDetector,
+    "neural-bank": NeuralBankDetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,
@@ -70,13 +75,14 @@ class ProtocolAdapter(Detector):
         return f"ProtocolAdapter({self.inner!r})"
 
 
-#: Spec prefixes of trained models: ``neural:PATH`` (an ``.npz`` of ``agents.train_detector``) and
-#: ``sb3:PATH`` (a ``model.zip`` of ``agents.train_rl_detector``).
-MODEL_PREFIXES = ("neural", "sb3")
+#: Spec prefixes of trained models: ``neural:PATH`` (an ``.npz`` of ``agents.train_detector``),
+#: ``neural-bank:PATH`` (that GRU with the shipped learned bank) and ``sb3:PATH`` (a ``model.zip`` of
+#: ``agents.train_rl_detector``).
+MODEL_PREFIXES = ("neural", "neural-bank", "sb3")
 
 
 def model_file(spec: str) -> str | None:
-    """The model path of a ``neural:PATH`` or ``sb3:PATH`` spec, else None."""
+    """The model path of a ``neural:PATH``, ``neural-bank:PATH`` or ``sb3:PATH`` spec, else None."""
     prefix, sep, path = spec.partition(":")
     return path if sep and prefix in MODEL_PREFIXES else None
 
@@ -92,6 +98,8 @@ def _factory(spec: str):
             raise ValueError(f"detector spec {spec!r} names no model file (give {spec}path/to/model)")
         if spec.startswith("sb3:"):
             return functools.partial(SB3PolicyDetector, model=path)
+        if spec.startswith("neural-bank:"):
+            return functools.partial(NeuralBankDetector, neural_model=path)
         return functools.partial(NeuralDelayDetector, model=path)
     if ":" not in spec:
         raise ValueError(f"unknown detector {spec!r}; built-ins: {sorted(BUILTIN)}, or give 'package.module:Class'")
@@ -120,9 +128,11 @@ def load_detector(spec: str, *, plant=None, **kwargs) -> Detector:
     Parameters
     ----------
     spec : a built-in name (``imm``, ``chi2``, ``cusum``, ``mht``, ``shiryaev``, ``glr``, the shipped learned
-        detectors ``neural`` and ``ppo-detector``, the cheats ``sentinel-input`` and ``sentinel-repeat``), a
-        trained model ``neural:path/model.npz`` or ``sb3:path/model.zip``, or an import path
-        ``package.module:Class`` (any callable).
+        detectors ``neural``, ``ppo-detector``, ``learned-bank`` and ``neural-bank``, the cheats
+        ``sentinel-input`` and ``sentinel-repeat``), a trained model ``neural:path/model.npz``,
+        ``neural-bank:path/model.npz`` (that GRU with the learned bank) or ``sb3:path/model.zip``, or an import
+        path ``package.module:Class`` (any callable; e.g. ``detectors.learned_bank:LearnedBankDetector`` with
+        ``model=path``).
     plant : the plant (:class:`delay_env.plant.LinearPlant`); passed to the constructor only if it takes a
         ``plant`` argument (or ``**kwargs``), so a plant-free plugin may be built with the same call.
     **kwargs : the constructor's other arguments (e.g. ``threshold=``). ``"imm"`` without arguments is the

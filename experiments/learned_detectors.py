@@ -22,7 +22,10 @@ import numpy as np
 
 from delay_env.arguments import command_parser, positive_int, provenance, run_command
 from delay_env.plotting import pyplot, save_figure
+from detectors.learned_bank import SHIPPED_MODEL as LEARNED_BANK_MODEL
+from detectors.learned_bank import LearnedBankModel
 from detectors.neural import SHIPPED_MODEL, GRUModel
+from detectors.neural_bank import load_offsets, offset_key
 from detectors.sb3 import CONFIG_NAME, SHIPPED_POLICY
 from experiments.stress.report import STRESS_RESULTS, Z95, usable_stress_results
 
@@ -39,7 +42,10 @@ def _relative(path: Path) -> str:
 
 #: Learned detectors: label -> registry spec.
 LEARNED = {"neural": "neural", f"neural ({HOLDOUT_FAMILY} held out)": f"neural:{_relative(HOLDOUT_MODEL)}",
-           "PPO detector": "ppo-detector"}
+           "PPO detector": "ppo-detector", "learned bank": "learned-bank", "neural + bank": "neural-bank",
+           f"neural + bank ({HOLDOUT_FAMILY} held out)": f"neural-bank:{_relative(HOLDOUT_MODEL)}"}
+#: The detectors measured against the issue's goals (each with its twin trained without HOLDOUT_FAMILY).
+GOAL_DETECTORS = ("neural", "neural + bank")
 #: Model-based detectors: label -> registry spec. ``loop-cusum`` (:mod:`detectors.loop_bank`, not a board default)
 #: also knows the driver model: what a model of the human is worth.
 BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
@@ -65,6 +71,17 @@ def shipped_configs() -> dict[str, dict]:
     """The training config stored with each shipped learned model that exists, by label."""
     configs = {label: GRUModel.load(path).config for label, path in
                (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)) if path.is_file()}
+    if LEARNED_BANK_MODEL.is_file():
+        configs["learned bank"] = LearnedBankModel.load(LEARNED_BANK_MODEL).config
+    offsets = load_offsets()["offsets"]
+    for gru in ("neural", f"neural ({HOLDOUT_FAMILY} held out)"):
+        path = SHIPPED_MODEL if gru == "neural" else HOLDOUT_MODEL
+        fitted = offsets.get(offset_key(path, LEARNED_BANK_MODEL)) if path.is_file() else None
+        if fitted is not None and gru in configs and "learned bank" in configs:
+            parts = (configs[gru], configs["learned bank"], fitted)  # train both, then fit the offset
+            configs[gru.replace("neural", "neural + bank", 1)] = {
+                "command": "; ".join(c["command"] for c in parts),
+                "training_seconds": sum(c["training_seconds"] for c in parts)}
     policy_config = SHIPPED_POLICY.with_name(CONFIG_NAME)
     if policy_config.is_file():
         configs["PPO detector"] = json.loads(policy_config.read_text())
@@ -123,11 +140,11 @@ def compare(data: dict) -> dict:
     return table
 
 
-def goals(table: dict) -> dict:
-    """The issue's two goals, measured: the neural detector within 1.5x of the bound on table1; the
-    held-out model no worse than the best baseline on the held-out family (within 1.96 SE)."""
-    neural = table.get("table1", {}).get("detectors", {}).get("neural")
-    held = table.get(HOLDOUT_FAMILY, {}).get("detectors", {}).get(f"neural ({HOLDOUT_FAMILY} held out)")
+def goals(table: dict, label: str = "neural") -> dict:
+    """The issue's two goals, measured for ``label`` (a key of :data:`LEARNED`): within 1.5x of the bound on
+    table1; its held-out twin no worse than the best baseline on the held-out family (within 1.96 SE)."""
+    neural = table.get("table1", {}).get("detectors", {}).get(label)
+    held = table.get(HOLDOUT_FAMILY, {}).get("detectors", {}).get(f"{label} ({HOLDOUT_FAMILY} held out)")
     return {
         "table1_ratio_to_bound": None if neural is None else neural["to_bound"],
         "table1_goal_met": None if neural is None else neural["to_bound"] <= GOAL_RATIO,
@@ -153,8 +170,9 @@ def _table1_threshold(data: dict, spec: str) -> float:
                 and r["family"] == "realistic" and r["variant"] == "calibrated")
 
 
-#: Detectors whose per-delay ADD the report shows beside the neural detector's (the best baselines of table1).
-PER_DELAY_BASELINES = ("glr", "shiryaev", "loop-cusum")
+#: Detectors whose per-delay ADD the report shows beside the neural detector's (the best baselines of table1,
+#: and the GRU with the learned bank).
+PER_DELAY_BASELINES = ("glr", "shiryaev", "loop-cusum", "neural-bank")
 
 
 def per_delay(data: dict, runs: int, detector: str = "neural",
@@ -305,7 +323,7 @@ def markdown(table: dict, goal: dict, costs: dict, stress: list[dict], stress_no
                       default=None) for label in labels}
     lines += ["", "Largest upper 95 % bound of the held-out PFA over the attacked scenarios: " +
               ", ".join(f"{k} {v:.3f}" for k, v in pfa.items() if v is not None) + ".", "",
-              "Goals: " + _goal_text(goal), ""]
+              "Goals:", "", *(f"- {label}: " + _goal_text(g, label) for label, g in goal.items()), ""]
     if delays:
         others = list(delays[0].get("others", {}))
         lines += ["Table I per delay: the neural detector's calibrated ADD (the board's runs and threshold), the "
@@ -339,13 +357,13 @@ def _num(value) -> str:
     return "–" if value is None else f"{value:.1f}"
 
 
-def _goal_text(goal: dict) -> str:
+def _goal_text(goal: dict, label: str = "neural") -> str:
     ratio = goal["table1_ratio_to_bound"]
     held = goal["holdout_minus_best_s"]
-    parts = ["table1: neural / bound = " + ("not measured" if ratio is None else
-                                             f"{ratio:.2f} (goal <= {GOAL_RATIO}: "
-                                             f"{'met' if goal['table1_goal_met'] else 'not met'})")]
-    parts.append(f"{HOLDOUT_FAMILY} held out: neural minus best baseline = " + (
+    parts = [f"table1: {label} / bound = " + ("not measured" if ratio is None else
+                                               f"{ratio:.2f} (goal <= {GOAL_RATIO}: "
+                                               f"{'met' if goal['table1_goal_met'] else 'not met'})")]
+    parts.append(f"{HOLDOUT_FAMILY} held out: {label} minus best baseline = " + (
         "not measured" if held is None else f"{held:+.2f} ± {goal['holdout_minus_best_se_s']:.2f} s (goal: no "
         f"worse, within 1.96 SE: {'met' if goal['holdout_goal_met'] else 'not met'})"))
     return "; ".join(parts) + "."
@@ -391,7 +409,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"the {label} model cannot be ranked: {err}")
     data = board(args.runs, args.out / "board", not args.no_progress)
     table = compare(data)
-    goal = goals(table)
+    goal = {label: goals(table, label) for label in GOAL_DETECTORS}
     delays = per_delay(data, args.runs)
     response = onset_response(data)
     stress, note = adaptive()

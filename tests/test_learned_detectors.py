@@ -33,7 +33,7 @@ def _runs(n_runs=9, n_steps=150, seed=3):
     return traj.u[..., 0], traj.y[..., 0]
 
 
-def _random_model(path, hidden=5, seed=0, window=1, lags=0, bank=0):
+def _random_model(path, hidden=5, seed=0, window=1, lags=0, bank=0, statistic="posterior"):
     rng = np.random.default_rng(seed)
     current = lags + bank
     arrays = {"weight_ih": rng.normal(size=(3 * hidden, 3 * window + current)) / np.sqrt(window + current),
@@ -44,7 +44,8 @@ def _random_model(path, hidden=5, seed=0, window=1, lags=0, bank=0):
               "feature_std": np.array([1.0, 3.0, 0.4, *[0.3] * lags, *[0.8] * bank])}
     config = {"ref": 60.0, **({"window": window} if window > 1 else {}),
               **({"lag_differences": lags, "windowed_features": 3} if lags else {}),
-              **({"loop_bank": bank, "windowed_features": 3} if bank else {})}
+              **({"loop_bank": bank, "windowed_features": 3} if bank else {}),
+              **({"statistic": statistic} if statistic != "posterior" else {})}
     return GRUModel(**arrays, config=config).save(path)
 
 
@@ -123,6 +124,47 @@ def test_streaming_equals_batch_and_batch_size_does_not_matter(tmp_path, backend
     assert np.array_equal(batch.alarm, batch.statistic >= 0.7)
     for rows in (slice(0, 1), slice(2, 3), slice(4, 9)):
         assert np.array_equal(detector.run(u[rows], y[rows]).statistic, batch.statistic[rows])
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_cusum_model_sums_its_logits_with_page_s_recursion(tmp_path, backend):
+    posterior = NeuralDelayDetector(model=_random_model(tmp_path / "p.npz", window=4), backend=backend)
+    cusum = NeuralDelayDetector(model=_random_model(tmp_path / "c.npz", window=4, statistic="cusum"),
+                                threshold=3.0, backend=backend)
+    u, y = _runs()
+    p = posterior.run(u, y).statistic
+    logit = np.log(p / (1.0 - p))
+    expected, total = np.empty_like(logit), np.zeros(logit.shape[0])
+    for t in range(logit.shape[1]):  # Page: S_t = max(0, S_{t-1} + l_t), S_{-1} = 0
+        total = np.maximum(total + logit[:, t], 0.0)
+        expected[:, t] = total
+    result = cusum.run(u, y)
+    np.testing.assert_allclose(result.statistic, expected, rtol=1e-9, atol=1e-9)
+    assert (expected == 0).any() and expected.max() > 3.0  # restarts and alarms both happen: the check can fail
+    assert np.array_equal(result.alarm, result.statistic >= 3.0)
+    cusum.reset(u.shape[0])
+    stream = np.stack([cusum.update(u[:, t - 1] if t else None, y[:, t])[0] for t in range(y.shape[1])], axis=1)
+    assert np.array_equal(stream, result.statistic)
+    for rows in (slice(0, 1), slice(4, 9)):
+        assert np.array_equal(cusum.run(u[rows], y[rows]).statistic, result.statistic[rows])
+
+
+def test_segment_loss_sums_the_evidence_of_each_segment():
+    from agents.train_detector import segment_loss
+
+    label = torch.tensor([[0, 0, 0, 1, 1, 1], [0, 0, 0, 0, 0, 0]], dtype=torch.float32)
+    logit = torch.tensor([[-1.0, -2.0, -3.0, 4.0, 5.0, 6.0], [-1.0] * 6])
+    for seed in range(5):
+        loss = segment_loss(logit, label, torch.Generator().manual_seed(seed), max_length=1, per_run=3)
+        # one-step segments: the attacked one is step 3 (4.0); the clean ones any step before the onset
+        attacked = torch.nn.functional.softplus(torch.tensor(-4.0))
+        clean = torch.nn.functional.softplus(torch.tensor([-1.0, -2.0, -3.0]))
+        assert clean.min() + attacked - 1e-6 <= loss <= clean.max() + attacked + 1e-6
+    long = segment_loss(logit, label, torch.Generator().manual_seed(0), max_length=100, per_run=2)
+    # segments cut at the horizon: the attacked sum is 15; clean ones lie in [0, 3) of run 0, [0, 6) of run 1
+    assert long < torch.nn.functional.softplus(torch.tensor(-15.0)) + torch.nn.functional.softplus(torch.tensor(-1.0))
+    wrong = segment_loss(-logit, label, torch.Generator().manual_seed(0), max_length=100, per_run=2)
+    assert wrong > 10  # evidence of the wrong sign is punished
 
 
 def test_reset_runs_restarts_only_the_selected_runs(tmp_path):
@@ -212,7 +254,7 @@ def test_bad_models_and_plants_are_refused(tmp_path):
     # a learned detector knows only its training plant (the car): another plant of the same shape is refused
     from delay_env.plants import dc_motor
 
-    for name in ("neural", "ppo-detector"):
+    for name in ("neural", "ppo-detector", "learned-bank"):
         with pytest.raises(ValueError, match="was trained on .* retrain it"):
             load_detector(name, plant=dc_motor().plant)
 

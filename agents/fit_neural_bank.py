@@ -1,0 +1,93 @@
+"""Fit the offset of the neural-bank detector (detectors.neural_bank): the GRU's log odds onto the bank's scale.
+
+    python -m agents.fit_neural_bank [--neural-model PATH ...] [--runs 2000] [--fa-budget 0.01]
+
+For each GRU model (default: the shipped one and its replay-held-out twin) with the shipped learned bank:
+simulate ``--runs`` clean runs of the realistic family's calibration scenario, re-seeded with a training
+seed (disjoint from every board and stress-test seed, asserted), take each run's peak statistic of the bank
+(its CUSUM) and of the GRU (its log odds), and set ``offset = q_bank - q_gru``, the difference of their
+``1 - fa_budget`` quantiles: at a common threshold each part alone would raise about as many false alarms.
+Writes the table of offsets (keyed by both model files' SHA-256) to ``detectors/models/neural_bank.npz``,
+replacing the entries of the pairs it fits and keeping the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from agents.train_detector import training_seeds
+from delay_env.arguments import command_parser, open_unit_float, positive_int, provenance, run_command
+from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
+from detectors.learned_bank import LearnedBankDetector
+from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
+from detectors.neural import NeuralDelayDetector
+from detectors.neural_bank import SHIPPED_OFFSETS, load_offsets, log_odds, offset_key, save_offsets
+from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
+from experiments.select_detector import simulate_scenario
+
+#: The training group whose seed simulates the clean runs (the GRU's and the bank's data use groups 0 ... 40).
+OFFSET_GROUP = 999
+
+
+def clean_scenario(seed: int = 0):
+    """The realistic family's calibration scenario (no attack), re-seeded from training seed ``seed``."""
+    from experiments.board.suite import CALIBRATION, family_suite
+    data_seed = training_seeds(seed, OFFSET_GROUP + 1)[OFFSET_GROUP]
+    check_disjoint([data_seed])
+    scenario = next(s for s in family_suite("realistic") if s.name == CALIBRATION)
+    return dataclasses.replace(scenario, seed=data_seed)
+
+
+def fit_offset(neural_model: str | Path, bank_model: str | Path, u: np.ndarray, y: np.ndarray,
+               fa_budget: float) -> dict:
+    """The offset of a (GRU, bank) pair from clean runs ``u``, ``y`` (n_runs, T), with the quantiles behind it."""
+    bank_peak = LearnedBankDetector(model=bank_model).run(u, y).statistic.max(axis=1)
+    gru_peak = log_odds(NeuralDelayDetector(model=neural_model).run(u, y).statistic).max(axis=1)
+    q_bank, q_gru = (float(np.quantile(peak, 1.0 - fa_budget)) for peak in (bank_peak, gru_peak))
+    return {"offset": q_bank - q_gru, "bank_quantile": q_bank, "gru_log_odds_quantile": q_gru}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = command_parser(__doc__, prog="python -m agents.fit_neural_bank")
+    parser.add_argument("--neural-model", type=Path, action="append", default=None,
+                        help=f"GRU model file (repeatable; default the shipped {SHIPPED_GRU.name} and "
+                             f"{HOLDOUT_MODEL.name})")
+    parser.add_argument("--bank-model", type=Path, default=SHIPPED_BANK, help="learned-bank model file")
+    parser.add_argument("--runs", type=positive_int, default=2000, help="clean runs")
+    parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm rate matched")
+    parser.add_argument("--seed", type=int, default=0, help="training seed of the clean runs")
+    parser.add_argument("--out", type=Path, default=SHIPPED_OFFSETS, help="offsets file (.npz)")
+    args = parser.parse_args(argv)
+    models = args.neural_model or [SHIPPED_GRU, HOLDOUT_MODEL]
+    for path in (*models, args.bank_model):
+        if not path.is_file():
+            parser.error(f"no model file {path}")
+    start = time.perf_counter()
+    scenario = clean_scenario(args.seed)
+    traj = simulate_scenario(scenario, args.runs)
+    u, y = traj.u[..., 0], traj.y[..., 0]
+    table = load_offsets(args.out)
+    simulated = time.perf_counter() - start
+    for model in models:
+        began = time.perf_counter()
+        fitted = fit_offset(model, args.bank_model, u, y, args.fa_budget)
+        table["offsets"][offset_key(model, args.bank_model)] = {
+            **fitted, "training_seconds": simulated + time.perf_counter() - began, "neural_model": model.name,
+            "bank_model": args.bank_model.name, "runs": args.runs,
+            "steps": int(y.shape[1]), "fa_budget": args.fa_budget, "data_seed": scenario.seed,
+            "scenario": scenario.name, "command": provenance("agents.fit_neural_bank", argv)}
+        print(f"{model.name} + {args.bank_model.name}: offset {fitted['offset']:.4f} (bank quantile "
+              f"{fitted['bank_quantile']:.4f}, GRU log-odds quantile {fitted['gru_log_odds_quantile']:.4f})")
+    path = save_offsets(table, args.out)
+    seconds = time.perf_counter() - start
+    print(f"wrote {path}: {len(models) * u.size / seconds:,.0f} run-steps/s, {seconds:.0f} s "
+          f"(`{provenance('agents.fit_neural_bank', argv)}`)")
+
+
+if __name__ == "__main__":
+    run_command(main)

@@ -1,0 +1,198 @@
+"""Train the learned likelihood-ratio bank (:mod:`detectors.learned_bank`) on simulated training runs.
+
+1. Simulate, from training seeds only (:func:`agents.train_detector.training_seeds`, disjoint from every
+   board and selection seed): the attack mixture of the realistic family with the human driver (its clean
+   steps train "no attack") and, for every delay d = 1 ... D, step attacks of d steps from an onset uniform
+   on [150, 400] (500-step runs; their steps a = 0 ... A - 1 after the onset, and older ones, train
+   "delay d, age a").
+2. Least squares per hypothesis: each predictor ``o_t ~ N(W_h^T x_t, S_h)`` on its steps.
+3. The Gaussian likelihood of every hypothesis' steps, with the MLP ``phi`` added to the regressors (its
+   weights in the heads start at 0, so training starts at the least-squares fit), by Adam; the last tenth
+   of the runs of every group is held out and reports the validation log likelihood per step.
+
+    python -m agents.train_learned_bank --out detectors/models/learned_bank.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.train_detector import training_mixture, training_seeds
+from delay_env import cruise_control, simulate
+from delay_env.attacks import StepDelay
+from delay_env.plant import PAPER_SPEED, family_loop
+from detectors.learned_bank import LearnedBankModel, observations, regressors
+
+DEFAULTS = {"window": 24, "taus": [30, 150], "max_delay": 20, "ages": 40, "y_scale": 3.0, "u_scale": 2.0,
+            "ref": PAPER_SPEED}
+ONSETS, STEPS = (150, 400), 500
+
+
+def _steps(seed_group: int, schedule, runs: int, n_steps: int, config: dict):
+    controller, noise_after_channel = family_loop("realistic")
+    traj = simulate(cruise_control(), controller, schedule, runs, n_steps, seed_group,
+                    noise_after_channel=noise_after_channel)
+    obs = observations(traj.y[..., 0], traj.u[..., 0], config)
+    return obs, regressors(obs, config), traj.onset
+
+
+def hypothesis_steps(config: dict, seed: int, runs: int, older: int, rng: np.random.Generator):
+    """Per hypothesis h the (x, o) of its steps, split into training and validation (the last tenth of runs):
+    ``{h: (x_train, o_train, x_val, o_val)}``, plus the x, o of every training step for least squares."""
+    groups = training_seeds(seed, 21 + config["max_delay"])
+    split = int(0.9 * runs)
+    rows: dict[int, list] = {}
+    obs, x, onset = _steps(groups[0], training_mixture(1000), runs // 2, 1000, config)
+    t = np.arange(1000)
+    clean = (t[None, :] < onset[:, None]) & (t[None, :] >= config["window"])
+    train, val = clean.copy(), clean.copy()
+    train[split // 2:], val[:split // 2] = False, False
+    rows[0] = [x[train], obs[train], x[val], obs[val]]
+    t = np.arange(STEPS)
+    for d in range(1, config["max_delay"] + 1):
+        obs, x, onset = _steps(groups[d], StepDelay(d, ONSETS), runs, STEPS, config)
+        age = t[None, :] - onset[:, None]
+        for a in range(config["ages"] + 1):
+            mask = (age == a) if a < config["ages"] else (age >= a)
+            if a == config["ages"]:  # older onsets: ``older`` random steps per run
+                keep = np.zeros_like(mask)
+                for i in range(runs):
+                    keep[i, rng.choice(np.flatnonzero(mask[i]), older, replace=False)] = True
+                mask = keep
+            train, val = mask.copy(), mask.copy()
+            train[split:], val[:split] = False, False
+            rows[1 + (d - 1) * (config["ages"] + 1) + a] = [x[train], obs[train], x[val], obs[val]]
+    return rows
+
+
+def least_squares(rows: dict, n_hypotheses: int, ridge: float = 1e-6):
+    heads, covariances = [], []
+    for h in range(n_hypotheses):
+        x, o = rows[h][0], rows[h][1]
+        w = np.linalg.solve(x.T @ x + ridge * len(x) * np.eye(x.shape[1]), x.T @ o)
+        r = o - x @ w
+        heads.append(w)
+        covariances.append(r.T @ r / len(x))
+    return np.stack(heads), np.stack(covariances)
+
+
+def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hidden: int = 32, features: int = 4,
+          iterations: int = 2000, batch: int = 4096, lr: float = 1e-3, progress: bool = True,
+          command: str = "") -> LearnedBankModel:
+    import torch
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    n_hyp = 1 + config["max_delay"] * (config["ages"] + 1)
+    rows = hypothesis_steps(config, seed, runs, older, rng)
+    heads_ls, cov_ls = least_squares(rows, n_hyp)
+    simulated = time.perf_counter() - start
+    torch.manual_seed(seed)
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(seed)
+
+    def stacked(part: int):
+        x = torch.from_numpy(np.concatenate([rows[h][part] for h in range(n_hyp)])).float()
+        o = torch.from_numpy(np.concatenate([rows[h][part + 1] for h in range(n_hyp)])).float()
+        h = torch.cat([torch.full((len(rows[h][part]),), h) for h in range(n_hyp)])
+        return x, o, h
+
+    X, Obs, H = stacked(0)
+    Xv, Obsv, Hv = stacked(2)
+    weight = (1.0 / torch.bincount(H, minlength=n_hyp).clamp(min=1).float())[H]  # every hypothesis equal
+    n_x = X.shape[1]
+    mlp = torch.nn.Sequential(torch.nn.Linear(n_x, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, hidden),
+                              torch.nn.Tanh(), torch.nn.Linear(hidden, features))
+    heads_x = torch.nn.Parameter(torch.from_numpy(heads_ls).float())
+    heads_phi = torch.nn.Parameter(torch.zeros(n_hyp, features, 2))
+    chol = np.linalg.cholesky(cov_ls)
+    log_diag = torch.nn.Parameter(torch.from_numpy(np.log(np.stack([chol[:, 0, 0], chol[:, 1, 1]], 1))).float())
+    lower = torch.nn.Parameter(torch.from_numpy(chol[:, 1, 0]).float())
+
+    def log_likelihood(x, o, h):
+        z = torch.cat([x, mlp(x)], 1)
+        r = o - torch.einsum("bf,bfo->bo", z, torch.cat([heads_x[h], heads_phi[h]], 1))
+        l00, l11 = log_diag[h, 0].exp(), log_diag[h, 1].exp()
+        e0 = r[:, 0] / l00
+        e1 = (r[:, 1] - lower[h] * e0) / l11
+        return -0.5 * (e0 ** 2 + e1 ** 2) - log_diag[h].sum(1) - float(np.log(2 * np.pi))
+
+    def validation() -> float:
+        """Log likelihood per step of the held-out runs, every hypothesis weighted equally (as in training)."""
+        with torch.no_grad():
+            ll = torch.cat([log_likelihood(Xv[i:i + 65536], Obsv[i:i + 65536], Hv[i:i + 65536])
+                            for i in range(0, len(Xv), 65536)])
+            sums = torch.zeros(n_hyp, dtype=torch.float64).index_add_(0, Hv, ll.double())
+            return float((sums / torch.bincount(Hv, minlength=n_hyp).clamp(min=1)).mean())
+
+    initial = validation()
+    # the least-squares parts move 10 times slower than the MLP and its weights in the heads
+    groups: list[dict[str, Any]] = [{"params": [*mlp.parameters(), heads_phi]},
+                                    {"params": [heads_x, log_diag, lower], "lr": lr / 10}]
+    opt = torch.optim.Adam(groups, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations)
+    bar = tqdm(range(iterations), desc="training", disable=not progress, mininterval=10)
+    for _ in bar:
+        idx = torch.multinomial(weight, batch, replacement=True, generator=gen)
+        loss = -log_likelihood(X[idx], Obs[idx], H[idx]).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    final = validation()
+    kept = "trained" if final > initial else "least_squares"
+    if kept == "least_squares":  # training did not help on held-out runs: keep the fit it started from
+        with torch.no_grad():
+            heads_x.copy_(torch.from_numpy(heads_ls).float())
+            heads_phi.zero_()
+            log_diag.copy_(torch.from_numpy(np.log(np.stack([chol[:, 0, 0], chol[:, 1, 1]], 1))).float())
+            lower.copy_(torch.from_numpy(chol[:, 1, 0]).float())
+    seconds = time.perf_counter() - start
+    print(f"validation log likelihood per step: least squares {initial:.5f}, trained {final:.5f} (kept: {kept}); "
+          f"{seconds:.0f} s ({simulated:.0f} s simulation and least squares)", file=sys.stderr)
+    linear = [m for m in mlp if isinstance(m, torch.nn.Linear)]
+    ld, lo = log_diag.detach().double().numpy(), lower.detach().double().numpy()
+    chol = np.zeros((n_hyp, 2, 2))
+    chol[:, 0, 0], chol[:, 1, 1], chol[:, 1, 0] = np.exp(ld[:, 0]), np.exp(ld[:, 1]), lo
+    cov = chol @ chol.transpose(0, 2, 1)
+    data_seeds = training_seeds(seed, 21 + config["max_delay"])
+    full_config = {**config, "plant": repr(cruise_control()), "family": "realistic", "command": command,
+                   "seed": seed, "data_seeds": data_seeds,
+                   "runs_per_delay": runs, "older_steps_per_run": older, "hidden": hidden, "features": features,
+                   "iterations": iterations, "batch": batch, "lr": lr,
+                   "validation_log_likelihood": {"least_squares": initial, "trained": final}, "kept": kept,
+                   "training_seconds": seconds}
+    heads = torch.cat([heads_x, heads_phi], 1).detach().double().numpy()
+    return LearnedBankModel(heads=heads, covariances=cov,
+                            w0=linear[0].weight.detach().double().numpy(), b0=linear[0].bias.detach().double().numpy(),
+                            w1=linear[1].weight.detach().double().numpy(), b1=linear[1].bias.detach().double().numpy(),
+                            w2=linear[2].weight.detach().double().numpy(), b2=linear[2].bias.detach().double().numpy(),
+                            config=full_config)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m agents.train_learned_bank", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="model file (.npz)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (data and initialisation)")
+    parser.add_argument("--runs", type=int, default=4000, help="step-attack runs per delay")
+    parser.add_argument("--iterations", type=int, default=2000, help="Adam steps of the likelihood")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    command = "python -m agents.train_learned_bank " + " ".join(sys.argv[1:] if argv is None else argv)
+    model = train(dict(DEFAULTS), seed=args.seed, runs=args.runs, iterations=args.iterations,
+                  progress=not args.no_progress, command=command)
+    path = model.save(args.out)
+    print(f"saved {path} ({path.stat().st_size // 1024} KB)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""The learned likelihood-ratio bank (detectors.learned_bank, agents.train_learned_bank)."""
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from delay_env import cruise_control, simulate
+from delay_env.attacks import StepDelay
+from delay_env.plant import family_loop
+from detectors.base import shift_inputs
+from detectors.learned_bank import (
+    LearnedBankDetector,
+    LearnedBankModel,
+    log_densities,
+    observations,
+    phi,
+    regressors,
+)
+from experiments.learned_detectors import check_disjoint
+
+CONFIG = {"window": 3, "taus": [5], "max_delay": 3, "ages": 4, "y_scale": 3.0, "u_scale": 2.0, "ref": 60.0}
+
+
+def _random_model(seed=0, config=CONFIG, features=2, hidden=4):
+    rng = np.random.default_rng(seed)
+    n_x = 2 * config["window"] + 2 * len(config["taus"]) + 1
+    n_h = 1 + config["max_delay"] * (config["ages"] + 1)
+    root = rng.normal(size=(n_h, 2, 2)) * 0.3
+    return LearnedBankModel(
+        heads=rng.normal(size=(n_h, n_x + features, 2)) * 0.3,
+        covariances=root @ root.transpose(0, 2, 1) + 0.1 * np.eye(2),
+        w0=rng.normal(size=(hidden, n_x)), b0=rng.normal(size=hidden), w1=rng.normal(size=(hidden, hidden)),
+        b1=rng.normal(size=hidden), w2=rng.normal(size=(features, hidden)), b2=rng.normal(size=features),
+        config=dict(config))
+
+
+def _runs(n_runs=5, n_steps=120, seed=3, onsets=(30, 80)):
+    controller, noise_after_channel = family_loop("realistic")
+    traj = simulate(cruise_control(), controller, StepDelay(2, onsets), n_runs, n_steps, seed,
+                    noise_after_channel=noise_after_channel)
+    return traj.u[..., 0], traj.y[..., 0]
+
+
+@pytest.fixture
+def model_path(tmp_path):
+    return _random_model().save(tmp_path / "bank.npz")
+
+
+def test_streaming_reference_equals_compiled_batch_and_runs_are_independent(model_path):
+    u, y = _runs()
+    detector = LearnedBankDetector(model_path)
+    batch = detector.run(u, y).statistic
+    detector.reset(len(y))
+    u_prev = shift_inputs(u)
+    streamed = np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
+    np.testing.assert_allclose(streamed, batch, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(detector.run(u[2:3], y[2:3]).statistic, batch[2:3], rtol=1e-12)
+    assert batch.max() > 0  # not vacuous
+
+
+def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_out(model_path):
+    """Page's CUSUM per delay with the age of its last restart, from scipy's Gaussian densities."""
+    u, y = _runs(n_runs=1, n_steps=60, onsets=(20, 30))
+    model = LearnedBankModel.load(model_path)
+    yc = (y[0] - 60.0) / 3.0
+    up = np.concatenate([[0.0], u[0, :-1] / 2.0])
+    sums, ages, expected, windows = np.zeros(3), np.zeros(3, int), [], []
+    average = np.zeros(2)
+    for t in range(60):
+        lagged = []
+        for k in range(1, 4):
+            lagged += [yc[max(t - k, 0)], up[t - k] if t - k >= 0 else 0.0]
+        x = np.array([*lagged, *average, 1.0])
+        windows.append(x)
+        z = np.concatenate([x, phi(model, x)])
+        o = np.array([yc[t], up[t]])
+
+        def density(h, z=z, o=o):
+            return multivariate_normal(z @ model.heads[h], model.covariances[h]).logpdf(o)
+
+        for d in range(3):
+            h = 1 + d * 5 + min(ages[d], 4)
+            sums[d] = max(0.0, sums[d] + density(h) - density(0))
+            ages[d] = ages[d] + 1 if sums[d] > 0 else 0
+        expected.append(sums.max())
+        average = 0.8 * average + 0.2 * o
+    statistic = LearnedBankDetector(model_path).run(u, y).statistic[0]
+    np.testing.assert_allclose(statistic, expected, rtol=1e-9, atol=1e-9)
+    assert np.ptp(expected) > 0
+    # the training's regressors are the same windows
+    np.testing.assert_allclose(regressors(observations(y, u, CONFIG), CONFIG)[0], windows, rtol=1e-12)
+
+
+def test_regressors_and_densities_match_their_definition(model_path):
+    model = LearnedBankModel.load(model_path)
+    obs = np.random.default_rng(1).normal(size=(2, 7, 2))
+    x = regressors(obs, CONFIG)
+    assert x.shape == (2, 7, 9)  # 3 lags of (y, u), one average of each, 1
+    np.testing.assert_allclose(x[:, 0, 0], obs[:, 0, 0])  # y before the first step: y_0
+    np.testing.assert_allclose(x[:, 0, 1], 0.0)  # u_{-1} = 0
+    np.testing.assert_allclose(x[:, 4, 2:4], obs[:, 2])  # lag 2
+    z = np.concatenate([x, phi(model, x)], axis=2)
+    heads = np.full((2, 7), 3)
+    expected = [[multivariate_normal(z[i, t] @ model.heads[3], model.covariances[3]).logpdf(obs[i, t])
+                 for t in range(7)] for i in range(2)]
+    np.testing.assert_allclose(log_densities(model, z, obs, heads), expected, rtol=1e-10)
+
+
+def test_reset_runs_restarts_only_the_selected_runs(model_path):
+    u, y = _runs(n_runs=3, n_steps=40, onsets=(10, 30))
+    detector = LearnedBankDetector(model_path)
+    whole = detector.run(u, y).statistic
+    detector.reset(3)
+    u_prev = shift_inputs(u)
+    for t in range(20):
+        detector.update(None if t == 0 else u_prev[:, t], y[:, t])
+    detector.reset_runs(np.array([True, False, False]))
+    restarted = []
+    for t in range(20):
+        fresh = np.where(np.arange(3) == 0, y[:, t], y[:, 20 + t])
+        step_u = np.where(np.arange(3) == 0, u_prev[:, t], u_prev[:, 20 + t])
+        restarted.append(detector.update(step_u, fresh)[0])  # run 0 ignores its u at its first step
+    np.testing.assert_allclose(np.array(restarted)[:, 0], whole[0, :20], rtol=1e-10)
+    np.testing.assert_allclose(np.array(restarted)[:, 1], whole[1, 20:], rtol=1e-10)
+
+
+def test_bad_models_and_thresholds_are_refused(tmp_path, model_path):
+    with pytest.raises(FileNotFoundError, match="no learned-bank model"):
+        LearnedBankDetector(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="threshold"):
+        LearnedBankDetector(model_path, threshold=-1.0)
+    good = _random_model()
+    with pytest.raises(ValueError, match="heads must have shape"):
+        LearnedBankModel(**{**good.__dict__, "heads": good.heads[:-1]})
+    with pytest.raises(ValueError, match="positive definite"):
+        LearnedBankModel(**{**good.__dict__, "covariances": -good.covariances})
+    bad = good.heads.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="heads has non-finite"):
+        LearnedBankModel(**{**good.__dict__, "heads": bad})
+    np.savez(tmp_path / "other.npz", weights=np.zeros(3))
+    with pytest.raises(ValueError, match="not a learned-bank model"):
+        LearnedBankModel.load(tmp_path / "other.npz")
+
+
+def test_training_is_deterministic_for_a_seed_and_uses_training_seeds_only():
+    pytest.importorskip("torch")
+    from agents.train_learned_bank import train
+
+    config = {**CONFIG, "window": 2, "max_delay": 2, "ages": 3}
+    first = train(dict(config), seed=1, runs=20, older=5, hidden=3, features=2, iterations=3, batch=64,
+                  progress=False)
+    second = train(dict(config), seed=1, runs=20, older=5, hidden=3, features=2, iterations=3, batch=64,
+                   progress=False)
+    for name in ("heads", "covariances", "w0", "w2"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name))
+    other = train(dict(config), seed=2, runs=20, older=5, hidden=3, features=2, iterations=3, batch=64,
+                  progress=False)
+    assert not np.array_equal(first.heads, other.heads)
+    check_disjoint(first.config["data_seeds"])
+    assert np.isfinite(list(first.config["validation_log_likelihood"].values())).all()
+
+
+def test_saved_model_is_the_least_squares_fit_when_training_does_not_help():
+    """lr = 0: the likelihood cannot improve, so the model is the least-squares fit (heads, covariances)."""
+    pytest.importorskip("torch")
+    from agents.train_learned_bank import hypothesis_steps, least_squares, train
+
+    config = {**CONFIG, "window": 2, "max_delay": 2, "ages": 3}
+    model = train(dict(config), seed=1, runs=20, older=5, hidden=3, features=2, iterations=2, batch=64, lr=0.0,
+                  progress=False)
+    assert model.config["kept"] == "least_squares"
+    rows = hypothesis_steps(dict(config), 1, 20, 5, np.random.default_rng(1))
+    heads, covariances = least_squares(rows, 1 + 2 * 4)
+    np.testing.assert_allclose(model.heads[:, :heads.shape[1]], heads, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(model.heads[:, heads.shape[1]:], 0.0)
+    np.testing.assert_allclose(model.covariances, covariances, rtol=1e-4)
+
+
+def test_shipped_model_loads_by_name_offline_and_says_how_it_was_trained():
+    from delay_env import cruise_control
+    from detectors.learned_bank import SHIPPED_MODEL
+    from detectors.registry import load_detector
+
+    assert SHIPPED_MODEL.stat().st_size < 500_000
+    detector = load_detector("learned-bank", plant=cruise_control())
+    assert isinstance(detector, LearnedBankDetector) and detector.model_path == SHIPPED_MODEL
+    config = detector.model.config
+    assert config["command"].startswith("python -m agents.train_learned_bank")
+    assert config["family"] == "realistic" and config["plant"] == repr(cruise_control())
+    check_disjoint(config["data_seeds"])
+    u, y = _runs(n_runs=2)
+    statistic = detector.run(u, y).statistic
+    assert (statistic >= 0).all() and np.isfinite(statistic).all()
