@@ -81,7 +81,8 @@ def shipped_configs() -> dict[str, dict]:
             parts = (configs[gru], configs["learned bank"], fitted)  # train both, then fit the offset
             configs[gru.replace("neural", "neural + bank", 1)] = {
                 "command": "; ".join(c["command"] for c in parts),
-                "training_seconds": sum(c["training_seconds"] for c in parts)}
+                "training_seconds": sum(c["training_seconds"] for c in parts),
+                "data_seeds": [*parts[0]["data_seeds"], *parts[1]["data_seeds"], fitted["data_seed"]]}
     policy_config = SHIPPED_POLICY.with_name(CONFIG_NAME)
     if policy_config.is_file():
         configs["PPO detector"] = json.loads(policy_config.read_text())
