@@ -376,7 +376,7 @@ def plot(table: dict, path: Path, command: str) -> Path | None:
         return None
     labels = [*LEARNED, "loop-cusum", "glr", "shiryaev"]
     scenarios = list(table)
-    fig, ax = plt.subplots(figsize=(10, 4.4))
+    fig, ax = plt.subplots(figsize=(10, 4.8))
     width = 0.8 / (len(labels) + 1)
     for i, label in enumerate(["bound", *labels]):
         values = [table[s]["bound_s"] if label == "bound" else
@@ -388,7 +388,7 @@ def plot(table: dict, path: Path, command: str) -> Path | None:
     ax.set_ylabel("ADD (Def. 2) [s], calibrated")
     ax.set_title("Learned detectors vs baselines vs the bound (realistic family, common false-alarm budget)",
                  fontsize=10)
-    ax.legend(fontsize=7, ncol=len(labels) + 1, loc="upper center", bbox_to_anchor=(0.5, -0.08))
+    ax.legend(fontsize=7, ncol=6, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     fig.text(0.01, 0.01, command, fontsize=7, color="grey")
     return save_figure(plt, fig, path)
 
