@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from collections.abc import Sequence
@@ -26,6 +25,7 @@ import numpy as np
 
 from agents.train_detector import training_mixture, training_seeds
 from delay_env import cruise_control, simulate
+from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
 from delay_env.attacks import StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
 from detectors.learned_bank import LearnedBankModel, observations, regressors
@@ -179,20 +179,18 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m agents.train_learned_bank", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog="python -m agents.train_learned_bank")
     parser.add_argument("--out", type=Path, required=True, help="model file (.npz)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed (data and initialisation)")
-    parser.add_argument("--runs", type=int, default=4000, help="step-attack runs per delay")
-    parser.add_argument("--iterations", type=int, default=2000, help="Adam steps of the likelihood")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (data and initialisation)")
+    parser.add_argument("--runs", type=positive_int, default=4000, help="step-attack runs per delay")
+    parser.add_argument("--iterations", type=positive_int, default=2000, help="Adam steps of the likelihood")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    command = "python -m agents.train_learned_bank " + " ".join(sys.argv[1:] if argv is None else argv)
     model = train(dict(DEFAULTS), seed=args.seed, runs=args.runs, iterations=args.iterations,
-                  progress=not args.no_progress, command=command)
+                  progress=not args.no_progress, command=provenance("agents.train_learned_bank", argv))
     path = model.save(args.out)
     print(f"saved {path} ({path.stat().st_size // 1024} KB)")
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main, note="nothing was saved; rerun the command")

@@ -8,7 +8,7 @@ statistic is
 
 the bank's CUSUM and the GRU's log odds of "attack started", moved onto the bank's scale by ``offset``: the
 difference of the two statistics' peak quantiles at the same false-alarm rate on clean runs from training
-seeds (``python -m agents.fit_neural_bank``), so that at a common threshold each part alone would raise
+seeds (``python -m experiments.fit_neural_bank``), so that at a common threshold each part alone would raise
 about as many false alarms. Calibrate the threshold as for any detector.
 
 The fitted offsets are in :data:`SHIPPED_OFFSETS`, keyed by the SHA-256 of the GRU and bank model files, so
@@ -32,7 +32,7 @@ from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
 from detectors.neural import NeuralDelayDetector
 
 SHIPPED_OFFSETS = Path(__file__).with_name("models") / "neural_bank.npz"
-FIT_COMMAND = "python -m agents.fit_neural_bank"
+FIT_COMMAND = "python -m experiments.fit_neural_bank"
 
 
 def file_hash(path: str | Path) -> str:

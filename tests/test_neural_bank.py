@@ -1,11 +1,10 @@
-"""The GRU and the learned bank together (detectors.neural_bank, agents.fit_neural_bank)."""
+"""The GRU and the learned bank together (detectors.neural_bank, experiments.fit_neural_bank)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from agents.fit_neural_bank import OFFSET_GROUP, clean_scenario, fit_offset
 from agents.train_detector import TRAIN_SEED
 from delay_env import cruise_control, simulate
 from delay_env.attacks import StepDelay
@@ -17,6 +16,7 @@ from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
 from detectors.neural import GRUModel, NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector, load_offsets, offset_key
 from detectors.registry import load_detector
+from experiments.fit_neural_bank import OFFSET_GROUP, clean_scenario, fit_offset
 from experiments.learned_detectors import HOLDOUT_MODEL
 
 
@@ -74,7 +74,7 @@ def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused
     assert held_out.offset == table[offset_key(HOLDOUT_MODEL, SHIPPED_BANK)]["offset"]
     shipped = GRUModel.load(SHIPPED_GRU)  # "retrained": another file, whose offset was never fitted
     retrained = dataclasses.replace(shipped, config={**shipped.config, "seed": 1}).save(tmp_path / "gru.npz")
-    with pytest.raises(ValueError, match="no fitted offset .*agents.fit_neural_bank"):
+    with pytest.raises(ValueError, match="no fitted offset .*experiments.fit_neural_bank"):
         NeuralBankDetector(neural_model=retrained)
     assert NeuralBankDetector(neural_model=retrained, offset=1.0).offset == 1.0
     with pytest.raises(ValueError, match="offset"):

@@ -1,6 +1,6 @@
 """Fit the offset of the neural-bank detector (detectors.neural_bank): the GRU's log odds onto the bank's scale.
 
-    python -m agents.fit_neural_bank [--neural-model PATH ...] [--runs 2000] [--fa-budget 0.01]
+    python -m experiments.fit_neural_bank [--neural-model PATH ...] [--runs 2000] [--fa-budget 0.01]
 
 For each GRU model (default: the shipped one and its replay-held-out twin) with the shipped learned bank:
 simulate ``--runs`` clean runs of the realistic family's calibration scenario, re-seeded with a training
@@ -53,7 +53,7 @@ def fit_offset(neural_model: str | Path, bank_model: str | Path, u: np.ndarray, 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m agents.fit_neural_bank")
+    parser = command_parser(__doc__, prog="python -m experiments.fit_neural_bank")
     parser.add_argument("--neural-model", type=Path, action="append", default=None,
                         help=f"GRU model file (repeatable; default the shipped {SHIPPED_GRU.name} and "
                              f"{HOLDOUT_MODEL.name})")
@@ -80,13 +80,13 @@ def main(argv: Sequence[str] | None = None) -> None:
             **fitted, "training_seconds": simulated + time.perf_counter() - began, "neural_model": model.name,
             "bank_model": args.bank_model.name, "runs": args.runs,
             "steps": int(y.shape[1]), "fa_budget": args.fa_budget, "data_seed": scenario.seed,
-            "scenario": scenario.name, "command": provenance("agents.fit_neural_bank", argv)}
+            "scenario": scenario.name, "command": provenance("experiments.fit_neural_bank", argv)}
         print(f"{model.name} + {args.bank_model.name}: offset {fitted['offset']:.4f} (bank quantile "
               f"{fitted['bank_quantile']:.4f}, GRU log-odds quantile {fitted['gru_log_odds_quantile']:.4f})")
     path = save_offsets(table, args.out)
     seconds = time.perf_counter() - start
     print(f"wrote {path}: {len(models) * u.size / seconds:,.0f} run-steps/s, {seconds:.0f} s "
-          f"(`{provenance('agents.fit_neural_bank', argv)}`)")
+          f"(`{provenance('experiments.fit_neural_bank', argv)}`)")
 
 
 if __name__ == "__main__":
