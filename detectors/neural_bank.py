@@ -53,13 +53,6 @@ def load_offsets(path: str | Path = SHIPPED_OFFSETS) -> dict:
         return json.loads(str(data["config"]))
 
 
-def save_offsets(table: dict, path: str | Path = SHIPPED_OFFSETS) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, config=json.dumps(table))
-    return path
-
-
 def log_odds(probability: np.ndarray) -> np.ndarray:
     """``logit p`` with p kept in [1e-12, 1 - 1e-12], so that a saturated GRU gives a finite statistic."""
     p = np.clip(probability, 1e-12, 1.0 - 1e-12)

@@ -14,6 +14,8 @@ replacing the entries of the pairs it fits and keeping the others.
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,12 +23,20 @@ from pathlib import Path
 import numpy as np
 
 from agents.train_detector import training_seeds
-from delay_env.arguments import command_parser, open_unit_float, positive_int, provenance, run_command
+from delay_env.arguments import (
+    command_parser,
+    non_negative_int,
+    open_unit_float,
+    positive_int,
+    provenance,
+    run_command,
+)
+from delay_env.results import write_atomic
 from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
 from detectors.neural import NeuralDelayDetector
-from detectors.neural_bank import SHIPPED_OFFSETS, load_offsets, log_odds, offset_key, save_offsets
+from detectors.neural_bank import SHIPPED_OFFSETS, load_offsets, log_odds, offset_key
 from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
 from experiments.select_detector import simulate_scenario
 
@@ -43,13 +53,26 @@ def clean_scenario(seed: int = 0):
     return dataclasses.replace(scenario, seed=data_seed)
 
 
+def bank_peaks(bank_model: str | Path, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Each clean run's peak statistic of the bank (runs ``u``, ``y`` shaped (n_runs, T))."""
+    return LearnedBankDetector(model=bank_model).run(u, y).statistic.max(axis=1)
+
+
 def fit_offset(neural_model: str | Path, bank_model: str | Path, u: np.ndarray, y: np.ndarray,
-               fa_budget: float) -> dict:
-    """The offset of a (GRU, bank) pair from clean runs ``u``, ``y`` (n_runs, T), with the quantiles behind it."""
-    bank_peak = LearnedBankDetector(model=bank_model).run(u, y).statistic.max(axis=1)
+               fa_budget: float, bank_peak: np.ndarray | None = None) -> dict:
+    """The offset of a (GRU, bank) pair from clean runs ``u``, ``y`` (n_runs, T), with the quantiles behind it
+    (``bank_peak``: the bank's :func:`bank_peaks` of these runs, if already known)."""
+    bank_peak = bank_peaks(bank_model, u, y) if bank_peak is None else bank_peak
     gru_peak = log_odds(NeuralDelayDetector(model=neural_model).run(u, y).statistic).max(axis=1)
     q_bank, q_gru = (float(np.quantile(peak, 1.0 - fa_budget)) for peak in (bank_peak, gru_peak))
     return {"offset": q_bank - q_gru, "bank_quantile": q_bank, "gru_log_odds_quantile": q_gru}
+
+
+def save_offsets(table: dict, path: Path) -> Path:
+    """Write the offsets file atomically (an interrupted run leaves the previous file whole)."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, config=json.dumps(table))
+    return write_atomic(path, buffer.getvalue())
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -60,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--bank-model", type=Path, default=SHIPPED_BANK, help="learned-bank model file")
     parser.add_argument("--runs", type=positive_int, default=2000, help="clean runs")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm rate matched")
-    parser.add_argument("--seed", type=int, default=0, help="training seed of the clean runs")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed of the clean runs")
     parser.add_argument("--out", type=Path, default=SHIPPED_OFFSETS, help="offsets file (.npz)")
     args = parser.parse_args(argv)
     models = args.neural_model or [SHIPPED_GRU, HOLDOUT_MODEL]
@@ -72,10 +95,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     traj = simulate_scenario(scenario, args.runs)
     u, y = traj.u[..., 0], traj.y[..., 0]
     table = load_offsets(args.out)
+    bank_peak = bank_peaks(args.bank_model, u, y)  # the same for every GRU
     simulated = time.perf_counter() - start
     for model in models:
         began = time.perf_counter()
-        fitted = fit_offset(model, args.bank_model, u, y, args.fa_budget)
+        fitted = fit_offset(model, args.bank_model, u, y, args.fa_budget, bank_peak)
         table["offsets"][offset_key(model, args.bank_model)] = {
             **fitted, "training_seconds": simulated + time.perf_counter() - began, "neural_model": model.name,
             "bank_model": args.bank_model.name, "runs": args.runs,
@@ -85,9 +109,9 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"{fitted['bank_quantile']:.4f}, GRU log-odds quantile {fitted['gru_log_odds_quantile']:.4f})")
     path = save_offsets(table, args.out)
     seconds = time.perf_counter() - start
-    print(f"wrote {path}: {len(models) * u.size / seconds:,.0f} run-steps/s, {seconds:.0f} s "
+    print(f"wrote {path}: {(1 + len(models)) * u.size / seconds:,.0f} run-steps/s, {seconds:.0f} s "
           f"(`{provenance('experiments.fit_neural_bank', argv)}`)")
 
 
 if __name__ == "__main__":
-    run_command(main)
+    run_command(main, note="the offsets file is unchanged; rerun the command")

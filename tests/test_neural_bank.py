@@ -98,3 +98,4 @@ def test_offset_is_the_difference_of_the_clean_peak_quantiles_from_training_seed
     expected = np.quantile(bank_peak, 0.9) - np.quantile(np.log(p_peak / (1 - p_peak)), 0.9)
     assert fitted["offset"] == pytest.approx(expected, rel=1e-9)
     assert fit_offset(SHIPPED_GRU, SHIPPED_BANK, u, y, fa_budget=0.1) == fitted  # deterministic
+    assert fit_offset(SHIPPED_GRU, SHIPPED_BANK, u, y, fa_budget=0.1, bank_peak=bank_peak) == fitted
