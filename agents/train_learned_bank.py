@@ -5,7 +5,12 @@
    steps train "no attack") and, for every delay d = 1 ... D, step attacks of d steps from an onset uniform
    on [150, 400] (500-step runs; their steps a = 0 ... A - 1 after the onset, and older ones, train
    "delay d, age a").
-2. Least squares per hypothesis: each predictor ``o_t ~ N(W_h^T x_t, S_h)`` on its steps.
+   The same with the cruise controller engaged from step :data:`CLOSING_STEP` (clean runs for "no attack",
+   the step attacks for the delays; seed groups of their own) trains the closed-loop part.
+2. Least squares per hypothesis: each predictor ``o_t ~ N(W_h^T x_t, S_h)`` on its steps; in the closed
+   loop one input predictor ``u_{t-1} ~ N(clip(c^T x_t, u_lo, u_hi), s)`` on the clean closed-loop steps
+   (``u_lo``, ``u_hi``: the input's smallest and largest training value) and per hypothesis
+   ``y_t ~ N(a_h^T x_t + b_h u_{t-1}, sigma_h^2)``.
 3. The Gaussian likelihood of every hypothesis' steps, with the MLP ``phi`` added to the regressors (its
    weights in the heads start at 0, so training starts at the least-squares fit), by Adam; the last tenth
    of the runs of every group is held out and reports the validation log likelihood per step.
@@ -26,38 +31,56 @@ import numpy as np
 from agents.train_detector import training_mixture, training_seeds
 from delay_env import cruise_control, simulate
 from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
-from delay_env.attacks import StepDelay
+from delay_env.attacks import NoAttack, StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
-from detectors.learned_bank import LearnedBankModel, observations, regressors
+from detectors.learned_bank import CLOSED_WEIGHT, LearnedBankModel, closed_log_densities, observations, regressors
 
 DEFAULTS = {"window": 24, "taus": [30, 150], "max_delay": 20, "ages": 40, "y_scale": 3.0, "u_scale": 2.0,
             "ref": PAPER_SPEED}
 ONSETS, STEPS = (150, 400), 500
+#: Step from which the cruise controller drives in the closed-loop training runs (before every onset).
+CLOSING_STEP = 50
+#: Least ``s`` of the closed loop's input predictor (scaled units). The controller's law is exact, so the
+#: fitted variance is the ridge's bias (1e-11); that small, the ridge's bias on large closed-loop swings
+#: (1e-4) would cost the closed-loop predictors hundreds of nats and hand the step to the open-loop ones.
+INPUT_VARIANCE_FLOOR = 1e-6
 
 
-def _steps(seed_group: int, schedule, runs: int, n_steps: int, config: dict):
-    controller, noise_after_channel = family_loop("realistic")
+def _steps(seed_group: int, schedule, runs: int, n_steps: int, config: dict, closed_loop_from: int | None = None):
+    controller, noise_after_channel = family_loop("realistic", closed_loop_from=closed_loop_from)
     traj = simulate(cruise_control(), controller, schedule, runs, n_steps, seed_group,
                     noise_after_channel=noise_after_channel)
     obs = observations(traj.y[..., 0], traj.u[..., 0], config)
     return obs, regressors(obs, config), traj.onset
 
 
-def hypothesis_steps(config: dict, seed: int, runs: int, older: int, rng: np.random.Generator):
+def seed_groups(config: dict, seed: int) -> list[int]:
+    """The data seeds: the open loop's groups first (nominal, then delay d at index d), the closed loop's from
+    index ``21 + max_delay`` on."""
+    return training_seeds(seed, 2 * (21 + config["max_delay"]))
+
+
+def hypothesis_steps(config: dict, seed: int, runs: int, older: int, rng: np.random.Generator,
+                     closed: bool = False):
     """Per hypothesis h the (x, o) of its steps, split into training and validation (the last tenth of runs):
-    ``{h: (x_train, o_train, x_val, o_val)}``, plus the x, o of every training step for least squares."""
-    groups = training_seeds(seed, 21 + config["max_delay"])
+    ``{h: (x_train, o_train, x_val, o_val)}``; with ``closed`` those of the closed loop (the controller drives
+    from :data:`CLOSING_STEP` on; its first step's ``u_{t-1}`` is the driver's and is left out)."""
+    groups = seed_groups(config, seed)
+    closing = CLOSING_STEP if closed else None
+    if closed:
+        groups = groups[21 + config["max_delay"]:]
     split = int(0.9 * runs)
     rows: dict[int, list] = {}
-    obs, x, onset = _steps(groups[0], training_mixture(1000), runs // 2, 1000, config)
+    nominal = NoAttack() if closed else training_mixture(1000)
+    obs, x, onset = _steps(groups[0], nominal, runs // 2, 1000, config, closing)
     t = np.arange(1000)
-    clean = (t[None, :] < onset[:, None]) & (t[None, :] >= config["window"])
+    clean = (t[None, :] < onset[:, None]) & (t[None, :] >= max(config["window"], (closing or 0) + 1))
     train, val = clean.copy(), clean.copy()
     train[split // 2:], val[:split // 2] = False, False
     rows[0] = [x[train], obs[train], x[val], obs[val]]
     t = np.arange(STEPS)
     for d in range(1, config["max_delay"] + 1):
-        obs, x, onset = _steps(groups[d], StepDelay(d, ONSETS), runs, STEPS, config)
+        obs, x, onset = _steps(groups[d], StepDelay(d, ONSETS), runs, STEPS, config, closing)
         age = t[None, :] - onset[:, None]
         for a in range(config["ages"] + 1):
             mask = (age == a) if a < config["ages"] else (age >= a)
@@ -83,6 +106,39 @@ def least_squares(rows: dict, n_hypotheses: int, ridge: float = 1e-6):
     return np.stack(heads), np.stack(covariances)
 
 
+def closed_least_squares(rows: dict, n_hypotheses: int, bounds: np.ndarray, ridge: float = 1e-6):
+    """The closed loop's predictors: ``c``, ``s`` of the input on the nominal steps inside the input's range
+    ``bounds`` (the saturated ones are explained by the clip), and per hypothesis ``(a_h, b_h)``,
+    ``sigma_h^2`` of ``y`` given the regressors and the input (``s`` at least :data:`INPUT_VARIANCE_FLOOR`).
+    Ridge regression: in the closed loop each past input is a function of the past output, so the columns
+    are collinear."""
+    def fit(x, target):
+        w = np.linalg.solve(x.T @ x + ridge * len(x) * np.eye(x.shape[1]), x.T @ target)
+        return w, float(np.mean((target - x @ w) ** 2))
+
+    x, u = rows[0][0], rows[0][1][:, 1]
+    inside = (u > bounds[0]) & (u < bounds[1])
+    input_head, input_variance = fit(x[inside], u[inside])
+    heads, variances = zip(*(fit(np.concatenate([rows[h][0], rows[h][1][:, 1:]], axis=1), rows[h][1][:, 0])
+                             for h in range(n_hypotheses)), strict=True)
+    return {"closed_heads": np.stack(heads), "closed_variances": np.array(variances), "input_head": input_head,
+            "input_variance": np.array([max(input_variance, INPUT_VARIANCE_FLOOR)]), "input_bounds": bounds}
+
+
+def input_range(*row_sets: dict) -> np.ndarray:
+    """The input's training range ``(u_lo, u_hi)``: its smallest and largest value on any training step."""
+    inputs = np.concatenate([r[1][:, 1] for rows in row_sets for r in rows.values()])
+    return np.array([inputs.min(), inputs.max()])
+
+
+def closed_validation(model: LearnedBankModel, rows: dict) -> float:
+    """Log likelihood per step of the held-out closed-loop runs under the closed-loop predictors, every
+    hypothesis weighted equally."""
+    values = [closed_log_densities(model, np.concatenate([x, np.zeros((len(x), model.w2.shape[0]))], 1), o,
+                                   np.full(len(x), h)).mean() for h, (_, _, x, o) in rows.items()]
+    return float(np.mean(values))
+
+
 def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hidden: int = 32, features: int = 4,
           iterations: int = 2000, batch: int = 4096, lr: float = 1e-3, progress: bool = True,
           command: str = "") -> LearnedBankModel:
@@ -94,6 +150,8 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
     n_hyp = 1 + config["max_delay"] * (config["ages"] + 1)
     rows = hypothesis_steps(config, seed, runs, older, rng)
     heads_ls, cov_ls = least_squares(rows, n_hyp)
+    closed_rows = hypothesis_steps(config, seed, runs, older, rng, closed=True)
+    closed = closed_least_squares(closed_rows, n_hyp, input_range(rows, closed_rows))
     simulated = time.perf_counter() - start
     torch.manual_seed(seed)
     torch.set_num_threads(1)
@@ -163,19 +221,23 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
     chol = np.zeros((n_hyp, 2, 2))
     chol[:, 0, 0], chol[:, 1, 1], chol[:, 1, 0] = np.exp(ld[:, 0]), np.exp(ld[:, 1]), lo
     cov = chol @ chol.transpose(0, 2, 1)
-    data_seeds = training_seeds(seed, 21 + config["max_delay"])
     full_config = {**config, "plant": repr(cruise_control()), "family": "realistic", "command": command,
-                   "seed": seed, "data_seeds": data_seeds,
+                   "seed": seed, "data_seeds": seed_groups(config, seed), "closing_step": CLOSING_STEP,
+                   "closed_weight": CLOSED_WEIGHT, "input_variance_floor": INPUT_VARIANCE_FLOOR,
                    "runs_per_delay": runs, "older_steps_per_run": older, "hidden": hidden, "features": features,
                    "iterations": iterations, "batch": batch, "lr": lr,
                    "validation_log_likelihood": {"least_squares": initial, "trained": final}, "kept": kept,
                    "training_seconds": seconds}
     heads = torch.cat([heads_x, heads_phi], 1).detach().double().numpy()
-    return LearnedBankModel(heads=heads, covariances=cov,
-                            w0=linear[0].weight.detach().double().numpy(), b0=linear[0].bias.detach().double().numpy(),
-                            w1=linear[1].weight.detach().double().numpy(), b1=linear[1].bias.detach().double().numpy(),
-                            w2=linear[2].weight.detach().double().numpy(), b2=linear[2].bias.detach().double().numpy(),
-                            config=full_config)
+    model = LearnedBankModel(
+        heads=heads, covariances=cov, w0=linear[0].weight.detach().double().numpy(),
+        b0=linear[0].bias.detach().double().numpy(), w1=linear[1].weight.detach().double().numpy(),
+        b1=linear[1].bias.detach().double().numpy(), w2=linear[2].weight.detach().double().numpy(),
+        b2=linear[2].bias.detach().double().numpy(), config=full_config, **closed)
+    model.config["closed_validation_log_likelihood"] = closed_validation(model, closed_rows)
+    print(f"closed loop: validation log likelihood per step {model.config['closed_validation_log_likelihood']:.5f}",
+          file=sys.stderr)
+    return model
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -16,10 +16,20 @@ agents.train_learned_bank``; least squares per hypothesis, then the Gaussian lik
 only if it beats least squares on held-out runs: the shipped model is the least-squares fit, ``phi``'s
 weights in the heads are 0, so its predictors are linear in the window).
 
-:meth:`LearnedBankDetector.update` is the readable numpy reference (with :func:`regressors`, the training's
-features), :meth:`LearnedBankDetector.run` the compiled kernel (:func:`bank_kernel`); the tests check them
-against each other. Model files are ``.npz``
-(:class:`LearnedBankModel`); the shipped one is :data:`SHIPPED_MODEL`.
+**Two loop modes.** Before the cruise controller engages, ``u`` is the human driver's, who sees the true
+speed; after, it is the controller's, a function of the delivered (delayed) measurement. A model with a
+closed-loop part (``closed_heads`` ...) gives each hypothesis a second, closed-loop predictor and scores the
+step by the mixture ``(1 - w) N_open,h(o_t) + w p_closed,h(o_t)`` (``w``: ``config["closed_weight"]``).
+In the closed loop the controller sees what the detector sees whatever the delay, so its input has one
+predictor for every hypothesis, ``u_{t-1} ~ N(clip(c^T x_t, u_lo, u_hi), s)`` (the input saturates; its
+range is learned from the training runs), and only ``y_t`` given ``(x_t, u_{t-1})``,
+``N(a_h^T x_t + b_h u_{t-1}, sigma_h^2)``, tells the hypotheses apart. No loop-mode input: the mixture finds
+the mode per step.
+
+:func:`reference_statistic` is the readable numpy reference (with :func:`regressors`, the training's
+features); :meth:`LearnedBankDetector.update` and :meth:`LearnedBankDetector.run` share one compiled step
+(:func:`bank_update`, :func:`bank_kernel`); the tests check them against each other and the reference.
+Model files are ``.npz`` (:class:`LearnedBankModel`); the shipped one is :data:`SHIPPED_MODEL`.
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -37,6 +48,20 @@ from detectors.neural import check_training_plant
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "learned_bank.npz"
 ARRAY_NAMES = ("heads", "covariances", "w0", "b0", "w1", "b1", "w2", "b2")
+#: The closed-loop part (optional: a model without it has the open-loop predictors only).
+CLOSED_ARRAY_NAMES = ("closed_heads", "closed_variances", "input_head", "input_variance", "input_bounds")
+#: Prior weight of the closed-loop predictors per step when the config names none.
+CLOSED_WEIGHT = 0.5
+
+
+class ClosedLoopPart(NamedTuple):
+    """The closed-loop predictors of a model (:meth:`LearnedBankModel.closed_part`)."""
+
+    heads: np.ndarray  # (H, F + 1): a_h, b_h
+    variances: np.ndarray  # (H,): sigma_h^2
+    input_head: np.ndarray  # (F,): c
+    input_variance: float  # s
+    input_bounds: np.ndarray  # (2,): u_lo, u_hi
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,6 +72,10 @@ class LearnedBankModel:
     heads : (1 + D (A + 1), F + K, 2) the predictors' weights, nominal first, then delay d, age a at
         ``1 + (d - 1)(A + 1) + a``; covariances : (same, 2, 2); w0 ... b2 : the MLP ``phi``
         (tanh, tanh, linear; K outputs).
+    closed_heads : (1 + D (A + 1), F + 1) the closed loop's ``(a_h, b_h)`` of ``y_t`` given ``(x_t, u_{t-1})``;
+        closed_variances : (same,) its ``sigma_h^2``; input_head : (F,) the closed loop's input predictor
+        ``c``; input_variance : (1,) its ``s``; input_bounds : (2,) ``(u_lo, u_hi)``. All five or none (open
+        loop only).
     """
 
     heads: np.ndarray
@@ -58,6 +87,11 @@ class LearnedBankModel:
     w2: np.ndarray
     b2: np.ndarray
     config: dict
+    closed_heads: np.ndarray | None = None
+    closed_variances: np.ndarray | None = None
+    input_head: np.ndarray | None = None
+    input_variance: np.ndarray | None = None
+    input_bounds: np.ndarray | None = None
 
     @property
     def window(self) -> int:
@@ -93,11 +127,48 @@ class LearnedBankModel:
                 raise ValueError(f"model array {name} has non-finite entries")
         if np.any(np.linalg.eigvalsh(self.covariances) <= 0):
             raise ValueError("every covariance must be positive definite")
+        closed = [getattr(self, name) is not None for name in CLOSED_ARRAY_NAMES]
+        if any(closed) and not all(closed):
+            raise ValueError(f"give all of {', '.join(CLOSED_ARRAY_NAMES)} or none")
+        if self.has_closed_loop:
+            shapes = {"closed_heads": (hypotheses, self.n_regressors + 1), "closed_variances": (hypotheses,),
+                      "input_head": (self.n_regressors,), "input_variance": (1,), "input_bounds": (2,)}
+            for name, shape in shapes.items():
+                value = getattr(self, name)
+                if value.shape != shape:
+                    raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
+                if not np.all(np.isfinite(value)):
+                    raise ValueError(f"model array {name} has non-finite entries")
+            part = self.closed_part()
+            if np.any(part.variances <= 0) or part.input_variance <= 0:
+                raise ValueError("closed_variances and input_variance must be > 0")
+            if not part.input_bounds[0] < part.input_bounds[1]:
+                raise ValueError(f"input_bounds must be increasing, got {part.input_bounds}")
+            if not 0.0 < self.closed_weight < 1.0:
+                raise ValueError(f"config closed_weight must lie in (0, 1), got {self.closed_weight}")
+
+    @property
+    def has_closed_loop(self) -> bool:
+        return self.closed_heads is not None
+
+    def closed_part(self) -> ClosedLoopPart:
+        """The closed-loop predictors (a ValueError without them)."""
+        if (self.closed_heads is None or self.closed_variances is None or self.input_head is None
+                or self.input_variance is None or self.input_bounds is None):
+            raise ValueError("this model has no closed-loop part")
+        return ClosedLoopPart(self.closed_heads, self.closed_variances, self.input_head,
+                              float(self.input_variance[0]), self.input_bounds)
+
+    @property
+    def closed_weight(self) -> float:
+        """Prior weight ``w`` of the closed-loop predictors per step (0 without a closed-loop part)."""
+        return float(self.config.get("closed_weight", CLOSED_WEIGHT)) if self.has_closed_loop else 0.0
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {name: getattr(self, name).astype(np.float32) for name in ARRAY_NAMES}
+        names = ARRAY_NAMES + (CLOSED_ARRAY_NAMES if self.has_closed_loop else ())
+        arrays = {name: getattr(self, name).astype(np.float32) for name in names}
         np.savez_compressed(path, config=json.dumps(self.config), **arrays)
         return path
 
@@ -110,7 +181,8 @@ class LearnedBankModel:
             missing = [name for name in (*ARRAY_NAMES, "config") if name not in data]
             if missing:
                 raise ValueError(f"{path} is not a learned-bank model: missing {missing}")
-            arrays = {name: data[name].astype(np.float64) for name in ARRAY_NAMES}
+            arrays = {name: data[name].astype(np.float64) for name in ARRAY_NAMES + CLOSED_ARRAY_NAMES
+                      if name in data}
             config = json.loads(str(data["config"]))
         return cls(**arrays, config=config)
 
@@ -155,11 +227,59 @@ def phi(model: LearnedBankModel, x: np.ndarray) -> np.ndarray:
 
 
 def log_densities(model: LearnedBankModel, z: np.ndarray, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
-    """``log N(obs; W_h^T z, S_h)`` for hypothesis indices ``heads`` (broadcast with z's leading axes)."""
+    """``log N(obs; W_h^T z, S_h)`` for hypothesis indices ``heads`` (broadcast with z's leading axes): the
+    open-loop predictors."""
     residual = obs - np.einsum("...f,...fo->...o", z, model.heads[heads])
     inverse = np.linalg.inv(model.covariances[heads])
     quadratic = np.einsum("...o,...op,...p->...", residual, inverse, residual)
     return -0.5 * quadratic - 0.5 * np.linalg.slogdet(model.covariances[heads])[1] - np.log(2 * np.pi)
+
+
+def _normal_log_density(residual, variance):
+    return -0.5 * residual ** 2 / variance - 0.5 * np.log(2 * np.pi * variance)
+
+
+def closed_log_densities(model: LearnedBankModel, z: np.ndarray, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+    """``log p_closed,h(obs)``: the closed loop's input density (one for every hypothesis) plus that of ``y``
+    given the input, per hypothesis index in ``heads``."""
+    part = model.closed_part()
+    x = z[..., :model.n_regressors]
+    predicted = np.clip(x @ part.input_head, *part.input_bounds)
+    u_part = _normal_log_density(obs[..., 1] - predicted, part.input_variance)
+    heads_h = part.heads[heads]
+    mean = np.einsum("...f,...f->...", x, heads_h[..., :-1]) + heads_h[..., -1] * obs[..., 1]
+    return u_part + _normal_log_density(obs[..., 0] - mean, part.variances[heads])
+
+
+def mixture_log_densities(model: LearnedBankModel, z: np.ndarray, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+    """``log((1 - w) N_open,h(obs) + w p_closed,h(obs))`` (the open-loop density alone without a closed-loop
+    part)."""
+    open_loop = log_densities(model, z, obs, heads)
+    if not model.has_closed_loop:
+        return open_loop
+    w = model.closed_weight
+    return np.logaddexp(np.log1p(-w) + open_loop, np.log(w) + closed_log_densities(model, z, obs, heads))
+
+
+def reference_statistic(model: LearnedBankModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``max_d S_d(t)`` (n, T) for outputs and inputs (n, T), in numpy: the regressors of the training, every
+    hypothesis' mixture density, Page's recursion with the ages. The readable reference of the compiled
+    :func:`bank_kernel`."""
+    obs = observations(y, u, model.config)
+    x = regressors(obs, model.config)
+    z = np.concatenate([x, phi(model, x)], axis=2)
+    n, T, _ = obs.shape
+    sums, ages = np.zeros((n, model.max_delay)), np.zeros((n, model.max_delay), dtype=np.int64)
+    first_heads = 1 + np.arange(model.max_delay) * (model.ages + 1)
+    out = np.empty((n, T))
+    for t in range(T):
+        nominal = mixture_log_densities(model, z[:, t], obs[:, t], np.zeros(n, dtype=np.int64))
+        delayed = mixture_log_densities(model, z[:, t, None, :], obs[:, t, None, :],
+                                        first_heads + np.minimum(ages, model.ages))
+        sums = np.maximum(sums + delayed - nominal[:, None], 0.0)
+        ages = np.where(sums > 0, ages + 1, 0)
+        out[:, t] = sums.max(axis=1)
+    return out
 
 
 class LearnedBankDetector(Detector):
@@ -185,6 +305,7 @@ class LearnedBankDetector(Detector):
         self.threshold = check_threshold(threshold, unit_interval=False)
         if self.threshold <= 0:
             raise ValueError(f"threshold must be > 0, got {threshold}")
+        self._kernel_arguments = kernel_arguments(self.model)
         self.n_runs = 0
 
     def reset(self, n_runs: int, x0=None) -> None:
@@ -211,31 +332,15 @@ class LearnedBankDetector(Detector):
                         u_prev / float(m.config["u_scale"])], axis=1)
         fresh = ~self._started
         self._history[fresh, :, 0] = obs[fresh, None, 0]  # y_{-k} = y_0
-        x = np.concatenate([self._history.reshape(self.n_runs, -1), self._averages.reshape(self.n_runs, -1),
-                            np.ones((self.n_runs, 1))], axis=1)
-        z = np.concatenate([x, phi(m, x)], axis=1)
-        nominal = log_densities(m, z, obs, np.zeros(self.n_runs, dtype=np.int64))
-        heads = 1 + np.arange(m.max_delay) * (m.ages + 1) + np.minimum(self._ages, m.ages)
-        delayed = log_densities(m, z[:, None, :], obs[:, None, :], heads)
-        self._sums = np.maximum(self._sums + delayed - nominal[:, None], 0.0)
-        self._ages = np.where(self._sums > 0, self._ages + 1, 0)
-        for i, tau in enumerate(m.taus):
-            a = 1.0 - 1.0 / tau
-            self._averages[:, i] = a * self._averages[:, i] + (1 - a) * obs
-        self._history = np.concatenate([obs[:, None, :], self._history[:, :-1]], axis=1)
+        statistic = bank_update(obs, self._history, self._averages, self._sums, self._ages,
+                                *self._kernel_arguments)
         self._started[:] = True
-        statistic = self._sums.max(axis=1)
         return statistic, self.alarm_from(statistic)
 
     def run(self, u, y, x0=None) -> DetectionResult:
         u, y = as_batch(u, y, n_u=1, n_y=1)
-        m = self.model
-        obs = observations(y[..., 0], u[..., 0], m.config)
-        decay = np.array([1.0 - 1.0 / tau for tau in m.taus])
-        inverse = np.linalg.inv(m.covariances)
-        logdet = np.linalg.slogdet(m.covariances)[1]
-        statistic = bank_kernel(obs, m.window, decay, m.w0, m.b0, m.w1, m.b1, m.w2, m.b2, m.heads, inverse,
-                                logdet, m.max_delay, m.ages)
+        obs = observations(y[..., 0], u[..., 0], self.model.config)
+        statistic = bank_kernel(obs, *self._kernel_arguments)
         self.reset(y.shape[0])  # a later update() starts fresh runs
         return DetectionResult(statistic, self.alarm_from(statistic))
 
@@ -243,47 +348,118 @@ class LearnedBankDetector(Detector):
         return f"LearnedBankDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
 
 
+def kernel_arguments(model: LearnedBankModel) -> tuple:
+    """The model as the compiled step reads it: decay factors, the MLP, the open-loop heads with inverse
+    covariances and log determinants, the closed-loop part (zeros without one), the log weights of the two
+    modes (closed: -inf without that part)."""
+    decay = np.array([1.0 - 1.0 / tau for tau in model.taus])
+    n_h = model.heads.shape[0]
+    if model.has_closed_loop:
+        part, w = model.closed_part(), model.closed_weight
+        closed = (part.heads, part.variances, part.input_head, part.input_variance, float(part.input_bounds[0]),
+                  float(part.input_bounds[1]), float(np.log1p(-w)), float(np.log(w)))
+    else:
+        closed = (np.zeros((n_h, model.n_regressors + 1)), np.ones(n_h), np.zeros(model.n_regressors), 1.0, -1.0,
+                  1.0, 0.0, -np.inf)
+    return (decay, model.w0, model.b0, model.w1, model.b1, model.w2, model.b2, model.heads,
+            np.linalg.inv(model.covariances), np.linalg.slogdet(model.covariances)[1], *closed, model.max_delay,
+            model.ages)
+
+
 @numba.njit(cache=True)
-def bank_kernel(obs, window, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, max_delay,
+def bank_update(obs, history, averages, sums, age, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
+                closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
+                max_delay, ages):  # pragma: no cover - compiled
+    """One step of every run: scaled observations (n, 2) and the runs' state (history (n, window, 2),
+    averages (n, taus, 2), sums and ages (n, D)), updated in place; returns ``max_d S_d(t)`` (n,)."""
+    n = obs.shape[0]
+    z = np.empty(heads.shape[1])
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = _bank_step(obs[i], history[i], averages[i], sums[i], age[i], z, decay, w0, b0, w1, b1, w2, b2,
+                            heads, inverse, logdet, closed_heads, closed_variances, input_head, input_variance,
+                            input_lo, input_hi, log_open, log_closed, max_delay, ages)
+    return out
+
+
+@numba.njit(cache=True)
+def bank_kernel(obs, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
+                input_head, input_variance, input_lo, input_hi, log_open, log_closed, max_delay,
                 ages):  # pragma: no cover - compiled
-    """``max_d S_d(t)`` for scaled observations (n, T, 2): the regressors, the MLP and the bank of the module
-    docstring, step by step (the same numbers as :meth:`LearnedBankDetector.update`)."""
+    """``max_d S_d(t)`` (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`)."""
     n, T, _ = obs.shape
-    n_taus = decay.shape[0]
-    n_x = 2 * window + 2 * n_taus + 1
-    z = np.empty(n_x + w2.shape[0])
+    window = (w0.shape[1] - 2 * decay.shape[0] - 1) // 2
+    z = np.empty(heads.shape[1])
     out = np.empty((n, T))
     for i in range(n):
-        history = np.zeros((window, 2))  # o_{t-1} ... o_{t-window}
+        history = np.zeros((window, 2))
         history[:, 0] = obs[i, 0, 0]  # y before the first step: y_0
-        averages = np.zeros((n_taus, 2))
+        averages = np.zeros((decay.shape[0], 2))
         sums = np.zeros(max_delay)
         age = np.zeros(max_delay, dtype=np.int64)
         for t in range(T):
-            for k in range(window):
-                z[2 * k], z[2 * k + 1] = history[k, 0], history[k, 1]
-            for j in range(n_taus):
-                z[2 * window + 2 * j], z[2 * window + 2 * j + 1] = averages[j, 0], averages[j, 1]
-            z[n_x - 1] = 1.0
-            h0 = np.tanh(w0 @ z[:n_x] + b0)
-            h1 = np.tanh(w1 @ h0 + b1)
-            z[n_x:] = w2 @ h1 + b2
-            nominal = _log_density(z, obs[i, t], heads[0], inverse[0], logdet[0])
-            best = 0.0
-            for d in range(max_delay):
-                h = 1 + d * (ages + 1) + min(age[d], ages)
-                value = sums[d] + _log_density(z, obs[i, t], heads[h], inverse[h], logdet[h]) - nominal
-                sums[d] = max(value, 0.0)
-                age[d] = age[d] + 1 if sums[d] > 0 else 0
-                best = max(best, sums[d])
-            out[i, t] = best
-            for j in range(n_taus):
-                for c in range(2):
-                    averages[j, c] = decay[j] * averages[j, c] + (1 - decay[j]) * obs[i, t, c]
-            for k in range(window - 1, 0, -1):
-                history[k, 0], history[k, 1] = history[k - 1, 0], history[k - 1, 1]
-            history[0, 0], history[0, 1] = obs[i, t, 0], obs[i, t, 1]
+            out[i, t] = _bank_step(obs[i, t], history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2,
+                                   heads, inverse, logdet, closed_heads, closed_variances, input_head,
+                                   input_variance, input_lo, input_hi, log_open, log_closed, max_delay, ages)
     return out
+
+
+@numba.njit(cache=True)
+def _bank_step(o, history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
+               closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
+               max_delay, ages):  # pragma: no cover - compiled
+    """One run's step: the regressors, the MLP, the bank's mixture densities and Page's recursion."""
+    window, n_taus = history.shape[0], decay.shape[0]
+    n_x = 2 * window + 2 * n_taus + 1
+    for k in range(window):
+        z[2 * k], z[2 * k + 1] = history[k, 0], history[k, 1]
+    for j in range(n_taus):
+        z[2 * window + 2 * j], z[2 * window + 2 * j + 1] = averages[j, 0], averages[j, 1]
+    z[n_x - 1] = 1.0
+    h0 = np.tanh(w0 @ z[:n_x] + b0)
+    h1 = np.tanh(w1 @ h0 + b1)
+    z[n_x:] = w2 @ h1 + b2
+    closed_input = 0.0  # the closed loop's input density, one for every hypothesis
+    if log_closed != -np.inf:
+        predicted = min(max(input_head @ z[:n_x], input_lo), input_hi)
+        closed_input = log_closed + _normal(o[1] - predicted, input_variance)
+    nominal = _mixture(z, o, 0, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
+                       log_closed)
+    best = 0.0
+    for d in range(max_delay):
+        h = 1 + d * (ages + 1) + min(age[d], ages)
+        value = sums[d] + _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances, closed_input,
+                                   log_open, log_closed) - nominal
+        sums[d] = max(value, 0.0)
+        age[d] = age[d] + 1 if sums[d] > 0 else 0
+        best = max(best, sums[d])
+    for j in range(n_taus):
+        for c in range(2):
+            averages[j, c] = decay[j] * averages[j, c] + (1 - decay[j]) * o[c]
+    for k in range(window - 1, 0, -1):
+        history[k, 0], history[k, 1] = history[k - 1, 0], history[k - 1, 1]
+    history[0, 0], history[0, 1] = o[0], o[1]
+    return best
+
+
+@numba.njit(cache=True)
+def _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
+             log_closed):  # pragma: no cover - compiled
+    open_loop = log_open + _log_density(z, o, heads[h], inverse[h], logdet[h])
+    if log_closed == -np.inf:
+        return open_loop
+    n_x = closed_heads.shape[1] - 1
+    mean = closed_heads[h, n_x] * o[1]
+    for f in range(n_x):
+        mean += z[f] * closed_heads[h, f]
+    closed = closed_input + _normal(o[0] - mean, closed_variances[h])
+    top = max(open_loop, closed)
+    return top + np.log(np.exp(open_loop - top) + np.exp(closed - top))
+
+
+@numba.njit(cache=True)
+def _normal(residual, variance):  # pragma: no cover - compiled
+    return -0.5 * residual * residual / variance - 0.5 * np.log(2 * np.pi * variance)
 
 
 @numba.njit(cache=True)

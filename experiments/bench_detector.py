@@ -8,7 +8,8 @@ ratio), and the streaming single-run ``update`` cost in microseconds per step. B
 timings. Targets: >= 15 M run-steps/s on the car; on the two-state vehicle (``--plant
 longitudinal_vehicle``) >= 5 M run-steps/s and >= 10x the numpy reference. With ``--all``, also
 microseconds per run-step of every built-in detector of the registry (compiled batch path and numpy
-reference), the cost that the leaderboard's ``us per run-step`` column shows.
+reference, the cost that the leaderboard's ``us per run-step`` column shows, and streaming ``update`` on
+:data:`STREAM_RUNS` runs at once, the cost an environment or the stress test pays).
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ from detectors import IMMDelayDetector
 from detectors.registry import BUILTIN, load_detector
 from experiments.common import footer
 
+#: Runs updated together in the streaming column of ``--all`` (a vector environment's batch).
+STREAM_RUNS = 16
+STREAM_STEPS = 500
+
 
 def best_time(fn, repeats: int) -> float:
     times = []
@@ -32,6 +37,14 @@ def best_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def stream_updates(detector, u: np.ndarray, y: np.ndarray, runs: int, steps: int) -> None:
+    """``steps`` streaming updates of the first ``runs`` runs (after a first step)."""
+    detector.reset(runs)
+    detector.update(None, y[:runs, 0])
+    for t in range(1, steps + 1):
+        detector.update(u[:runs, t - 1], y[:runs, t])
 
 
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
@@ -91,8 +104,9 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     print(f"  streaming update, 1 run  : {t_stream * 1e6:8.2f} us/step"
           + ("  (target <= 5)" if args.plant == "car" else ""))
     if args.all:
-        print(f"every built-in detector, batch path, us per run-step ({args.runs} runs x {args.steps} steps; "
-              f"numpy on {ref_runs} x {ref_steps}):")
+        print(f"every built-in detector, us per run-step: batch path ({args.runs} runs x {args.steps} steps; "
+              f"numpy on {ref_runs} x {ref_steps}), streaming update ({STREAM_RUNS} runs at once):")
+        stream_runs, stream_steps = min(STREAM_RUNS, args.runs), min(STREAM_STEPS, args.steps - 1)
         for name in BUILTIN:
             try:
                 compiled = load_detector(name, plant=plant)
@@ -104,7 +118,9 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             has_backends = "backend" in inspect.signature(BUILTIN[name]).parameters  # learned: numpy only
             numpy_ref = load_detector(name, plant=plant, backend="numpy") if has_backends else compiled
             t_n = best_time(lambda det=numpy_ref: det.run(u[:ref_runs, :ref_steps], y[:ref_runs, :ref_steps]), 1)
-            print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}")
+            t_s = best_time(lambda det=compiled: stream_updates(det, u, y, stream_runs, stream_steps), 1)
+            print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}"
+                  f"   streaming {1e6 * t_s / (stream_runs * stream_steps):7.3f}")
     footer("bench_detector", argv, [])
 
 

@@ -40,7 +40,7 @@ from detectors.neural_bank import SHIPPED_OFFSETS, load_offsets, log_odds, offse
 from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
 from experiments.select_detector import simulate_scenario
 
-#: The training group whose seed simulates the clean runs (the GRU's and the bank's data use groups 0 ... 40).
+#: The training group whose seed simulates the clean runs (the GRU's data use groups 0 ... 20, the bank's 0 ... 81).
 OFFSET_GROUP = 999
 
 

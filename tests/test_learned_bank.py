@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from scipy.stats import multivariate_normal
+from scipy.stats import multivariate_normal, norm
 
 from delay_env import cruise_control, simulate
 from delay_env.attacks import StepDelay
@@ -11,9 +11,11 @@ from detectors.base import shift_inputs
 from detectors.learned_bank import (
     LearnedBankDetector,
     LearnedBankModel,
+    closed_log_densities,
     log_densities,
     observations,
     phi,
+    reference_statistic,
     regressors,
 )
 from experiments.learned_detectors import check_disjoint
@@ -21,17 +23,24 @@ from experiments.learned_detectors import check_disjoint
 CONFIG = {"window": 3, "taus": [5], "max_delay": 3, "ages": 4, "y_scale": 3.0, "u_scale": 2.0, "ref": 60.0}
 
 
-def _random_model(seed=0, config=CONFIG, features=2, hidden=4):
+def _random_model(seed=0, config=CONFIG, features=2, hidden=4, closed=False):
     rng = np.random.default_rng(seed)
     n_x = 2 * config["window"] + 2 * len(config["taus"]) + 1
     n_h = 1 + config["max_delay"] * (config["ages"] + 1)
     root = rng.normal(size=(n_h, 2, 2)) * 0.3
+    closed_part = {}
+    if closed:
+        closed_part = {"closed_heads": rng.normal(size=(n_h, n_x + 1)) * 0.3,
+                       "closed_variances": rng.uniform(0.05, 0.5, size=n_h),
+                       "input_head": rng.normal(size=n_x) * 0.3, "input_variance": np.array([0.2]),
+                       "input_bounds": np.array([-0.3, 0.4])}  # the clip binds on these runs
+        config = {**config, "closed_weight": 0.3}
     return LearnedBankModel(
         heads=rng.normal(size=(n_h, n_x + features, 2)) * 0.3,
         covariances=root @ root.transpose(0, 2, 1) + 0.1 * np.eye(2),
         w0=rng.normal(size=(hidden, n_x)), b0=rng.normal(size=hidden), w1=rng.normal(size=(hidden, hidden)),
         b1=rng.normal(size=hidden), w2=rng.normal(size=(features, hidden)), b2=rng.normal(size=features),
-        config=dict(config))
+        config=dict(config), **closed_part)
 
 
 def _runs(n_runs=5, n_steps=120, seed=3, onsets=(30, 80)):
@@ -41,15 +50,16 @@ def _runs(n_runs=5, n_steps=120, seed=3, onsets=(30, 80)):
     return traj.u[..., 0], traj.y[..., 0]
 
 
-@pytest.fixture
-def model_path(tmp_path):
-    return _random_model().save(tmp_path / "bank.npz")
+@pytest.fixture(params=[False, True], ids=["open-loop-only", "with-closed-loop"])
+def model_path(tmp_path, request):
+    return _random_model(closed=request.param).save(tmp_path / "bank.npz")
 
 
-def test_streaming_reference_equals_compiled_batch_and_runs_are_independent(model_path):
+def test_streaming_equals_compiled_batch_equals_numpy_reference_and_runs_are_independent(model_path):
     u, y = _runs()
     detector = LearnedBankDetector(model_path)
     batch = detector.run(u, y).statistic
+    np.testing.assert_allclose(reference_statistic(detector.model, u, y), batch, rtol=1e-10, atol=1e-10)
     detector.reset(len(y))
     u_prev = shift_inputs(u)
     streamed = np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
@@ -59,7 +69,9 @@ def test_streaming_reference_equals_compiled_batch_and_runs_are_independent(mode
 
 
 def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_out(model_path):
-    """Page's CUSUM per delay with the age of its last restart, from scipy's Gaussian densities."""
+    """Page's CUSUM per delay with the age of its last restart, from scipy's Gaussian densities; with a
+    closed-loop part, of the two modes' mixture, the closed mode written as ``N(u; clip(c^T x), s) N(y; a^T x +
+    b u, sigma^2)``."""
     u, y = _runs(n_runs=1, n_steps=60, onsets=(20, 30))
     model = LearnedBankModel.load(model_path)
     yc = (y[0] - 60.0) / 3.0
@@ -75,8 +87,15 @@ def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_o
         z = np.concatenate([x, phi(model, x)])
         o = np.array([yc[t], up[t]])
 
-        def density(h, z=z, o=o):
-            return multivariate_normal(z @ model.heads[h], model.covariances[h]).logpdf(o)
+        def density(h, x=x, z=z, o=o):
+            open_loop = multivariate_normal(z @ model.heads[h], model.covariances[h]).logpdf(o)
+            if not model.has_closed_loop:
+                return open_loop
+            input_mean = np.clip(x @ model.input_head, *model.input_bounds)
+            closed = (norm(input_mean, np.sqrt(model.input_variance[0])).logpdf(o[1])
+                      + norm(x @ model.closed_heads[h, :-1] + model.closed_heads[h, -1] * o[1],
+                             np.sqrt(model.closed_variances[h])).logpdf(o[0]))
+            return np.logaddexp(np.log(0.7) + open_loop, np.log(0.3) + closed)
 
         for d in range(3):
             h = 1 + d * 5 + min(ages[d], 4)
@@ -104,6 +123,13 @@ def test_regressors_and_densities_match_their_definition(model_path):
     expected = [[multivariate_normal(z[i, t] @ model.heads[3], model.covariances[3]).logpdf(obs[i, t])
                  for t in range(7)] for i in range(2)]
     np.testing.assert_allclose(log_densities(model, z, obs, heads), expected, rtol=1e-10)
+    if model.has_closed_loop:
+        input_mean = np.clip(x @ model.input_head, *model.input_bounds)
+        u_part = norm(input_mean, np.sqrt(model.input_variance[0])).logpdf(obs[..., 1])
+        y_part = norm(x @ model.closed_heads[3, :-1] + model.closed_heads[3, -1] * obs[..., 1],
+                      np.sqrt(model.closed_variances[3])).logpdf(obs[..., 0])
+        np.testing.assert_allclose(closed_log_densities(model, z, obs, heads), u_part + y_part, rtol=1e-10)
+        assert np.any(np.abs(x @ model.input_head) > 0.4)  # the clip was exercised
 
 
 def test_reset_runs_restarts_only_the_selected_runs(model_path):
@@ -138,6 +164,17 @@ def test_bad_models_and_thresholds_are_refused(tmp_path, model_path):
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="heads has non-finite"):
         LearnedBankModel(**{**good.__dict__, "heads": bad})
+    with pytest.raises(ValueError, match="or none"):
+        LearnedBankModel(**{**good.__dict__, "closed_heads": np.zeros((good.heads.shape[0], 10))})
+    closed = _random_model(closed=True)
+    with pytest.raises(ValueError, match="closed_heads must have shape"):
+        LearnedBankModel(**{**closed.__dict__, "closed_heads": closed.closed_heads[:, 1:]})
+    with pytest.raises(ValueError, match="must be > 0"):
+        LearnedBankModel(**{**closed.__dict__, "input_variance": np.array([0.0])})
+    with pytest.raises(ValueError, match="input_bounds must be increasing"):
+        LearnedBankModel(**{**closed.__dict__, "input_bounds": np.array([1.0, -1.0])})
+    with pytest.raises(ValueError, match="closed_weight must lie in"):
+        LearnedBankModel(**{**closed.__dict__, "config": {**closed.config, "closed_weight": 1.0}})
     np.savez(tmp_path / "other.npz", weights=np.zeros(3))
     with pytest.raises(ValueError, match="not a learned-bank model"):
         LearnedBankModel.load(tmp_path / "other.npz")
@@ -175,6 +212,29 @@ def test_saved_model_is_the_least_squares_fit_when_training_does_not_help():
     np.testing.assert_allclose(model.heads[:, :heads.shape[1]], heads, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(model.heads[:, heads.shape[1]:], 0.0)
     np.testing.assert_allclose(model.covariances, covariances, rtol=1e-4)
+    # the closed loop's: the input on the clean closed-loop steps, y on the regressors and the input per
+    # hypothesis; ridge regression (1e-6 per row: there u_{t-k} is a function of y_{t-k}, the columns collinear)
+    closed_rows = hypothesis_steps(dict(config), 1, 20, 5, np.random.default_rng(1), closed=True)
+
+    def ridge(design, target):
+        return np.linalg.solve(design.T @ design + 1e-6 * len(design) * np.eye(design.shape[1]), design.T @ target)
+
+    inputs = np.concatenate([r[1][:, 1] for rows_ in (rows, closed_rows) for r in rows_.values()])
+    np.testing.assert_array_equal(model.input_bounds, [inputs.min(), inputs.max()])
+    x, o = closed_rows[0][0], closed_rows[0][1]
+    inside = (o[:, 1] > inputs.min()) & (o[:, 1] < inputs.max())
+    input_head = ridge(x[inside], o[inside, 1])
+    np.testing.assert_allclose(model.input_head, input_head, rtol=1e-4, atol=1e-6)
+    fitted_variance = np.mean((o[inside, 1] - x[inside] @ input_head) ** 2)
+    assert fitted_variance < 1e-6  # the controller's law is exact: the floor holds it up
+    assert model.input_variance[0] == model.config["input_variance_floor"] == 1e-6
+    for h in (0, 5):
+        x, o = closed_rows[h][0], closed_rows[h][1]
+        design = np.column_stack([x, o[:, 1]])
+        head = ridge(design, o[:, 0])
+        np.testing.assert_allclose(model.closed_heads[h], head, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(model.closed_variances[h], np.mean((o[:, 0] - design @ head) ** 2), rtol=1e-3)
+    assert model.has_closed_loop and 0 < model.closed_weight < 1
 
 
 def test_shipped_model_loads_by_name_offline_and_says_how_it_was_trained():
@@ -182,13 +242,14 @@ def test_shipped_model_loads_by_name_offline_and_says_how_it_was_trained():
     from detectors.learned_bank import SHIPPED_MODEL
     from detectors.registry import load_detector
 
-    assert SHIPPED_MODEL.stat().st_size < 500_000
+    assert SHIPPED_MODEL.stat().st_size < 600_000  # a few hundred KB
     detector = load_detector("learned-bank", plant=cruise_control())
     assert isinstance(detector, LearnedBankDetector) and detector.model_path == SHIPPED_MODEL
     config = detector.model.config
     assert config["command"].startswith("python -m agents.train_learned_bank")
     assert config["family"] == "realistic" and config["plant"] == repr(cruise_control())
     check_disjoint(config["data_seeds"])
+    assert detector.model.has_closed_loop and config["closing_step"] > 0
     u, y = _runs(n_runs=2)
     statistic = detector.run(u, y).statistic
     assert (statistic >= 0).all() and np.isfinite(statistic).all()
