@@ -130,6 +130,10 @@ class LearnedBankModel:
         closed = [getattr(self, name) is not None for name in CLOSED_ARRAY_NAMES]
         if any(closed) and not all(closed):
             raise ValueError(f"give all of {', '.join(CLOSED_ARRAY_NAMES)} or none")
+        if not any(closed) and "closed_weight" in self.config:
+            raise ValueError("config names a closed_weight but the model has no closed-loop part")
+        for name in CLOSED_ARRAY_NAMES if all(closed) else ():
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
         if self.has_closed_loop:
             shapes = {"closed_heads": (hypotheses, self.n_regressors + 1), "closed_variances": (hypotheses,),
                       "input_head": (self.n_regressors,), "input_variance": (1,), "input_bounds": (2,)}

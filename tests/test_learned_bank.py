@@ -173,6 +173,13 @@ def test_bad_models_and_thresholds_are_refused(tmp_path, model_path):
         LearnedBankModel(**{**closed.__dict__, "input_variance": np.array([0.0])})
     with pytest.raises(ValueError, match="input_bounds must be increasing"):
         LearnedBankModel(**{**closed.__dict__, "input_bounds": np.array([1.0, -1.0])})
+    with pytest.raises(ValueError, match="no closed-loop part"):
+        LearnedBankModel(**{**good.__dict__, "config": {**good.config, "closed_weight": 0.5}})
+    as_lists = LearnedBankModel(**{**closed.__dict__, **{name: getattr(closed, name).tolist() for name in
+                                                          ("closed_heads", "closed_variances", "input_bounds")}})
+    np.testing.assert_array_equal(as_lists.closed_heads, closed.closed_heads)
+    with pytest.raises(ValueError, match="closed_variances must have shape"):
+        LearnedBankModel(**{**closed.__dict__, "closed_variances": [1.0]})
     with pytest.raises(ValueError, match="closed_weight must lie in"):
         LearnedBankModel(**{**closed.__dict__, "config": {**closed.config, "closed_weight": 1.0}})
     np.savez(tmp_path / "other.npz", weights=np.zeros(3))
@@ -253,3 +260,20 @@ def test_shipped_model_loads_by_name_offline_and_says_how_it_was_trained():
     u, y = _runs(n_runs=2)
     statistic = detector.run(u, y).statistic
     assert (statistic >= 0).all() and np.isfinite(statistic).all()
+
+
+def test_shipped_model_stays_on_its_open_loop_scale_when_the_loop_closes():
+    """Clean closed-loop runs peak below the open-loop calibrated threshold's scale (about 13.7; the model
+    fitted on the open loop only peaked at 16 ... 860 on these runs), and a delay there still crosses it."""
+    from delay_env.attacks import NoAttack
+
+    controller, noise_after_channel = family_loop("realistic", closed_loop_from=50)
+    detector = LearnedBankDetector()
+    for schedule, seed in ((NoAttack(), 7), (StepDelay(3, (300, 400)), 8)):
+        traj = simulate(cruise_control(), controller, schedule, 20, 600, seed,
+                        noise_after_channel=noise_after_channel)
+        peaks = detector.run(traj.u[..., 0], traj.y[..., 0]).statistic.max(axis=1)
+        if isinstance(schedule, NoAttack):
+            assert peaks.max() < 13.0
+        else:
+            assert np.all(peaks > 20.0)
