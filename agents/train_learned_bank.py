@@ -41,7 +41,7 @@ ONSETS, STEPS = (150, 400), 500
 #: Step from which the cruise controller drives in the closed-loop training runs (before every onset).
 CLOSING_STEP = 50
 #: Least ``s`` of the closed loop's input predictor (scaled units). The controller's law is exact, so the
-#: fitted variance is the ridge's bias (1e-11); that small, the ridge's bias on large closed-loop swings
+#: fitted variance is the ridge's bias (2e-11); that small, the ridge's bias on large closed-loop swings
 #: (1e-4) would cost the closed-loop predictors hundreds of nats and hand the step to the open-loop ones.
 INPUT_VARIANCE_FLOOR = 1e-6
 

@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             has_backends = "backend" in inspect.signature(BUILTIN[name]).parameters  # learned: numpy only
             numpy_ref = load_detector(name, plant=plant, backend="numpy") if has_backends else compiled
             t_n = best_time(lambda det=numpy_ref: det.run(u[:ref_runs, :ref_steps], y[:ref_runs, :ref_steps]), 1)
-            t_s = best_time(lambda det=compiled: stream_updates(det, u, y, stream_runs, stream_steps), 1)
+            stream_updates(compiled, u, y, stream_runs, 2)  # compile / load cache
+            t_s = best_time(lambda det=compiled: stream_updates(det, u, y, stream_runs, stream_steps), args.repeats)
             print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}"
                   f"   streaming {1e6 * t_s / (stream_runs * stream_steps):7.3f}")
     footer("bench_detector", argv, [])
