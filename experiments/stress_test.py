@@ -184,6 +184,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             "episodes": args.episodes, "seeds": args.seeds, "timesteps": args.timesteps,
             "recurrent_timesteps": args.recurrent_timesteps, "generations": args.generations,
             "calibration_runs": args.calibration_runs, "quick": args.quick, "code_hash": stress_code_hash(),
+            "code_hashes": {d: stress_code_hash(d) for d in args.detectors},
             "calibration": by_detector, "failed": failed, "seconds": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     outputs = [args.out / "stress_test.json", args.out / "stress_test.csv", args.out / "stress_test.md"]

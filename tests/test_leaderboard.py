@@ -15,11 +15,12 @@ import pytest
 
 from delay_env import NoAttack, RampDelay, StepDelay
 from detectors import Detector
+from detectors.registry import BUILTIN, load_detector
 from experiments.board import calibration
 from experiments.board.cache import CacheWarning, ResultCache
 from experiments.board.report import ROW_FIELDS, merge
 from experiments.board.suite import Scenario
-from experiments.board.work import Task, probe_on, run_task
+from experiments.board.work import Task, code_hash, detector_files, probe_on, run_task, source_files
 from experiments.leaderboard import dask_cluster, in_process, leaderboard, process_pool
 from experiments.leaderboard import main as leaderboard_main
 
@@ -439,3 +440,45 @@ def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
     assert {r["plant"] for r in board["rows"]} == {"quadruple_tank"} and rows
     assert all(r["status"] == "ok" and r["scenario"] == "ramp" for r in rows)
     assert "quadruple_tank/realistic" in done.stdout and (tmp_path / "add_bars_quadruple_tank-realistic.png").is_file()
+
+
+@pytest.mark.parametrize("spec", sorted(BUILTIN))
+def test_detector_files_cover_the_code_a_detector_runs(spec):
+    """Every ``detectors/`` file whose code runs while a built-in is built, run and stepped is among the
+    files its cache key hashes (the key of one detector may ignore the others' files only)."""
+    files = set(detector_files(spec))
+    package = ROOT / "detectors"
+    prefix, ran = str(package), set()
+
+    def record(frame, event, arg):  # a global trace function: called once per Python call, no line events
+        if frame.f_code.co_filename.startswith(prefix):
+            ran.add(frame.f_code.co_filename)
+
+    scenario = TINY[2]
+    u, y, *_ = scenario.simulate(0, 2)
+
+    def use():
+        det = load_detector(spec, plant=scenario.plant())
+        det.run(u, y)
+        det.reset(2)
+        det.update(u[:, 0], y[:, 0])
+
+    use()  # compiles the numba kernels (the compiler's Python calls are not the detector's)
+    sys.settrace(record)
+    try:
+        use()
+    finally:
+        sys.settrace(None)
+    ran = {Path(f) for f in ran}
+    assert ran and ran <= files, sorted(str(p.relative_to(package)) for p in ran - files)
+
+
+def test_detector_code_hash_is_per_detector():
+    package = ROOT / "detectors"
+    bank = set(detector_files("learned-bank"))
+    assert package / "learned_bank.py" in bank and package / "models" / "learned_bank.npz" in bank
+    assert package / "learned_bank.py" not in detector_files("imm")  # an edit to the bank keeps the IMM's cache
+    assert {package / "models" / n for n in ("learned_bank.npz", "neural_bank.npz", "neural_gru.npz")} <= set(
+        detector_files("neural-bank"))
+    assert detector_files(f"{PLUGINS}:RaisesInUpdate") == source_files(package)  # a plugin: all of it
+    assert code_hash("imm") != code_hash("learned-bank") != code_hash()

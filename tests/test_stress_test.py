@@ -133,15 +133,23 @@ def test_summary_verdicts():
 
 def test_leaderboard_merges_fresh_results_only(tmp_path):
     summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
-    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "code_hash": stress_code_hash(), "command": "c"}
+    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "code_hashes": {"d": stress_code_hash("d")},
+            "command": "c"}
     fresh, stale, quick = tmp_path / "fresh.json", tmp_path / "stale.json", tmp_path / "quick.json"
     fresh.write_text(json.dumps({"meta": meta, "summary": summary}))
-    stale.write_text(json.dumps({"meta": {**meta, "code_hash": "old"}, "summary": summary}))
+    stale.write_text(json.dumps({"meta": {**meta, "code_hashes": {"d": "old"}}, "summary": summary}))
     quick.write_text(json.dumps({"meta": {**meta, "quick": True}, "summary": summary}))
     found, notes = adaptive_stealth([tmp_path / "missing.json", stale, quick, fresh], {"realistic": 0.01})
     assert set(found) == {("d", "realistic")} and found[("d", "realistic")]["strongest"] == "greedy"
     assert any("stale" in n for n in notes) and any("--quick" in n for n in notes)
     assert adaptive_stealth([fresh], {"realistic": 0.05})[0] == {}  # another budget is another operating point
+    # a detector edited since the run is dropped (and named), the others' results stay
+    other = [{**s, "detector": "e"} for s in summary]
+    mixed = tmp_path / "mixed.json"
+    mixed.write_text(json.dumps({"meta": {**meta, "code_hashes": {"d": stress_code_hash("d"), "e": "old"}},
+                                 "summary": summary + other}))
+    partly, notes = adaptive_stealth([mixed], {"realistic": 0.01})
+    assert set(partly) == {("d", "realistic")} and any("e computed by other code" in n for n in notes)
     board = [{name: None for name in ROW_FIELDS} | {"detector": "d", "detector_kwargs": "{}", "family": "realistic",
               "variant": v, "status": "ok", "scenario": "table1"} for v in ("calibrated", "default")]
     attach_adaptive(board, found)

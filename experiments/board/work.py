@@ -9,9 +9,11 @@ protocol (:mod:`detectors.protocol`) yields ``status = "failed"`` with the error
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import importlib.util
+import inspect
 import json
 import time
 from dataclasses import dataclass
@@ -28,20 +30,69 @@ from experiments.board.suite import SUITE_VERSION, Scenario
 
 #: Bump when the layout of a cached result changes.
 RESULT_FORMAT = 3
-#: Packages whose source decides the numbers of the board (simulation, detectors, the board's reduction).
-CODE_PACKAGES = ("delay_env", "detectors", "experiments/board")
+ROOT = Path(detectors.__file__).resolve().parents[1]
 
 
 @functools.cache
-def code_hash() -> str:
-    """SHA-256 over the source files of :data:`CODE_PACKAGES`: an edit anywhere there invalidates the cache."""
-    root = Path(detectors.__file__).resolve().parents[1]
+def code_hash(detector: str | None = None) -> str:
+    """SHA-256 over the source files that decide the board's numbers: the simulation (``delay_env/``), the
+    board's reduction (``experiments/board/``) and the detectors (all of ``detectors/``, or with a
+    ``detector`` spec the files behind it, :func:`detector_files`, so that an edit to one detector
+    invalidates the cached numbers of that detector alone)."""
+    return files_hash([*package_files("delay_env"), *detector_files(detector), *package_files("experiments/board")])
+
+
+def files_hash(paths) -> str:
+    """SHA-256 over the paths (relative to the repository) and bytes of ``paths``, in order."""
     digest = hashlib.sha256()
-    for package in CODE_PACKAGES:
-        for path in source_files(root / package):
-            digest.update(str(path.relative_to(root)).encode())
-            digest.update(path.read_bytes())
+    for path in paths:
+        digest.update(str(path.relative_to(ROOT)).encode())
+        digest.update(path.read_bytes())
     return digest.hexdigest()
+
+
+def package_files(package: str) -> list[Path]:
+    """:func:`source_files` of a folder of the repository."""
+    return source_files(ROOT / package)
+
+
+def detector_files(spec: str | None) -> list[Path]:
+    """The files of ``detectors/`` that decide a built-in detector's numbers: the module of its class and
+    every ``detectors`` module it imports (transitively, lazy imports included), the package's
+    ``__init__.py`` and ``registry.py``, and the shipped models (files or folders of ``detectors/models``)
+    those modules name in a string. Every source file of ``detectors/`` for any other spec (or None)."""
+    if spec not in BUILTIN:
+        return package_files("detectors")
+    package = ROOT / "detectors"
+    modules: set[Path] = set()
+    names: set[str] = set()
+    todo = [Path(inspect.getfile(BUILTIN[spec])).resolve()]
+    while todo:
+        path = todo.pop()
+        if path in modules:
+            continue
+        modules.add(path)
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str):
+                names.add(node.value)
+            for name in _imported_modules(node):
+                found = package.joinpath(*name.split(".")[1:])
+                todo += [p for p in (found.with_suffix(".py"), found / "__init__.py") if p.is_file()]
+    models = sorted(p for p in (package / "models").glob("*") if p.name in names)
+    shipped = [f for m in models for f in ([m] if m.is_file() else sorted(q for q in m.rglob("*") if q.is_file()))]
+    return sorted(modules | {package / "__init__.py", package / "registry.py"}) + shipped
+
+
+def _imported_modules(node: ast.AST) -> list[str]:
+    """Submodules of ``detectors`` an import statement names (``from detectors import x`` names x; the
+    package's ``__init__`` is not followed: it imports every detector)."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+        names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+    else:
+        return []
+    return [n for n in names if n.startswith("detectors.")]
 
 
 def source_files(folder: Path) -> list[Path]:
@@ -85,7 +136,8 @@ class Task:
 
     def key(self) -> dict:
         """Everything that changes the numbers of this task (the cache key)."""
-        return {"format": RESULT_FORMAT, "suite": SUITE_VERSION, "version": _package_version(), "code": code_hash(),
+        return {"format": RESULT_FORMAT, "suite": SUITE_VERSION, "version": _package_version(),
+                "code": code_hash(self.detector),
                 "detector": self.detector, "kwargs": self.detector_kwargs, "source": self.source,
                 "scenario": self.scenario.definition(), "first_run": self.first_run, "n_runs": self.n_runs,
                 "thresholds": [float(t) for t in self.thresholds]}

@@ -155,9 +155,10 @@ STRESS_RESULTS = (Path("results/stress_test/stress_test.json"), Path("docs/data/
 
 
 def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple[Path, dict] | None, list[str]]:
-    """The first stress-test JSON among ``paths`` computed by this code at one of ``family_budget``'s
-    (family, false-alarm budget) pairs, not a --quick run, as ``(path, data)``; and notes on what was not
-    used and why (missing files are skipped silently)."""
+    """The first stress-test JSON among ``paths`` at one of ``family_budget``'s (family, false-alarm budget)
+    pairs, not a --quick run, with at least one detector whose code is this code's, as ``(path, data)`` with
+    ``data["summary"]`` and ``data["rows"]`` cut to those detectors; and notes on what was not used and why
+    (missing files are skipped silently; a detector edited since the run is named stale)."""
     from experiments.stress.tasks import stress_code_hash
 
     notes = []
@@ -167,20 +168,28 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
             continue
         try:
             data = json.loads(path.read_text())
-            meta, _ = data["meta"], data["summary"]
-        except (OSError, ValueError, KeyError, TypeError) as err:
+            meta, summary = data["meta"], data["summary"]
+            hashes = meta.get("code_hashes") or {}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             notes.append(f"stress test {path} not used: unreadable ({type(err).__name__}: {err})")
             continue
         if meta.get("quick"):
             notes.append(f"stress test {path} not used: a --quick smoke run")
-        elif meta.get("code_hash") != stress_code_hash():
-            notes.append(f"stress test {path} not used: computed by other code (stale); rerun "
-                         f"python -m experiments.stress_test")
-        elif family_budget.get(meta.get("family")) != meta.get("fa_budget"):
+            continue
+        if family_budget.get(meta.get("family")) != meta.get("fa_budget"):
             notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
                          f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
-        else:
-            return (path, data), notes
+            continue
+        detectors = list(dict.fromkeys(s["detector"] for s in summary))
+        stale = [d for d in detectors if hashes.get(d) != stress_code_hash(d)]
+        if stale:
+            notes.append(f"stress test {path}: {', '.join(stale)} computed by other code (stale), not used; "
+                         "rerun python -m experiments.stress_test (the others' tasks come from its cache)")
+        if len(stale) == len(detectors):
+            continue
+        fresh = {**data, "summary": [s for s in summary if s["detector"] not in stale],
+                 "rows": [r for r in data.get("rows", []) if r.get("detector") not in stale]}
+        return (path, fresh), notes
     return None, notes
 
 

@@ -20,11 +20,20 @@ import functools
 import hashlib
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
+from detectors.registry import BUILTIN
 from experiments.board import calibration as cal
 from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, Scenario, family_suite
-from experiments.board.work import failure, probe, run_task, source_files
+from experiments.board.work import (
+    ROOT,
+    detector_files,
+    detector_source_hash,
+    failure,
+    files_hash,
+    package_files,
+    probe,
+    run_task,
+)
 from experiments.stress.setting import CLOSING, Setting
 
 #: Bump when the layout of a cached result changes.
@@ -49,15 +58,15 @@ NUMBER_SOURCES = ("experiments/board/calibration.py", "experiments/board/suite.p
 
 
 @functools.cache
-def stress_code_hash() -> str:
-    """SHA-256 over the simulation and detectors (``delay_env/``, ``detectors/``) and :data:`NUMBER_SOURCES`."""
-    root = Path(__file__).resolve().parents[2]
-    digest = hashlib.sha256()
-    paths = [p for package in ("delay_env", "detectors") for p in source_files(root / package)]
-    for path in [*paths, *(root / name for name in NUMBER_SOURCES)]:
-        digest.update(str(path.relative_to(root)).encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
+def stress_code_hash(detector: str | None = None) -> str:
+    """SHA-256 over the simulation (``delay_env/``), the detectors and :data:`NUMBER_SOURCES`: with a
+    ``detector`` spec only the files of ``detectors/`` behind it (:func:`experiments.board.work.detector_files`)
+    and, for a trained model or a plugin, its own file (so an edit to one detector re-runs its tasks alone);
+    without, all of ``detectors/``."""
+    files = [*package_files("delay_env"), *detector_files(detector), *(ROOT / name for name in NUMBER_SOURCES)]
+    if detector is None or detector in BUILTIN:
+        return files_hash(files)
+    return hashlib.sha256((files_hash(files) + detector_source_hash(detector)).encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -70,7 +79,7 @@ class CalibrationTask:
     runs: int
 
     def key(self) -> dict:
-        return {"format": RESULT_FORMAT, "code": stress_code_hash(), **asdict(self)}
+        return {"format": RESULT_FORMAT, "code": stress_code_hash(self.detector), **asdict(self)}
 
     @property
     def cache_name(self) -> str:
@@ -135,7 +144,7 @@ class AttackTask:
     def key(self) -> dict:
         fields = asdict(self)
         fields["setting"] = asdict(self.setting)
-        return {"format": RESULT_FORMAT, "code": stress_code_hash(), **fields}
+        return {"format": RESULT_FORMAT, "code": stress_code_hash(self.detector), **fields}
 
     @property
     def cache_name(self) -> str:
