@@ -150,6 +150,10 @@ def test_leaderboard_merges_fresh_results_only(tmp_path):
                                  "summary": summary + other}))
     partly, notes = adaptive_stealth([mixed], {"realistic": 0.01})
     assert set(partly) == {("d", "realistic")} and any("e computed by other code" in n for n in notes)
+    malformed = tmp_path / "malformed.json"
+    malformed.write_text(json.dumps({"meta": meta, "summary": [{"stealth": 1.0}]}))  # a row without its detector
+    nothing, notes = adaptive_stealth([malformed], {"realistic": 0.01})
+    assert nothing == {} and any("unreadable (KeyError" in n for n in notes)
     board = [{name: None for name in ROW_FIELDS} | {"detector": "d", "detector_kwargs": "{}", "family": "realistic",
               "variant": v, "status": "ok", "scenario": "table1"} for v in ("calibrated", "default")]
     attach_adaptive(board, found)

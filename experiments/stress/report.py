@@ -170,6 +170,7 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
             data = json.loads(path.read_text())
             meta, summary = data["meta"], data["summary"]
             hashes = meta.get("code_hashes") or {}
+            detectors = list(dict.fromkeys(s["detector"] for s in summary))
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             notes.append(f"stress test {path} not used: unreadable ({type(err).__name__}: {err})")
             continue
@@ -180,7 +181,6 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
             notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
                          f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
             continue
-        detectors = list(dict.fromkeys(s["detector"] for s in summary))
         stale = [d for d in detectors if hashes.get(d) != stress_code_hash(d)]
         if stale:
             notes.append(f"stress test {path}: {', '.join(stale)} computed by other code (stale), not used; "
