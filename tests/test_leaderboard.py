@@ -464,11 +464,12 @@ def test_detector_files_cover_the_code_a_detector_runs(spec):
         det.update(u[:, 0], y[:, 0])
 
     use()  # compiles the numba kernels (the compiler's Python calls are not the detector's)
+    previous = sys.gettrace()  # e.g. coverage's: restored after
     sys.settrace(record)
     try:
         use()
     finally:
-        sys.settrace(None)
+        sys.settrace(previous)
     ran = {Path(f) for f in ran}
     assert ran and ran <= files, sorted(str(p.relative_to(package)) for p in ran - files)
 
