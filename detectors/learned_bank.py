@@ -9,8 +9,12 @@ extends the window, ``z_t = (x_t, phi(x_t))``, and hypothesis h predicts
 
     ``S_d(t) = max(0, S_d(t-1) + log N(o_t; W_{d,a_d} z_t, S_{d,a_d}) - log N(o_t; W_0 z_t, S_0))``,
 
-uses the hypothesis of the age ``a_d`` since its sum last restarted from 0 (the onset it hypothesises); the
-statistic is ``max_d S_d(t)``, the alarm fires when it reaches the threshold. No plant or driver model:
+uses the hypothesis of the age ``a_d`` since its sum last restarted from 0 (the onset it hypothesises). A
+second CUSUM per delay, ``S'_d``, uses the older-onset hypothesis ``a = A`` at every step: a delay under way
+before the sum could start (from the first step, or held while the evidence comes in bursts) matches it but
+none of the young ages, which expect an onset, so ``S_d`` alone would restart from 0 forever (measured: the
+stress test's white-box greedy attacker hid a 2 s delay from t = 0 that way). The statistic is
+``max_d max(S_d(t), S'_d(t))``, the alarm fires when it reaches the threshold. No plant or driver model:
 every ``W_h``, ``S_h`` and ``phi`` is learned from simulated training runs (``python -m
 agents.train_learned_bank``; least squares per hypothesis, then the Gaussian likelihood of all of it, kept
 only if it beats least squares on held-out runs: the shipped model is the least-squares fit, ``phi``'s
@@ -266,29 +270,32 @@ def mixture_log_densities(model: LearnedBankModel, z: np.ndarray, obs: np.ndarra
 
 
 def reference_statistic(model: LearnedBankModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``max_d S_d(t)`` (n, T) for outputs and inputs (n, T), in numpy: the regressors of the training, every
-    hypothesis' mixture density, Page's recursion with the ages. The readable reference of the compiled
-    :func:`bank_kernel`."""
+    """``max_d max(S_d(t), S'_d(t))`` (n, T) for outputs and inputs (n, T), in numpy: the regressors of the
+    training, every hypothesis' mixture density, Page's recursions with the ages and on the older onset. The
+    readable reference of the compiled :func:`bank_kernel`."""
     obs = observations(y, u, model.config)
     x = regressors(obs, model.config)
     z = np.concatenate([x, phi(model, x)], axis=2)
     n, T, _ = obs.shape
     sums, ages = np.zeros((n, model.max_delay)), np.zeros((n, model.max_delay), dtype=np.int64)
+    older = np.zeros((n, model.max_delay))
     first_heads = 1 + np.arange(model.max_delay) * (model.ages + 1)
     out = np.empty((n, T))
     for t in range(T):
-        nominal = mixture_log_densities(model, z[:, t], obs[:, t], np.zeros(n, dtype=np.int64))
+        nominal = mixture_log_densities(model, z[:, t], obs[:, t], np.zeros(n, dtype=np.int64))[:, None]
         delayed = mixture_log_densities(model, z[:, t, None, :], obs[:, t, None, :],
                                         first_heads + np.minimum(ages, model.ages))
-        sums = np.maximum(sums + delayed - nominal[:, None], 0.0)
+        old_onset = mixture_log_densities(model, z[:, t, None, :], obs[:, t, None, :], first_heads + model.ages)
+        sums = np.maximum(sums + delayed - nominal, 0.0)
+        older = np.maximum(older + old_onset - nominal, 0.0)
         ages = np.where(sums > 0, ages + 1, 0)
-        out[:, t] = sums.max(axis=1)
+        out[:, t] = np.maximum(sums, older).max(axis=1)
     return out
 
 
 class LearnedBankDetector(Detector):
-    """The learned bank as a detector: statistic ``max_d S_d(t)`` (module docstring), alarm when it is
-    ``>= threshold``.
+    """The learned bank as a detector: statistic ``max_d max(S_d(t), S'_d(t))`` (module docstring), alarm when
+    it is ``>= threshold``.
 
     Parameters
     ----------
@@ -317,7 +324,7 @@ class LearnedBankDetector(Detector):
         m = self.model
         self._history = np.zeros((self.n_runs, m.window, 2))  # o_{t-1} ... o_{t-window}
         self._averages = np.zeros((self.n_runs, len(m.taus), 2))
-        self._sums = np.zeros((self.n_runs, m.max_delay))
+        self._sums = np.zeros((self.n_runs, 2 * m.max_delay))  # S_d, then S'_d
         self._ages = np.zeros((self.n_runs, m.max_delay), dtype=np.int64)
         self._started = np.zeros(self.n_runs, dtype=bool)
 
@@ -375,7 +382,8 @@ def bank_update(obs, history, averages, sums, age, decay, w0, b0, w1, b1, w2, b2
                 closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
                 max_delay, ages):  # pragma: no cover - compiled
     """One step of every run: scaled observations (n, 2) and the runs' state (history (n, window, 2),
-    averages (n, taus, 2), sums and ages (n, D)), updated in place; returns ``max_d S_d(t)`` (n,)."""
+    averages (n, taus, 2), sums (n, 2 D): S_d then S'_d, ages (n, D)), updated in place; returns the statistic
+    (n,)."""
     n = obs.shape[0]
     z = np.empty(heads.shape[1])
     out = np.empty(n)
@@ -390,7 +398,7 @@ def bank_update(obs, history, averages, sums, age, decay, w0, b0, w1, b1, w2, b2
 def bank_kernel(obs, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
                 input_head, input_variance, input_lo, input_hi, log_open, log_closed, max_delay,
                 ages):  # pragma: no cover - compiled
-    """``max_d S_d(t)`` (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`)."""
+    """The statistic (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`)."""
     n, T, _ = obs.shape
     window = (w0.shape[1] - 2 * decay.shape[0] - 1) // 2
     z = np.empty(heads.shape[1])
@@ -399,7 +407,7 @@ def bank_kernel(obs, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, clos
         history = np.zeros((window, 2))
         history[:, 0] = obs[i, 0, 0]  # y before the first step: y_0
         averages = np.zeros((decay.shape[0], 2))
-        sums = np.zeros(max_delay)
+        sums = np.zeros(2 * max_delay)
         age = np.zeros(max_delay, dtype=np.int64)
         for t in range(T):
             out[i, t] = _bank_step(obs[i, t], history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2,
@@ -431,12 +439,16 @@ def _bank_step(o, history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2
                        log_closed)
     best = 0.0
     for d in range(max_delay):
-        h = 1 + d * (ages + 1) + min(age[d], ages)
-        value = sums[d] + _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances, closed_input,
-                                   log_open, log_closed) - nominal
-        sums[d] = max(value, 0.0)
+        old = 1 + d * (ages + 1) + ages  # the older-onset hypothesis of delay d
+        h = old - ages + min(age[d], ages)
+        older = _mixture(z, o, old, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
+                         log_closed) - nominal
+        current = older if h == old else _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances,
+                                                  closed_input, log_open, log_closed) - nominal
+        sums[d] = max(sums[d] + current, 0.0)
+        sums[max_delay + d] = max(sums[max_delay + d] + older, 0.0)
         age[d] = age[d] + 1 if sums[d] > 0 else 0
-        best = max(best, sums[d])
+        best = max(best, sums[d], sums[max_delay + d])
     for j in range(n_taus):
         for c in range(2):
             averages[j, c] = decay[j] * averages[j, c] + (1 - decay[j]) * o[c]

@@ -11,8 +11,9 @@ difference of the two statistics' peak quantiles at the same false-alarm rate on
 seeds (``python -m experiments.fit_neural_bank``), so that at a common threshold each part alone would raise
 about as many false alarms. Calibrate the threshold as for any detector.
 
-The fitted offsets are in :data:`SHIPPED_OFFSETS`, keyed by the SHA-256 of the GRU and bank model files, so
-that a retrained model is never paired with a stale offset.
+The fitted offsets are in :data:`SHIPPED_OFFSETS`, keyed by the SHA-256 of the GRU and bank model files and of
+the modules that compute the two statistics (:data:`STATISTIC_MODULES`), so that neither a retrained model nor
+a changed statistic is ever paired with a stale offset.
 """
 
 from __future__ import annotations
@@ -33,15 +34,23 @@ from detectors.neural import NeuralDelayDetector
 
 SHIPPED_OFFSETS = Path(__file__).with_name("models") / "neural_bank.npz"
 FIT_COMMAND = "python -m experiments.fit_neural_bank"
+#: The modules whose code computes the bank's and the GRU's statistics (part of every offset's key).
+STATISTIC_MODULES = tuple(Path(__file__).with_name(name) for name in ("learned_bank.py", "neural.py",
+                                                                        "neural_numba.py"))
 
 
 def file_hash(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def statistics_code_hash() -> str:
+    """SHA-256 of :data:`STATISTIC_MODULES`, the last part of every offset's key."""
+    return hashlib.sha256(b"".join(path.read_bytes() for path in STATISTIC_MODULES)).hexdigest()
+
+
 def offset_key(neural_model: str | Path, bank_model: str | Path) -> str:
-    """The key of a (GRU, bank) pair in the offsets file: both files' SHA-256."""
-    return f"{file_hash(neural_model)}+{file_hash(bank_model)}"
+    """The key of a (GRU, bank) pair in the offsets file: both files' SHA-256, then the statistics' code's."""
+    return f"{file_hash(neural_model)}+{file_hash(bank_model)}+{statistics_code_hash()}"
 
 
 def load_offsets(path: str | Path = SHIPPED_OFFSETS) -> dict:

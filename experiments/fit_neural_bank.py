@@ -7,8 +7,9 @@ simulate ``--runs`` clean runs of the realistic family's calibration scenario, r
 seed (disjoint from every board and stress-test seed, asserted), take each run's peak statistic of the bank
 (its CUSUM) and of the GRU (its log odds), and set ``offset = q_bank - q_gru``, the difference of their
 ``1 - fa_budget`` quantiles: at a common threshold each part alone would raise about as many false alarms.
-Writes the table of offsets (keyed by both model files' SHA-256) to ``detectors/models/neural_bank.npz``,
-replacing the entries of the pairs it fits and keeping the others.
+Writes the table of offsets (keyed by both model files' SHA-256 and the statistics' code) to
+``detectors/models/neural_bank.npz``, replacing the entries of the pairs it fits, keeping the others fitted on
+the same code and dropping the rest.
 """
 
 from __future__ import annotations
@@ -36,7 +37,13 @@ from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
 from detectors.neural import NeuralDelayDetector
-from detectors.neural_bank import SHIPPED_OFFSETS, load_offsets, log_odds, offset_key
+from detectors.neural_bank import (
+    SHIPPED_OFFSETS,
+    load_offsets,
+    log_odds,
+    offset_key,
+    statistics_code_hash,
+)
 from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
 from experiments.select_detector import simulate_scenario
 
@@ -95,6 +102,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     traj = simulate_scenario(scenario, args.runs)
     u, y = traj.u[..., 0], traj.y[..., 0]
     table = load_offsets(args.out)
+    code = statistics_code_hash()  # entries fitted on other code of the statistics are stale: dropped
+    table["offsets"] = {key: entry for key, entry in table["offsets"].items() if key.endswith(f"+{code}")}
     bank_peak = bank_peaks(args.bank_model, u, y)  # the same for every GRU
     simulated = time.perf_counter() - start
     for model in models:

@@ -69,14 +69,15 @@ def test_streaming_equals_compiled_batch_equals_numpy_reference_and_runs_are_ind
 
 
 def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_out(model_path):
-    """Page's CUSUM per delay with the age of its last restart, from scipy's Gaussian densities; with a
+    """Page's CUSUM per delay with the age of its last restart and one on the older-onset hypothesis, from
+    scipy's Gaussian densities; with a
     closed-loop part, of the two modes' mixture, the closed mode written as ``N(u; clip(c^T x), s) N(y; a^T x +
     b u, sigma^2)``."""
     u, y = _runs(n_runs=1, n_steps=60, onsets=(20, 30))
     model = LearnedBankModel.load(model_path)
     yc = (y[0] - 60.0) / 3.0
     up = np.concatenate([[0.0], u[0, :-1] / 2.0])
-    sums, ages, expected, windows = np.zeros(3), np.zeros(3, int), [], []
+    sums, older, ages, expected, windows = np.zeros(3), np.zeros(3), np.zeros(3, int), [], []
     average = np.zeros(2)
     for t in range(60):
         lagged = []
@@ -100,8 +101,9 @@ def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_o
         for d in range(3):
             h = 1 + d * 5 + min(ages[d], 4)
             sums[d] = max(0.0, sums[d] + density(h) - density(0))
+            older[d] = max(0.0, older[d] + density(1 + d * 5 + 4) - density(0))  # the older onset, every step
             ages[d] = ages[d] + 1 if sums[d] > 0 else 0
-        expected.append(sums.max())
+        expected.append(max(sums.max(), older.max()))
         average = 0.8 * average + 0.2 * o
     statistic = LearnedBankDetector(model_path).run(u, y).statistic[0]
     np.testing.assert_allclose(statistic, expected, rtol=1e-9, atol=1e-9)
@@ -277,3 +279,19 @@ def test_shipped_model_stays_on_its_open_loop_scale_when_the_loop_closes():
             assert peaks.max() < 13.0
         else:
             assert np.all(peaks > 20.0)
+
+
+def test_a_delay_under_way_from_the_first_step_is_detected_in_closed_loop():
+    """The stress test's white-box greedy attacker (damage objective, 5-step look-ahead) found that a delay
+    held from t = 0 matches only the older-onset hypothesis, so the per-onset sums restart from 0 forever:
+    without the older-onset sums these three episodes ran 1000 steps unalarmed at the calibrated threshold
+    while the squared speed error reached 11 000 (km/h)^2. With them the alarm comes before the loop closes."""
+    from experiments.stress.attackers import GreedyWhiteBox
+    from experiments.stress.setting import Setting
+    from experiments.stress.stealth import rollout
+
+    seeds = [10_000_163, 10_000_184, 10_000_279]
+    episodes = rollout(GreedyWhiteBox(20, lookahead=5), Setting(objective="damage"), "learned-bank", 14.21, seeds)
+    assert (episodes.delay[:, 0] == 20).all()  # the attack is under way from the first step
+    assert (episodes.alarm < episodes.closes_at).all()
+    assert max(episodes.error[i, :episodes.alarm[i]].max() for i in range(len(seeds))) < 100.0

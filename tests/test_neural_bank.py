@@ -9,6 +9,7 @@ from agents.train_detector import TRAIN_SEED
 from delay_env import cruise_control, simulate
 from delay_env.attacks import StepDelay
 from delay_env.plant import LinearPlant, family_loop
+from detectors import neural_bank
 from detectors.base import shift_inputs
 from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
 from detectors.learned_bank import LearnedBankDetector
@@ -63,7 +64,7 @@ def test_streaming_equals_batch_whatever_the_batch_and_reset_runs_restarts_only_
         np.testing.assert_allclose(both[[0, 2, 3, 5]], streamed[[0, 2, 3, 5], t], rtol=1e-9, atol=1e-9)
 
 
-def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused(tmp_path):
+def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused(tmp_path, monkeypatch):
     table = load_offsets()["offsets"]
     for gru in (SHIPPED_GRU, HOLDOUT_MODEL):
         fitted = table[offset_key(gru, SHIPPED_BANK)]
@@ -83,6 +84,11 @@ def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused
         NeuralBankDetector(threshold=float("inf"))
     with pytest.raises(ValueError, match="plant"):
         NeuralBankDetector(plant=LinearPlant(A=[[0.9]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[0.01]], dt=0.1))
+    edited = tmp_path / "learned_bank.py"  # a changed statistic: the shipped models' offset is stale too
+    edited.write_bytes(neural_bank.STATISTIC_MODULES[0].read_bytes() + b"\n# edited\n")
+    monkeypatch.setattr(neural_bank, "STATISTIC_MODULES", (edited, *neural_bank.STATISTIC_MODULES[1:]))
+    with pytest.raises(ValueError, match="no fitted offset"):
+        NeuralBankDetector()
 
 
 def test_offset_is_the_difference_of_the_clean_peak_quantiles_from_training_seeds():
