@@ -29,8 +29,9 @@ leaderboard: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(PY) -m experiments.demo
 
+# the suite on every core (pytest-xdist); plain `pytest` runs it in one process
 test: $(VENV)/.installed
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 lint: $(VENV)/.installed
 	$(PY) -m ruff check .
