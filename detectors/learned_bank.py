@@ -360,11 +360,13 @@ class LearnedBankDetector(Detector):
 
 
 def kernel_arguments(model: LearnedBankModel) -> tuple:
-    """The model as the compiled step reads it: decay factors, the MLP, the open-loop heads with inverse
-    covariances and log determinants, the closed-loop part (zeros without one), the log weights of the two
-    modes (closed: -inf without that part)."""
+    """The model as the compiled step reads it: decay factors, the MLP and whether the heads use it, the
+    open-loop heads with inverse covariances and log determinants, the closed-loop part (zeros without one)
+    with its ``0.5 log(2 pi variance)`` terms, the log weights of the two modes (closed: -inf without that
+    part)."""
     decay = np.array([1.0 - 1.0 / tau for tau in model.taus])
     n_h = model.heads.shape[0]
+    uses_phi = bool(np.any(model.heads[:, model.n_regressors:] != 0))
     if model.has_closed_loop:
         part, w = model.closed_part(), model.closed_weight
         closed = (part.heads, part.variances, part.input_head, part.input_variance, float(part.input_bounds[0]),
@@ -372,36 +374,47 @@ def kernel_arguments(model: LearnedBankModel) -> tuple:
     else:
         closed = (np.zeros((n_h, model.n_regressors + 1)), np.ones(n_h), np.zeros(model.n_regressors), 1.0, -1.0,
                   1.0, 0.0, -np.inf)
-    return (decay, model.w0, model.b0, model.w1, model.b1, model.w2, model.b2, model.heads,
-            np.linalg.inv(model.covariances), np.linalg.slogdet(model.covariances)[1], *closed, model.max_delay,
-            model.ages)
+    half_logs = _half_log_2pi(np.append(closed[1], closed[3]))  # the variances' terms, then the input's
+    return (decay, uses_phi, model.w0, model.b0, model.w1, model.b1, model.w2, model.b2, model.heads,
+            np.linalg.inv(model.covariances), np.linalg.slogdet(model.covariances)[1], *closed, half_logs,
+            model.max_delay, model.ages)
 
 
 @numba.njit(cache=True)
-def bank_update(obs, history, averages, sums, age, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
-                closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
-                max_delay, ages):  # pragma: no cover - compiled
-    """One step of every run: scaled observations (n, 2) and the runs' state (history (n, window, 2),
-    averages (n, taus, 2), sums (n, 2 D): S_d then S'_d, ages (n, D)), updated in place; returns the statistic
-    (n,)."""
-    n = obs.shape[0]
-    z = np.empty(heads.shape[1])
-    out = np.empty(n)
-    for i in range(n):
-        out[i] = _bank_step(obs[i], history[i], averages[i], sums[i], age[i], z, decay, w0, b0, w1, b1, w2, b2,
-                            heads, inverse, logdet, closed_heads, closed_variances, input_head, input_variance,
-                            input_lo, input_hi, log_open, log_closed, max_delay, ages)
+def _half_log_2pi(variances):  # pragma: no cover - compiled
+    """``0.5 log(2 pi v)`` per variance, rounded as the compiled step would compute it."""
+    out = np.empty_like(variances)
+    for i in range(variances.shape[0]):
+        out[i] = 0.5 * np.log(2 * np.pi * variances[i])
     return out
 
 
 @numba.njit(cache=True)
-def bank_kernel(obs, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
-                input_head, input_variance, input_lo, input_hi, log_open, log_closed, max_delay,
+def bank_update(obs, history, averages, sums, age, decay, uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
+                closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
+                half_logs, max_delay, ages):  # pragma: no cover - compiled
+    """One step of every run: scaled observations (n, 2) and the runs' state (history (n, window, 2),
+    averages (n, taus, 2), sums (n, 2 D): S_d then S'_d, ages (n, D)), updated in place; returns the statistic
+    (n,)."""
+    n = obs.shape[0]
+    z, scratch, hypotheses, slots = _scratch(heads.shape[1], max_delay)
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = _bank_step(obs[i], history[i], averages[i], sums[i], age[i], z, scratch, hypotheses, slots, decay,
+                            uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
+                            input_head, input_variance, input_lo, input_hi, log_open, log_closed, half_logs,
+                            max_delay, ages)
+    return out
+
+
+@numba.njit(cache=True)
+def bank_kernel(obs, decay, uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
+                input_head, input_variance, input_lo, input_hi, log_open, log_closed, half_logs, max_delay,
                 ages):  # pragma: no cover - compiled
     """The statistic (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`)."""
     n, T, _ = obs.shape
     window = (w0.shape[1] - 2 * decay.shape[0] - 1) // 2
-    z = np.empty(heads.shape[1])
+    z, scratch, hypotheses, slots = _scratch(heads.shape[1], max_delay)
     out = np.empty((n, T))
     for i in range(n):
         history = np.zeros((window, 2))
@@ -410,17 +423,30 @@ def bank_kernel(obs, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, clos
         sums = np.zeros(2 * max_delay)
         age = np.zeros(max_delay, dtype=np.int64)
         for t in range(T):
-            out[i, t] = _bank_step(obs[i, t], history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2,
-                                   heads, inverse, logdet, closed_heads, closed_variances, input_head,
-                                   input_variance, input_lo, input_hi, log_open, log_closed, max_delay, ages)
+            out[i, t] = _bank_step(obs[i, t], history, averages, sums, age, z, scratch, hypotheses, slots, decay,
+                                   uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads,
+                                   closed_variances, input_head, input_variance, input_lo, input_hi, log_open,
+                                   log_closed, half_logs, max_delay, ages)
     return out
 
 
 @numba.njit(cache=True)
-def _bank_step(o, history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
-               closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
-               max_delay, ages):  # pragma: no cover - compiled
-    """One run's step: the regressors, the MLP, the bank's mixture densities and Page's recursion."""
+def _scratch(n_features, max_delay):  # pragma: no cover - compiled
+    """The step's work arrays: features, per listed hypothesis the residuals and closed-loop mean (3, 1 + 2 D),
+    the hypotheses' indices, and per delay the entry of its current-age hypothesis."""
+    n = 1 + 2 * max_delay
+    return (np.empty(n_features), np.empty((3, n)), np.empty(n, dtype=np.int64),
+            np.empty(max_delay, dtype=np.int64))
+
+
+@numba.njit(cache=True)
+def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, decay, uses_phi, w0, b0, w1, b1, w2,
+               b2, heads, inverse, logdet, closed_heads, closed_variances, input_head, input_variance, input_lo,
+               input_hi, log_open, log_closed, half_logs, max_delay, ages):  # pragma: no cover - compiled
+    """One run's step: the regressors, the MLP (if the heads use it), the mixture densities of the hypotheses
+    in use (no attack; per delay the older onset and, while younger, its current age) and Page's recursions.
+    The residual sums run over the features in the outer loop so that the hypotheses' sums, each in the
+    order of the reference, are independent of one another."""
     window, n_taus = history.shape[0], decay.shape[0]
     n_x = 2 * window + 2 * n_taus + 1
     for k in range(window):
@@ -428,23 +454,60 @@ def _bank_step(o, history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2
     for j in range(n_taus):
         z[2 * window + 2 * j], z[2 * window + 2 * j + 1] = averages[j, 0], averages[j, 1]
     z[n_x - 1] = 1.0
-    h0 = np.tanh(w0 @ z[:n_x] + b0)
-    h1 = np.tanh(w1 @ h0 + b1)
-    z[n_x:] = w2 @ h1 + b2
-    closed_input = 0.0  # the closed loop's input density, one for every hypothesis
-    if log_closed != -np.inf:
-        predicted = min(max(input_head @ z[:n_x], input_lo), input_hi)
-        closed_input = log_closed + _normal(o[1] - predicted, input_variance)
-    nominal = _mixture(z, o, 0, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
-                       log_closed)
-    best = 0.0
+    n_features = n_x
+    if uses_phi:
+        h0 = np.tanh(w0 @ z[:n_x] + b0)
+        h1 = np.tanh(w1 @ h0 + b1)
+        z[n_x:] = w2 @ h1 + b2
+        n_features = z.shape[0]
+    m = 1
+    hypotheses[0] = 0
     for d in range(max_delay):
         old = 1 + d * (ages + 1) + ages  # the older-onset hypothesis of delay d
-        h = old - ages + min(age[d], ages)
-        older = _mixture(z, o, old, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
-                         log_closed) - nominal
-        current = older if h == old else _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances,
-                                                  closed_input, log_open, log_closed) - nominal
+        hypotheses[m] = old
+        slots[d] = m
+        m += 1
+        if age[d] < ages:
+            hypotheses[m] = old - ages + age[d]
+            slots[d] = m
+            m += 1
+    r0, r1, mean = scratch[0], scratch[1], scratch[2]
+    closed = log_closed != -np.inf
+    for j in range(m):
+        r0[j], r1[j] = o[0], o[1]
+        mean[j] = closed_heads[hypotheses[j], n_x] * o[1]
+    for f in range(n_features):
+        zf = z[f]
+        for j in range(m):
+            r0[j] -= zf * heads[hypotheses[j], f, 0]
+            r1[j] -= zf * heads[hypotheses[j], f, 1]
+    if closed:
+        for f in range(n_x):
+            zf = z[f]
+            for j in range(m):
+                mean[j] += zf * closed_heads[hypotheses[j], f]
+    closed_input = 0.0  # the closed loop's input density, one for every hypothesis
+    if closed:
+        predicted = min(max(input_head @ z[:n_x], input_lo), input_hi)
+        residual = o[1] - predicted
+        closed_input = log_closed + (-0.5 * residual * residual / input_variance - half_logs[-1])
+    for j in range(m):  # r0 now holds the hypothesis' log density
+        h, e0, e1 = hypotheses[j], r0[j], r1[j]
+        quadratic = e0 * e0 * inverse[h, 0, 0] + 2 * e0 * e1 * inverse[h, 0, 1] + e1 * e1 * inverse[h, 1, 1]
+        open_loop = log_open + (-0.5 * quadratic - 0.5 * logdet[h] - np.log(2 * np.pi))
+        if closed:
+            residual = o[0] - mean[j]
+            closed_loop = closed_input + (-0.5 * residual * residual / closed_variances[h] - half_logs[h])
+            if closed_loop > open_loop:  # log(exp(a) + exp(b)) with one exp: exp(0) = 1
+                open_loop = closed_loop + np.log(np.exp(open_loop - closed_loop) + 1.0)
+            else:
+                open_loop = open_loop + np.log(1.0 + np.exp(closed_loop - open_loop))
+        r0[j] = open_loop
+    nominal = r0[0]
+    best = 0.0
+    for d in range(max_delay):
+        older = r0[slots[d] if age[d] >= ages else slots[d] - 1] - nominal
+        current = r0[slots[d]] - nominal
         sums[d] = max(sums[d] + current, 0.0)
         sums[max_delay + d] = max(sums[max_delay + d] + older, 0.0)
         age[d] = age[d] + 1 if sums[d] > 0 else 0
@@ -456,33 +519,3 @@ def _bank_step(o, history, averages, sums, age, z, decay, w0, b0, w1, b1, w2, b2
         history[k, 0], history[k, 1] = history[k - 1, 0], history[k - 1, 1]
     history[0, 0], history[0, 1] = o[0], o[1]
     return best
-
-
-@numba.njit(cache=True)
-def _mixture(z, o, h, heads, inverse, logdet, closed_heads, closed_variances, closed_input, log_open,
-             log_closed):  # pragma: no cover - compiled
-    open_loop = log_open + _log_density(z, o, heads[h], inverse[h], logdet[h])
-    if log_closed == -np.inf:
-        return open_loop
-    n_x = closed_heads.shape[1] - 1
-    mean = closed_heads[h, n_x] * o[1]
-    for f in range(n_x):
-        mean += z[f] * closed_heads[h, f]
-    closed = closed_input + _normal(o[0] - mean, closed_variances[h])
-    top = max(open_loop, closed)
-    return top + np.log(np.exp(open_loop - top) + np.exp(closed - top))
-
-
-@numba.njit(cache=True)
-def _normal(residual, variance):  # pragma: no cover - compiled
-    return -0.5 * residual * residual / variance - 0.5 * np.log(2 * np.pi * variance)
-
-
-@numba.njit(cache=True)
-def _log_density(z, obs, head, inverse, logdet):  # pragma: no cover - compiled
-    r0, r1 = obs[0], obs[1]
-    for f in range(z.shape[0]):
-        r0 -= z[f] * head[f, 0]
-        r1 -= z[f] * head[f, 1]
-    quadratic = r0 * r0 * inverse[0, 0] + 2 * r0 * r1 * inverse[0, 1] + r1 * r1 * inverse[1, 1]
-    return -0.5 * quadratic - 0.5 * logdet - np.log(2 * np.pi)

@@ -11,7 +11,9 @@ from detectors.base import shift_inputs
 from detectors.learned_bank import (
     LearnedBankDetector,
     LearnedBankModel,
+    bank_kernel,
     closed_log_densities,
+    kernel_arguments,
     log_densities,
     observations,
     phi,
@@ -66,6 +68,24 @@ def test_streaming_equals_compiled_batch_equals_numpy_reference_and_runs_are_ind
     np.testing.assert_allclose(streamed, batch, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(detector.run(u[2:3], y[2:3]).statistic, batch[2:3], rtol=1e-12)
     assert batch.max() > 0  # not vacuous
+
+
+def test_step_without_the_mlp_equals_the_step_with_it_when_the_heads_do_not_use_it(model_path):
+    """The shipped model's heads give the MLP's features weight 0, and the compiled step then skips the MLP:
+    bit for bit what the full step gives, and the reference's numbers."""
+    model = LearnedBankModel.load(model_path)
+    assert kernel_arguments(model)[1]  # the random heads use phi
+    model.heads[:, model.n_regressors:] = 0.0
+    u, y = _runs()
+    arguments = kernel_arguments(model)
+    assert not arguments[1]
+    obs = observations(y, u, model.config)
+    skipped = bank_kernel(obs, *arguments)
+    full = bank_kernel(obs, arguments[0], True, *arguments[2:])
+    np.testing.assert_array_equal(skipped, full)
+    np.testing.assert_allclose(skipped, reference_statistic(model, u, y), rtol=1e-10, atol=1e-10)
+    assert skipped.max() > 0  # not vacuous
+    assert kernel_arguments(LearnedBankDetector().model)[1] is False  # the shipped model takes the short step
 
 
 def test_statistic_is_the_cusum_bank_of_gaussian_log_likelihood_ratios_written_out(model_path):
