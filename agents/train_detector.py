@@ -9,12 +9,15 @@ without attack; 3 of the 20 simulation groups with the cruise controller engaged
 training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
 ``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
 network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]``) learns the per-step
-probability that the attack has started (binary cross-entropy on ``t >= onset``). Three options were measured
-and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
+probability that the attack has started (binary cross-entropy on ``t >= onset``). The options below were
+measured and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
 ``|y_t - y_{t-d}|``, d = 1 ... D; ``--loop-bank D`` adds the per-delay CUSUMs ``log(1 + S_d)`` of
 :mod:`detectors.loop_bank`; ``--onset-weight W`` weights the loss of the first ``--onset-steps`` attacked
-steps of each run by W. ``python -m experiments.select_detector`` compares trained candidates on seeds
-of their own. Deterministic for a seed (one torch thread, deterministic algorithms).
+steps of each run by W; ``--objective cusum`` trains per-step evidence summed by Page's CUSUM;
+``--objective distill`` regresses the logit on the learned bank's statistic (:mod:`detectors.learned_bank`,
+minus :data:`DISTILL_CENTRE`, clipped to :data:`DISTILL_RANGE`; mean squared error), a student of a
+teacher that reaches the bound. ``python -m experiments.select_detector`` compares trained candidates on
+seeds of their own. Deterministic for a seed (one torch thread, deterministic algorithms).
 Writes the model (``.npz`` with its config: command, seeds, families, cost, loss curve) and prints the
 training throughput.
 
@@ -55,6 +58,7 @@ from delay_env.arguments import (
 from delay_env.attacks import DelaySchedule
 from delay_env.plant import PAPER_SPEED, family_loop
 from delay_env.validation import integer, probability
+from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import GRUModel, detector_features
 
 #: First training seed; seed ``s`` of the command draws its data from ``TRAIN_SEED + 1000 s + group``. The
@@ -153,15 +157,21 @@ class Data:
     std: np.ndarray
 
 
+#: The "distill" objective's target: the learned bank's statistic minus this, clipped to the range.
+DISTILL_CENTRE, DISTILL_RANGE = 12.0, (-6.0, 8.0)
+
+
 def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
-                  closed_loop_share: float = 0.15, lags: int = 0, loop_bank: int = 0, mean=None, std=None) -> Data:
+                  closed_loop_share: float = 0.15, lags: int = 0, loop_bank: int = 0, mean=None, std=None,
+                  distill: bool = False) -> Data:
     """Simulate ``episodes`` runs split over ``seeds`` (one group each; the last groups with the cruise
     controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own)."""
     plant = cruise_control()
     schedule = training_mixture(n_steps, hold_out)
     sizes = np.diff(np.linspace(0, episodes, len(seeds) + 1).round().astype(int))
     closed_groups = round(closed_loop_share * len(seeds))
-    features, labels = [], []
+    features, labels, teacher = [], [], []
+    bank = LearnedBankDetector() if distill else None
     for group, (seed, size) in enumerate(zip(seeds, sizes, strict=True)):
         if size == 0:
             continue
@@ -170,11 +180,16 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
         traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
         features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags, loop_bank))
         labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
+        if bank is not None:
+            teacher.append(bank.run(traj.u, traj.y).statistic)
     raw = np.concatenate(features)
     if mean is None:
         mean, std = raw.reshape(-1, raw.shape[2]).mean(axis=0), raw.reshape(-1, raw.shape[2]).std(axis=0)
     standardised = ((raw - mean) / std).astype(np.float32)
-    return Data(standardised, np.concatenate(labels).astype(np.float32), mean, std)
+    label = np.concatenate(teacher if distill else labels)
+    if distill:  # the learned bank's statistic as a logit around its threshold, clipped
+        label = np.clip(label - DISTILL_CENTRE, *DISTILL_RANGE)
+    return Data(standardised, label.astype(np.float32), mean, std)
 
 
 def build_network(n_features: int, hidden: int, window: int = 1, windowed: int | None = None):
@@ -239,15 +254,16 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     if not (math.isfinite(onset_weight) and onset_weight > 0):
         raise ValueError(f"onset_weight must be a finite number > 0, got {onset_weight!r}")
     probability("closed_loop_share", closed_loop_share)
-    if objective not in ("posterior", "cusum"):
-        raise ValueError(f"objective must be 'posterior' or 'cusum', got {objective!r}")
+    if objective not in ("posterior", "cusum", "distill"):
+        raise ValueError(f"objective must be 'posterior', 'cusum' or 'distill', got {objective!r}")
+    distill = objective == "distill"
     integer("segment_steps", segment_steps, minimum=1)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
     start = time.perf_counter()
     data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share,
-                         lags=lags, loop_bank=loop_bank)
+                         lags=lags, loop_bank=loop_bank, distill=distill)
     validation = simulate_data(seeds[20:], VALIDATION_EPISODES, n_steps, hold_out=hold_out, closed_loop_share=0.0,
-                               lags=lags, loop_bank=loop_bank, mean=data.mean, std=data.std)
+                               lags=lags, loop_bank=loop_bank, mean=data.mean, std=data.std, distill=distill)
     windowed = data.features.shape[2] - lags - loop_bank  # the car: n_y = 1
     simulated = time.perf_counter() - start
 
@@ -265,6 +281,9 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         generator = torch.Generator().manual_seed(seed)
         if objective == "posterior":
             loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
+        elif distill:
+            def loss_fn(logit, target, weight=None):
+                return torch.nn.functional.mse_loss(logit, target)
         else:
             validation_generator = torch.Generator()
 
@@ -282,7 +301,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
             schedule.step()
             if (it + 1) % max(iterations // 20, 1) == 0 or it + 1 == iterations:
                 with torch.no_grad():
-                    if objective == "posterior":
+                    if objective != "cusum":
                         val = float(loss_fn(network(x_val), label_val))
                     else:
                         validation_generator.manual_seed(seed + 1)
@@ -295,7 +314,8 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     config = {"command": command, "seed": seed, "data_seeds": seeds, "episodes": episodes, "steps": n_steps,
               "iterations": iterations, "hidden": hidden, "window": window, "windowed_features": windowed,
               "lag_differences": lags, "loop_bank": loop_bank, "onset_weight": onset_weight,
-              "onset_steps": onset_steps, "statistic": objective, "segment_steps": segment_steps,
+              "onset_steps": onset_steps, "statistic": "cusum" if objective == "cusum" else "posterior",
+              "objective": objective, "segment_steps": segment_steps,
               "batch": batch, "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
               "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
@@ -324,9 +344,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--onset-weight", type=positive_float, default=1.0,
                         help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
     parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")
-    parser.add_argument("--objective", choices=("posterior", "cusum"), default="posterior",
+    parser.add_argument("--objective", choices=("posterior", "cusum", "distill"), default="posterior",
                         help="posterior: per-step cross-entropy of 'attack started'; cusum: per-step evidence "
-                             "whose segment sums are trained as log likelihood ratios, summed by Page's CUSUM")
+                             "whose segment sums are trained as log likelihood ratios, summed by Page's CUSUM; "
+                             "distill: the logit regresses the learned bank's statistic (mean squared error)")
     parser.add_argument("--segment-steps", type=positive_int, default=64,
                         help="longest segment of the cusum objective")
     parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,

@@ -196,6 +196,26 @@ def test_training_is_deterministic_for_a_seed():
         train(seed=1, onset_weight=0.0, **kwargs)
 
 
+def test_distill_objective_targets_the_learned_bank_statistic_clipped_around_its_threshold():
+    """``--objective distill``: the label of every step is the learned bank's statistic on the same run, minus
+    :data:`DISTILL_CENTRE` and clipped to :data:`DISTILL_RANGE`; the model is a posterior one."""
+    from agents.train_detector import DISTILL_CENTRE, DISTILL_RANGE, simulate_data, training_mixture
+    from delay_env import cruise_control, simulate
+    from delay_env.plant import family_loop
+    from detectors.learned_bank import LearnedBankDetector
+
+    data = simulate_data([TRAIN_SEED + 7], 6, 300, closed_loop_share=0.0, distill=True)
+    controller, noise_after_channel = family_loop("realistic")
+    traj = simulate(cruise_control(), controller, training_mixture(300), 6, 300, TRAIN_SEED + 7,
+                    noise_after_channel=noise_after_channel)
+    expected = np.clip(LearnedBankDetector().run(traj.u, traj.y).statistic - DISTILL_CENTRE, *DISTILL_RANGE)
+    np.testing.assert_array_equal(data.label, expected.astype(np.float32))
+    assert len(np.unique(data.label)) > 10  # not the 0/1 label
+    model = train(seed=1, episodes=12, n_steps=80, iterations=2, hidden=4, batch=4, objective="distill",
+                  progress=False)
+    assert (model.config["statistic"], model.config["objective"]) == ("posterior", "distill")
+
+
 def test_training_seeds_never_meet_the_board_or_the_stress_test():
     from agents.train_rl_detector import environment_seeds
     from experiments.board.suite import default_suite
