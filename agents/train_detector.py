@@ -152,7 +152,7 @@ def training_seeds(seed: int, groups: int) -> list[int]:
 @dataclass(frozen=True)
 class Data:
     features: np.ndarray  # (n, T, F) float32, standardised
-    label: np.ndarray  # (n, T) float32: 1 from the onset on
+    label: np.ndarray  # (n, T) float32: 1 from the onset on (distill: the clipped bank statistic)
     mean: np.ndarray
     std: np.ndarray
 
