@@ -170,8 +170,8 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
     schedule = training_mixture(n_steps, hold_out)
     sizes = np.diff(np.linspace(0, episodes, len(seeds) + 1).round().astype(int))
     closed_groups = round(closed_loop_share * len(seeds))
-    features, labels, teacher = [], [], []
-    bank = LearnedBankDetector() if distill else None
+    features, labels = [], []
+    bank = LearnedBankDetector() if distill else None  # the teacher
     for group, (seed, size) in enumerate(zip(seeds, sizes, strict=True)):
         if size == 0:
             continue
@@ -179,17 +179,15 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
         controller, noise_after_channel = family_loop("realistic", closed_loop_from=closing)
         traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
         features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags, loop_bank))
-        labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
-        if bank is not None:
-            teacher.append(bank.run(traj.u, traj.y).statistic)
+        if bank is None:
+            labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
+        else:  # the bank's statistic as a logit around its threshold, clipped
+            labels.append(np.clip(bank.run(traj.u, traj.y).statistic - DISTILL_CENTRE, *DISTILL_RANGE))
     raw = np.concatenate(features)
     if mean is None:
         mean, std = raw.reshape(-1, raw.shape[2]).mean(axis=0), raw.reshape(-1, raw.shape[2]).std(axis=0)
     standardised = ((raw - mean) / std).astype(np.float32)
-    label = np.concatenate(teacher if distill else labels)
-    if distill:  # the learned bank's statistic as a logit around its threshold, clipped
-        label = np.clip(label - DISTILL_CENTRE, *DISTILL_RANGE)
-    return Data(standardised, label.astype(np.float32), mean, std)
+    return Data(standardised, np.concatenate(labels).astype(np.float32), mean, std)
 
 
 def build_network(n_features: int, hidden: int, window: int = 1, windowed: int | None = None):
