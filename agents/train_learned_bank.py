@@ -15,7 +15,15 @@
    weights in the heads start at 0, so training starts at the least-squares fit), by Adam; the last tenth
    of the runs of every group is held out and reports the validation log likelihood per step.
 
+With ``--predictors mlp`` step 3 starts from scratch instead: every open-loop predictor's mean is a
+linear readout of the MLP's features alone (``W_h`` is 0 on the window, ``phi``, its readouts and the
+covariances are initialised at random and trained by the same likelihood, and kept whatever the least-squares
+fit's validation likelihood), so a neural network learns what the least-squares fit gives in the default
+mode. The closed loop's predictors stay the least-squares ones.
+
     python -m agents.train_learned_bank --out detectors/models/learned_bank.npz
+    python -m agents.train_learned_bank --predictors mlp --hidden 128 --features 32 --iterations 30000 \\
+        --lr 3e-3 --out MLP.npz
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ import numpy as np
 
 from agents.train_detector import training_mixture, training_seeds
 from delay_env import cruise_control, simulate
-from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
+from delay_env.arguments import command_parser, non_negative_int, positive_float, positive_int, provenance, run_command
 from delay_env.attacks import NoAttack, StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
 from detectors.learned_bank import CLOSED_WEIGHT, LearnedBankModel, closed_log_densities, observations, regressors
@@ -44,6 +52,9 @@ CLOSING_STEP = 50
 #: fitted variance is the ridge's bias (2e-11); that small, the ridge's bias on large closed-loop swings
 #: (1e-4) would cost the closed-loop predictors hundreds of nats and hand the step to the open-loop ones.
 INPUT_VARIANCE_FLOOR = 1e-6
+#: ``--predictors``: the open-loop predictors' means start from least squares (``linear``) or are the MLP's
+#: features read out per hypothesis, trained from scratch (``mlp``).
+PREDICTORS = ("linear", "mlp")
 
 
 def _steps(seed_group: int, schedule, runs: int, n_steps: int, config: dict, closed_loop_from: int | None = None):
@@ -140,8 +151,10 @@ def closed_validation(model: LearnedBankModel, rows: dict) -> float:
 
 
 def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hidden: int = 32, features: int = 4,
-          iterations: int = 2000, batch: int = 4096, lr: float = 1e-3, progress: bool = True,
-          command: str = "") -> LearnedBankModel:
+          iterations: int = 2000, batch: int = 4096, lr: float = 1e-3, predictors: str = "linear",
+          progress: bool = True, command: str = "") -> LearnedBankModel:
+    if predictors not in PREDICTORS:
+        raise ValueError(f"predictors must be one of {PREDICTORS}, got {predictors!r}")
     import torch
     from tqdm import tqdm
 
@@ -169,6 +182,7 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
     n_x = X.shape[1]
     mlp = torch.nn.Sequential(torch.nn.Linear(n_x, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, hidden),
                               torch.nn.Tanh(), torch.nn.Linear(hidden, features))
+    from_scratch = predictors == "mlp"
     heads_x = torch.nn.Parameter(torch.from_numpy(heads_ls).float())
     heads_phi = torch.nn.Parameter(torch.zeros(n_hyp, features, 2))
     chol = np.linalg.cholesky(cov_ls)
@@ -192,9 +206,18 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
             return float((sums / torch.bincount(Hv, minlength=n_hyp).clamp(min=1)).mean())
 
     initial = validation()
-    # the least-squares parts move 10 times slower than the MLP and its weights in the heads
-    groups: list[dict[str, Any]] = [{"params": [*mlp.parameters(), heads_phi]},
-                                    {"params": [heads_x, log_diag, lower], "lr": lr / 10}]
+    if from_scratch:
+        with torch.no_grad():
+            heads_x.zero_()
+            heads_x.requires_grad_(False)
+            heads_phi.copy_(torch.randn(n_hyp, features, 2) / features ** 0.5)
+            log_diag.zero_()
+            lower.zero_()
+    # the least-squares parts move 10 times slower than the MLP and its weights in the heads; from scratch the
+    # window's weights stay 0 (not trained) and the rest moves at lr
+    groups: list[dict[str, Any]] = ([{"params": [*mlp.parameters(), heads_phi, log_diag, lower]}] if from_scratch
+                                    else [{"params": [*mlp.parameters(), heads_phi]},
+                                          {"params": [heads_x, log_diag, lower], "lr": lr / 10}])
     opt = torch.optim.Adam(groups, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations)
     bar = tqdm(range(iterations), desc="training", disable=not progress, mininterval=10)
@@ -206,7 +229,7 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
         opt.step()
         sched.step()
     final = validation()
-    kept = "trained" if final > initial else "least_squares"
+    kept = "trained" if from_scratch or final > initial else "least_squares"
     if kept == "least_squares":  # training did not help on held-out runs: keep the fit it started from
         with torch.no_grad():
             heads_x.copy_(torch.from_numpy(heads_ls).float())
@@ -225,7 +248,7 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
                    "seed": seed, "data_seeds": seed_groups(config, seed), "closing_step": CLOSING_STEP,
                    "closed_weight": CLOSED_WEIGHT, "input_variance_floor": INPUT_VARIANCE_FLOOR,
                    "runs_per_delay": runs, "older_steps_per_run": older, "hidden": hidden, "features": features,
-                   "iterations": iterations, "batch": batch, "lr": lr,
+                   "iterations": iterations, "batch": batch, "lr": lr, "predictors": predictors,
                    "validation_log_likelihood": {"least_squares": initial, "trained": final}, "kept": kept,
                    "training_seconds": seconds}
     heads = torch.cat([heads_x, heads_phi], 1).detach().double().numpy()
@@ -246,10 +269,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (data and initialisation)")
     parser.add_argument("--runs", type=positive_int, default=4000, help="step-attack runs per delay")
     parser.add_argument("--iterations", type=positive_int, default=2000, help="Adam steps of the likelihood")
+    parser.add_argument("--predictors", choices=PREDICTORS, default="linear",
+                        help="open-loop predictors: least squares, then the likelihood (linear), or the MLP's "
+                             "features read out per hypothesis, from scratch (mlp)")
+    parser.add_argument("--hidden", type=positive_int, default=32, help="units per hidden layer of the MLP")
+    parser.add_argument("--features", type=positive_int, default=4, help="outputs of the MLP")
+    parser.add_argument("--lr", type=positive_float, default=1e-3, help="Adam's learning rate")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    model = train(dict(DEFAULTS), seed=args.seed, runs=args.runs, iterations=args.iterations,
-                  progress=not args.no_progress, command=provenance("agents.train_learned_bank", argv))
+    model = train(dict(DEFAULTS), seed=args.seed, runs=args.runs, hidden=args.hidden, features=args.features,
+                  iterations=args.iterations, lr=args.lr, predictors=args.predictors, progress=not args.no_progress,
+                  command=provenance("agents.train_learned_bank", argv))
     path = model.save(args.out)
     print(f"saved {path} ({path.stat().st_size // 1024} KB)")
 

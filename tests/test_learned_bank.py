@@ -227,6 +227,34 @@ def test_training_is_deterministic_for_a_seed_and_uses_training_seeds_only():
     assert np.isfinite(list(first.config["validation_log_likelihood"].values())).all()
 
 
+def test_mlp_predictors_are_trained_from_scratch_on_the_mlp_alone_and_deterministically(tmp_path):
+    """--predictors mlp: the window's weights are 0, the readouts of the MLP's features carry every open-loop
+    mean, the same seed gives the same model, and the detector runs it as the reference does."""
+    pytest.importorskip("torch")
+    from agents.train_learned_bank import main, train
+
+    config = {**CONFIG, "window": 2, "max_delay": 2, "ages": 3}
+    kwargs = {"seed": 1, "runs": 20, "older": 5, "hidden": 3, "features": 2, "iterations": 3, "batch": 64,
+              "lr": 1e-2, "predictors": "mlp", "progress": False}
+    first, second = train(dict(config), **kwargs), train(dict(config), **kwargs)
+    n_x = first.n_regressors
+    np.testing.assert_array_equal(first.heads[:, :n_x], 0.0)
+    assert np.all(first.heads[:, n_x:] != 0.0)
+    assert first.config["predictors"] == "mlp" and first.config["kept"] == "trained"
+    for name in ("heads", "covariances", "w0", "w2"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name))
+    linear = train(dict(config), **{**kwargs, "predictors": "linear"})
+    assert np.any(linear.heads[:, :n_x] != 0.0)  # the default starts from least squares, on the window
+    u, y = _runs(n_runs=3, n_steps=60, onsets=(20, 40))
+    path = first.save(tmp_path / "mlp.npz")
+    np.testing.assert_allclose(LearnedBankDetector(path).run(u, y).statistic,
+                               reference_statistic(LearnedBankModel.load(path), u, y), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="predictors must be one of"):
+        train(dict(config), **{**kwargs, "predictors": "gru"})
+    with pytest.raises(SystemExit):
+        main(["--predictors", "gru", "--out", str(tmp_path / "x.npz")])
+
+
 def test_saved_model_is_the_least_squares_fit_when_training_does_not_help():
     """lr = 0: the likelihood cannot improve, so the model is the least-squares fit (heads, covariances)."""
     pytest.importorskip("torch")
