@@ -16,10 +16,10 @@
    of the runs of every group is held out and reports the validation log likelihood per step.
 
 With ``--predictors mlp`` step 3 starts from scratch instead: every open-loop predictor's mean is a
-linear readout of the MLP's features alone (``W_h`` is 0 on the window, ``phi``, its readouts and the
-covariances are initialised at random and trained by the same likelihood, and kept whatever the least-squares
-fit's validation likelihood), so a neural network learns what the least-squares fit gives in the default
-mode. The closed loop's predictors stay the least-squares ones.
+linear readout of the MLP's features alone (``W_h`` is 0 on the window; ``phi`` and its readouts start
+at random, the covariances at the identity, all trained by the same likelihood and kept whatever the
+least-squares fit's validation likelihood), so a neural network learns what the least-squares fit gives in
+the default mode. The closed loop's predictors stay the least-squares ones.
 
     python -m agents.train_learned_bank --out detectors/models/learned_bank.npz
     python -m agents.train_learned_bank --predictors mlp --hidden 128 --features 32 --iterations 30000 \\
