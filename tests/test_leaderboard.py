@@ -340,7 +340,7 @@ def test_ctrl_c_stops_quickly_and_the_rerun_resumes(tmp_path):
     started = time.monotonic()
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=30)
-    assert time.monotonic() - started < 2.0
+    assert time.monotonic() - started < 10.0  # the sleeper's update takes SLEEP_S = 60 s; 2.3 s seen on a busy machine
     assert process.returncode == 130
     assert err.strip().splitlines()[-1].startswith("interrupted:") and "Traceback" not in err
     kept = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
