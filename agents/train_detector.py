@@ -157,6 +157,8 @@ class Data:
     std: np.ndarray
 
 
+#: What the network is trained for (``--objective``).
+OBJECTIVES = ("posterior", "cusum", "distill")
 #: The "distill" objective's target: the learned bank's statistic minus this, clipped to the range.
 DISTILL_CENTRE, DISTILL_RANGE = 12.0, (-6.0, 8.0)
 
@@ -252,8 +254,11 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     if not (math.isfinite(onset_weight) and onset_weight > 0):
         raise ValueError(f"onset_weight must be a finite number > 0, got {onset_weight!r}")
     probability("closed_loop_share", closed_loop_share)
-    if objective not in ("posterior", "cusum", "distill"):
-        raise ValueError(f"objective must be 'posterior', 'cusum' or 'distill', got {objective!r}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if objective != "posterior" and onset_weight != 1.0:
+        raise ValueError(f"onset_weight weights the posterior objective's cross-entropy only; the {objective} "
+                         f"objective would ignore it, got onset_weight={onset_weight!r}")
     distill = objective == "distill"
     integer("segment_steps", segment_steps, minimum=1)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
@@ -280,7 +285,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
         if objective == "posterior":
             loss_fn = torch.nn.functional.binary_cross_entropy_with_logits
         elif distill:
-            def loss_fn(logit, target, weight=None):
+            def loss_fn(logit, target, weight=None):  # weight: 1 (onset_weight is refused above)
                 return torch.nn.functional.mse_loss(logit, target)
         else:
             validation_generator = torch.Generator()
@@ -342,7 +347,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--onset-weight", type=positive_float, default=1.0,
                         help="loss weight of the first --onset-steps attacked steps of a run (1: plain BCE)")
     parser.add_argument("--onset-steps", type=positive_int, default=20, help="steps weighted by --onset-weight")
-    parser.add_argument("--objective", choices=("posterior", "cusum", "distill"), default="posterior",
+    parser.add_argument("--objective", choices=OBJECTIVES, default="posterior",
                         help="posterior: per-step cross-entropy of 'attack started'; cusum: per-step evidence "
                              "whose segment sums are trained as log likelihood ratios, summed by Page's CUSUM; "
                              "distill: the logit regresses the learned bank's statistic (mean squared error)")
@@ -354,6 +359,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.steps < 60:
         parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
+    if args.objective != "posterior" and args.onset_weight != 1.0:
+        parser.error(f"--onset-weight: weights the posterior objective only, got {args.onset_weight} with "
+                     f"--objective {args.objective}")
     model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
                   hidden=args.hidden, batch=args.batch, window=args.window, lags=args.lag_differences,
                   loop_bank=args.loop_bank,

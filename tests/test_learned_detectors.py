@@ -194,6 +194,8 @@ def test_training_is_deterministic_for_a_seed():
     assert lagged.config["onset_weight"] == 5.0
     with pytest.raises(ValueError, match="onset_weight must be a finite number > 0, got 0"):
         train(seed=1, onset_weight=0.0, **kwargs)
+    with pytest.raises(ValueError, match="the distill objective would ignore it"):
+        train(seed=1, onset_weight=5.0, objective="distill", **kwargs)
 
 
 def test_distill_objective_targets_the_learned_bank_statistic_clipped_around_its_threshold():
