@@ -16,7 +16,7 @@ import pytest
 from delay_env import NoAttack, RampDelay, StepDelay
 from detectors import Detector
 from detectors.registry import BUILTIN, load_detector
-from experiments.board import calibration
+from experiments.board import calibration, work
 from experiments.board.cache import CacheWarning, ResultCache
 from experiments.board.report import ROW_FIELDS, merge
 from experiments.board.suite import Scenario
@@ -483,3 +483,20 @@ def test_detector_code_hash_is_per_detector():
         detector_files("neural-bank"))
     assert detector_files(f"{PLUGINS}:RaisesInUpdate") == source_files(package)  # a plugin: all of it
     assert code_hash("imm") != code_hash("learned-bank") != code_hash()
+
+
+def test_another_builtin_in_the_registry_keeps_a_builtins_hash(tmp_path, monkeypatch):
+    source = work.REGISTRY.read_text()
+    imm = work.registry_source("imm")
+    assert work.files_hash([work.REGISTRY], "imm") != work.files_hash([work.REGISTRY])  # the cut source enters
+    edited = tmp_path / "registry.py"
+    monkeypatch.setattr(work, "REGISTRY", edited)
+    added = source.replace("\nBUILTIN = {\n", "\nfrom detectors.learned_bank import LearnedBankDetector as Other\n"
+                           "\nBUILTIN = {\n    \"other\": Other,\n", 1)
+    edited.write_text(added)
+    assert added != source and work.registry_source("imm") == imm  # a new entry and its import
+    adapter = source.replace("self.alarm_on_low = bool(", "self.alarm_on_low = not bool(", 1)
+    edited.write_text(adapter)
+    assert adapter != source and work.registry_source("imm") != imm  # the rest of the registry decides numbers
+    edited.write_text(source)
+    assert work.registry_source("cusum") != imm  # and so does the class the name gives

@@ -31,6 +31,7 @@ from experiments.board.suite import SUITE_VERSION, Scenario
 #: Bump when the layout of a cached result changes.
 RESULT_FORMAT = 3
 ROOT = Path(detectors.__file__).resolve().parents[1]
+REGISTRY = ROOT / "detectors" / "registry.py"
 
 
 @functools.cache
@@ -39,16 +40,34 @@ def code_hash(detector: str | None = None) -> str:
     board's reduction (``experiments/board/``) and the detectors (all of ``detectors/``, or with a
     ``detector`` spec the files behind it, :func:`detector_files`, so that an edit to one detector
     invalidates the cached numbers of that detector alone)."""
-    return files_hash([*package_files("delay_env"), *detector_files(detector), *package_files("experiments/board")])
+    files = [*package_files("delay_env"), *detector_files(detector), *package_files("experiments/board")]
+    return files_hash(files, detector)
 
 
-def files_hash(paths) -> str:
-    """SHA-256 over the paths (relative to the repository) and bytes of ``paths``, in order."""
+def files_hash(paths, spec: str | None = None) -> str:
+    """SHA-256 over the paths (relative to the repository) and bytes of ``paths``, in order; with a built-in
+    ``spec``, ``detectors/registry.py`` enters as :func:`registry_source` of it."""
     digest = hashlib.sha256()
     for path in paths:
         digest.update(str(path.relative_to(ROOT)).encode())
-        digest.update(path.read_bytes())
+        digest.update(registry_source(spec) if path == REGISTRY and spec in BUILTIN else path.read_bytes())
     return digest.hexdigest()
+
+
+def registry_source(spec: str) -> bytes:
+    """``detectors/registry.py`` as far as it decides a built-in's numbers: its source without its top-level
+    imports of ``detectors`` modules, its ``BUILTIN`` table and blank lines; the class ``spec`` names is written
+    out in the table's place (``module:qualname``), so that adding or editing another built-in keeps this one's
+    cache."""
+    source = REGISTRY.read_text()
+    cut: set[int] = set()
+    for node in ast.parse(source).body:
+        table = isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "BUILTIN" for t in node.targets)
+        if table or _imported_modules(node):
+            cut.update(range(node.lineno - 1, node.end_lineno or node.lineno))
+    kept = "".join(line for i, line in enumerate(source.splitlines(keepends=True)) if i not in cut and line.strip())
+    cls = BUILTIN[spec]
+    return f"{kept}BUILTIN[{spec!r}] = {cls.__module__}:{cls.__qualname__}\n".encode()
 
 
 def package_files(package: str) -> list[Path]:
@@ -59,8 +78,9 @@ def package_files(package: str) -> list[Path]:
 def detector_files(spec: str | None) -> list[Path]:
     """The files of ``detectors/`` that decide a built-in detector's numbers: the module of its class and
     every ``detectors`` module it imports (transitively, lazy imports included), the package's
-    ``__init__.py`` and ``registry.py``, and the shipped models (files or folders of ``detectors/models``)
-    those modules name in a string. Every source file of ``detectors/`` for any other spec (or None)."""
+    ``__init__.py`` and ``registry.py`` (hashed as :func:`registry_source`), and the shipped models (files or
+    folders of ``detectors/models``) those modules name in a string. Every source file of ``detectors/`` for
+    any other spec (or None)."""
     if spec not in BUILTIN:
         return package_files("detectors")
     package = ROOT / "detectors"

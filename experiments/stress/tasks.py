@@ -65,7 +65,7 @@ def stress_code_hash(detector: str | None = None) -> str:
     without, all of ``detectors/``."""
     files = [*package_files("delay_env"), *detector_files(detector), *(ROOT / name for name in NUMBER_SOURCES)]
     if detector is None or detector in BUILTIN:
-        return files_hash(files)
+        return files_hash(files, detector)
     return hashlib.sha256((files_hash(files) + detector_source_hash(detector)).encode()).hexdigest()
 
 
