@@ -22,6 +22,7 @@ from detectors.baselines import (
 )
 from detectors.imm import IMMDelayDetector
 from detectors.learned_bank import LearnedBankDetector
+from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
@@ -35,11 +36,13 @@ BUILTIN = {
     "shiryaev": ShiryaevDelayDetector,
     "glr": GLRDelayDetector,
     # learned: the shipped GRU (detectors/models/neural_gru.npz), PPO policy (needs stable-baselines3),
-    # likelihood-ratio bank (detectors/models/learned_bank.npz) and the GRU and bank together
+    # likelihood-ratio bank (detectors/models/learned_bank.npz), the GRU and bank together, and the bank with
+    # MLP predictors trained from scratch (detectors/models/mlp_bank.npz)
     "neural": NeuralDelayDetector,
     "ppo-detector": ShippedPPODetector,
     "learned-bank": LearnedBankDetector,
     "neural-bank": NeuralBankDetector,
+    "mlp-bank": MLPBankDetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,

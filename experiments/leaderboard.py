@@ -81,10 +81,11 @@ from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
-#: Built-ins made of other built-ins that are rows already (``neural-bank``: the GRU and the learned bank);
-#: not default rows, since each costs its parts' inference again; ``--detector neural-bank`` adds one.
-COMPOSITE_DETECTORS = ("neural-bank",)
-DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in COMPOSITE_DETECTORS)
+#: Built-ins that are not default rows, since each costs more inference than the board's time budget has room
+#: for: ``neural-bank`` (the GRU and the learned bank, rows already) and ``mlp-bank`` (an MLP every step);
+#: ``--detector NAME`` adds one.
+OPT_IN_DETECTORS = ("neural-bank", "mlp-bank")
+DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
 
 def summary(rows: list[dict]) -> str:
     """Per family, the calibrated detectors' ADD / detection rate per scenario (PFA on the clean one), the
@@ -134,7 +135,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--chunk-runs", type=positive_int, default=100, help="runs per work chunk (task)")
     parser.add_argument("--detector", action="append", default=None,
                         help=f"detector spec: a built-in name ({', '.join(BUILTIN)}) or package.module:Class; "
-                             f"repeatable (default: all built-ins but {', '.join(COMPOSITE_DETECTORS)})")
+                             f"repeatable (default: all built-ins but {', '.join(OPT_IN_DETECTORS)})")
     parser.add_argument("--detector-kwargs", action="append", type=json_object, default=None,
                         help="JSON object of constructor arguments of the --detector at the same position")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01,

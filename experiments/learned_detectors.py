@@ -24,6 +24,7 @@ from delay_env.arguments import command_parser, positive_int, provenance, run_co
 from delay_env.plotting import pyplot, save_figure
 from detectors.learned_bank import SHIPPED_MODEL as LEARNED_BANK_MODEL
 from detectors.learned_bank import LearnedBankModel
+from detectors.mlp_bank import SHIPPED_MODEL as MLP_BANK_MODEL
 from detectors.neural import SHIPPED_MODEL, GRUModel
 from detectors.neural_bank import load_offsets, offset_key
 from detectors.sb3 import CONFIG_NAME, SHIPPED_POLICY
@@ -43,9 +44,15 @@ def _relative(path: Path) -> str:
 #: Learned detectors: label -> registry spec.
 LEARNED = {"neural": "neural", f"neural ({HOLDOUT_FAMILY} held out)": f"neural:{_relative(HOLDOUT_MODEL)}",
            "PPO detector": "ppo-detector", "learned bank": "learned-bank", "neural + bank": "neural-bank",
-           f"neural + bank ({HOLDOUT_FAMILY} held out)": f"neural-bank:{_relative(HOLDOUT_MODEL)}"}
-#: The detectors measured against the issue's goals (each with its twin trained without HOLDOUT_FAMILY).
-GOAL_DETECTORS = ("neural", "neural + bank")
+           f"neural + bank ({HOLDOUT_FAMILY} held out)": f"neural-bank:{_relative(HOLDOUT_MODEL)}",
+           "MLP bank": "mlp-bank"}
+#: The detectors measured against the issue's goals (each with its twin trained without HOLDOUT_FAMILY, or
+#: trained on step attacks only).
+GOAL_DETECTORS = ("neural", "neural + bank", "MLP bank")
+#: Learned detectors trained on step attacks of delays 1 ... 20 steps only, open and closed loop, and the
+#: board's scenarios with attacks outside that training (every one is held out for them).
+STEP_TRAINED = ("learned bank", "MLP bank")
+UNSEEN_BY_STEP_TRAINED = ("ramp", "random", "intermittent", "replay", "beyond-N")
 #: Model-based detectors: label -> registry spec. ``loop-cusum`` (:mod:`detectors.loop_bank`, not a board default)
 #: also knows the driver model: what a model of the human is worth.
 BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
@@ -71,8 +78,9 @@ def shipped_configs() -> dict[str, dict]:
     """The training config stored with each shipped learned model that exists, by label."""
     configs = {label: GRUModel.load(path).config for label, path in
                (("neural", SHIPPED_MODEL), (f"neural ({HOLDOUT_FAMILY} held out)", HOLDOUT_MODEL)) if path.is_file()}
-    if LEARNED_BANK_MODEL.is_file():
-        configs["learned bank"] = LearnedBankModel.load(LEARNED_BANK_MODEL).config
+    for label, path in (("learned bank", LEARNED_BANK_MODEL), ("MLP bank", MLP_BANK_MODEL)):
+        if path.is_file():
+            configs[label] = LearnedBankModel.load(path).config
     offsets = load_offsets()["offsets"]
     for gru in ("neural", f"neural ({HOLDOUT_FAMILY} held out)"):
         path = SHIPPED_MODEL if gru == "neural" else HOLDOUT_MODEL
@@ -146,13 +154,20 @@ def goals(table: dict, label: str = "neural") -> dict:
     table1; its held-out twin no worse than the best baseline on the held-out family (within 1.96 SE)."""
     neural = table.get("table1", {}).get("detectors", {}).get(label)
     held = table.get(HOLDOUT_FAMILY, {}).get("detectors", {}).get(f"{label} ({HOLDOUT_FAMILY} held out)")
-    return {
+    goal = {
         "table1_ratio_to_bound": None if neural is None else neural["to_bound"],
         "table1_goal_met": None if neural is None else neural["to_bound"] <= GOAL_RATIO,
         "holdout_minus_best_s": None if held is None else held["minus_best_s"],
         "holdout_minus_best_se_s": None if held is None else held["minus_best_se_s"],
         "holdout_goal_met": None if held is None else held["minus_best_s"] <= Z95 * held["minus_best_se_s"],
     }
+    if label in STEP_TRAINED:  # every scenario outside its training is held out
+        cells = {s: table.get(s, {}).get("detectors", {}).get(label) for s in UNSEEN_BY_STEP_TRAINED}
+        goal["unseen_minus_best_s"] = {s: None if c is None else [c["minus_best_s"], c["minus_best_se_s"]]
+                                       for s, c in cells.items()}
+        goal["unseen_goal_met"] = None if None in cells.values() else all(
+            c["minus_best_s"] <= Z95 * c["minus_best_se_s"] for c in cells.values() if c is not None)
+    return goal
 
 
 #: Runs of the per-delay bound (the board's bound row uses experiments.board.bound.BOUND_RUNS for all delays).
@@ -364,9 +379,16 @@ def _goal_text(goal: dict, label: str = "neural") -> str:
     parts = [f"table1: {label} / bound = " + ("not measured" if ratio is None else
                                                f"{ratio:.2f} (goal <= {GOAL_RATIO}: "
                                                f"{'met' if goal['table1_goal_met'] else 'not met'})")]
-    parts.append(f"{HOLDOUT_FAMILY} held out: {label} minus best baseline = " + (
-        "not measured" if held is None else f"{held:+.2f} ± {goal['holdout_minus_best_se_s']:.2f} s (goal: no "
-        f"worse, within 1.96 SE: {'met' if goal['holdout_goal_met'] else 'not met'})"))
+    if "unseen_goal_met" in goal:
+        unseen = goal["unseen_minus_best_s"]
+        parts.append("trained on step attacks only, minus best baseline on the scenarios it never saw: " + (
+            "not measured" if goal["unseen_goal_met"] is None else
+            ", ".join(f"{s} {d:+.2f} ± {se:.2f} s" for s, (d, se) in unseen.items())
+            + f" (goal: no worse, within 1.96 SE: {'met' if goal['unseen_goal_met'] else 'not met'})"))
+    else:
+        parts.append(f"{HOLDOUT_FAMILY} held out: {label} minus best baseline = " + (
+            "not measured" if held is None else f"{held:+.2f} ± {goal['holdout_minus_best_se_s']:.2f} s (goal: no "
+            f"worse, within 1.96 SE: {'met' if goal['holdout_goal_met'] else 'not met'})"))
     return "; ".join(parts) + "."
 
 

@@ -312,6 +312,30 @@ def test_shipped_model_loads_by_name_offline_and_says_how_it_was_trained():
     assert (statistic >= 0).all() and np.isfinite(statistic).all()
 
 
+def test_shipped_mlp_bank_loads_by_name_and_is_the_mlp_recipe_without_least_squares():
+    from delay_env import cruise_control
+    from detectors.mlp_bank import SHIPPED_MODEL, TRAINING_COMMAND, MLPBankDetector
+    from detectors.registry import load_detector
+
+    assert SHIPPED_MODEL.stat().st_size < 600_000  # a few hundred KB
+    detector = load_detector("mlp-bank", plant=cruise_control())
+    assert isinstance(detector, MLPBankDetector) and detector.model_path == SHIPPED_MODEL
+    config, model = detector.model.config, detector.model
+    assert config["command"].startswith(TRAINING_COMMAND) and config["predictors"] == "mlp"
+    assert config["kept"] == "trained" and config["family"] == "realistic"
+    check_disjoint(config["data_seeds"])
+    n_x = model.n_regressors
+    assert not model.heads[:, :n_x].any() and model.heads[:, n_x:].all()  # means read out of the MLP alone
+    u, y = _runs(n_runs=3)
+    batch = detector.run(u, y).statistic
+    np.testing.assert_allclose(reference_statistic(model, u, y), batch, rtol=1e-10, atol=1e-10)
+    detector.reset(len(y))
+    u_prev = shift_inputs(u)
+    streamed = np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
+    np.testing.assert_allclose(streamed, batch, rtol=1e-10, atol=1e-10)
+    assert batch.max() > 0
+
+
 def test_shipped_model_stays_on_its_open_loop_scale_when_the_loop_closes():
     """Clean closed-loop runs peak below the open-loop calibrated threshold's scale (about 13.7; the model
     fitted on the open loop only peaked at 16 ... 860 on these runs), and a delay there still crosses it."""

@@ -232,6 +232,23 @@ def test_training_seeds_never_meet_the_board_or_the_stress_test():
             check_disjoint([TRAIN_SEED, used])
 
 
+def test_a_step_trained_detector_must_be_no_worse_than_the_best_baseline_on_every_unseen_scenario():
+    from experiments.learned_detectors import UNSEEN_BY_STEP_TRAINED, goals
+
+    def table(minus_best):  # the MLP bank's ADD minus the best baseline's (SE 0.1 s) per unseen scenario
+        cells = {s: {"detectors": {"MLP bank": {"minus_best_s": minus_best.get(s, 0.0), "minus_best_se_s": 0.1}}}
+                 for s in UNSEEN_BY_STEP_TRAINED}
+        return {"table1": {"detectors": {"MLP bank": {"to_bound": 1.04}}}, **cells}
+
+    met = goals(table({"replay": 0.19}), "MLP bank")  # within 1.96 SE
+    assert met["table1_goal_met"] and met["unseen_goal_met"] and met["unseen_minus_best_s"]["replay"] == [0.19, 0.1]
+    assert goals(table({"ramp": 0.2}), "MLP bank")["unseen_goal_met"] is False  # worse on one: not met
+    missing = table({})
+    del missing["replay"]
+    assert goals(missing, "MLP bank")["unseen_goal_met"] is None  # not measured is not met
+    assert "unseen_goal_met" not in goals(table({}), "neural")  # the GRU is judged on its held-out twin
+
+
 def test_shipped_model_loads_offline_and_says_how_it_was_trained():
     assert SHIPPED_MODEL.stat().st_size < 500_000
     detector = load_detector("neural")
