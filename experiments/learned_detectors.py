@@ -50,9 +50,10 @@ LEARNED = {"neural": "neural", f"neural ({HOLDOUT_FAMILY} held out)": f"neural:{
 #: trained on step attacks only).
 GOAL_DETECTORS = ("neural", "neural + bank", "MLP bank")
 #: Learned detectors trained on step attacks of delays 1 ... 20 steps only, open and closed loop, and the
-#: board's scenarios with attacks outside that training (every one is held out for them).
+#: board's scenarios with attacks outside that training (every one is held out for them; beyond-N's steps of
+#: 15 and 20 steps are inside it).
 STEP_TRAINED = ("learned bank", "MLP bank")
-UNSEEN_BY_STEP_TRAINED = ("ramp", "random", "intermittent", "replay", "beyond-N")
+UNSEEN_BY_STEP_TRAINED = ("ramp", "random", "intermittent", "replay")
 #: Model-based detectors: label -> registry spec. ``loop-cusum`` (:mod:`detectors.loop_bank`, not a board default)
 #: also knows the driver model: what a model of the human is worth.
 BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
