@@ -167,7 +167,7 @@ def goals(table: dict, label: str = "neural") -> dict:
         goal["unseen_minus_best_s"] = {s: None if c is None else [c["minus_best_s"], c["minus_best_se_s"]]
                                        for s, c in cells.items()}
         goal["unseen_goal_met"] = None if None in cells.values() else all(
-            c["minus_best_s"] <= Z95 * c["minus_best_se_s"] for c in cells.values() if c is not None)
+            c["minus_best_s"] <= Z95 * c["minus_best_se_s"] for c in cells.values())
     return goal
 
 
