@@ -163,6 +163,13 @@ OBJECTIVES = ("posterior", "cusum", "distill")
 DISTILL_CENTRE, DISTILL_RANGE = 12.0, (-6.0, 8.0)
 
 
+def check_onset_weight(objective: str, onset_weight: float) -> None:
+    """Raise ValueError for an onset weight other than 1 with an objective that would ignore it."""
+    if objective != "posterior" and onset_weight != 1.0:
+        raise ValueError(f"onset_weight weights the posterior objective's cross-entropy only; the {objective} "
+                         f"objective would ignore it, got onset_weight={onset_weight!r}")
+
+
 def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
                   closed_loop_share: float = 0.15, lags: int = 0, loop_bank: int = 0, mean=None, std=None,
                   distill: bool = False) -> Data:
@@ -256,9 +263,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     probability("closed_loop_share", closed_loop_share)
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-    if objective != "posterior" and onset_weight != 1.0:
-        raise ValueError(f"onset_weight weights the posterior objective's cross-entropy only; the {objective} "
-                         f"objective would ignore it, got onset_weight={onset_weight!r}")
+    check_onset_weight(objective, onset_weight)
     distill = objective == "distill"
     integer("segment_steps", segment_steps, minimum=1)
     seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
@@ -359,9 +364,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.steps < 60:
         parser.error(f"--steps: must be >= 60 (onsets start at step 50), got {args.steps}")
-    if args.objective != "posterior" and args.onset_weight != 1.0:
-        parser.error(f"--onset-weight: weights the posterior objective only, got {args.onset_weight} with "
-                     f"--objective {args.objective}")
+    try:
+        check_onset_weight(args.objective, args.onset_weight)
+    except ValueError as err:
+        parser.error(f"--onset-weight: {err}")
     model = train(seed=args.seed, episodes=args.episodes, n_steps=args.steps, iterations=args.iterations,
                   hidden=args.hidden, batch=args.batch, window=args.window, lags=args.lag_differences,
                   loop_bank=args.loop_bank,

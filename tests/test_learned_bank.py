@@ -52,6 +52,13 @@ def _runs(n_runs=5, n_steps=120, seed=3, onsets=(30, 80)):
     return traj.u[..., 0], traj.y[..., 0]
 
 
+def _streamed(detector, u, y):
+    """The statistics of ``detector.update`` step by step over the runs (fresh state)."""
+    detector.reset(len(y))
+    u_prev = shift_inputs(u)
+    return np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
+
+
 @pytest.fixture(params=[False, True], ids=["open-loop-only", "with-closed-loop"])
 def model_path(tmp_path, request):
     return _random_model(closed=request.param).save(tmp_path / "bank.npz")
@@ -62,9 +69,7 @@ def test_streaming_equals_compiled_batch_equals_numpy_reference_and_runs_are_ind
     detector = LearnedBankDetector(model_path)
     batch = detector.run(u, y).statistic
     np.testing.assert_allclose(reference_statistic(detector.model, u, y), batch, rtol=1e-10, atol=1e-10)
-    detector.reset(len(y))
-    u_prev = shift_inputs(u)
-    streamed = np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
+    streamed = _streamed(detector, u, y)
     np.testing.assert_allclose(streamed, batch, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(detector.run(u[2:3], y[2:3]).statistic, batch[2:3], rtol=1e-12)
     assert batch.max() > 0  # not vacuous
@@ -329,9 +334,7 @@ def test_shipped_mlp_bank_loads_by_name_and_is_the_mlp_recipe_without_least_squa
     u, y = _runs(n_runs=3)
     batch = detector.run(u, y).statistic
     np.testing.assert_allclose(reference_statistic(model, u, y), batch, rtol=1e-10, atol=1e-10)
-    detector.reset(len(y))
-    u_prev = shift_inputs(u)
-    streamed = np.stack([detector.update(None if t == 0 else u_prev[:, t], y[:, t])[0] for t in range(y.shape[1])], 1)
+    streamed = _streamed(detector, u, y)
     np.testing.assert_allclose(streamed, batch, rtol=1e-10, atol=1e-10)
     assert batch.max() > 0
 
