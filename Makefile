@@ -10,17 +10,20 @@ PY     := $(VENV)/bin/python
 TORCH_SPEC      ?= torch==2.13.0
 TORCH_INDEX_URL ?=
 
-.PHONY: leaderboard demo test lint typecheck docs bench clean
+.PHONY: leaderboard demo test test-all lint typecheck docs bench clean
 
-$(VENV)/.installed: pyproject.toml
+# constraints.txt pins the numerical packages the committed results were computed with (CONSTRAINTS= lifts it)
+CONSTRAINTS     ?= constraints.txt
+
+$(VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)" $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL))
-	$(PY) -m pip install -q -e ".[dev,rl,plot]"
+	$(PY) -m pip install -q -e ".[dev,rl,plot]" $(if $(CONSTRAINTS),-c $(CONSTRAINTS))
 	touch $@
 
 $(VENV)/.docs-installed: $(VENV)/.installed
-	$(PY) -m pip install -q -e ".[docs]"
+	$(PY) -m pip install -q -e ".[docs]" $(if $(CONSTRAINTS),-c $(CONSTRAINTS))
 	touch $@
 
 leaderboard: $(VENV)/.installed
@@ -29,8 +32,12 @@ leaderboard: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(PY) -m experiments.demo
 
-# the suite on every core (pytest-xdist); plain `pytest` runs it in one process
+# the fast tier on every core (pytest-xdist): everything but the end-to-end tests marked slow
 test: $(VENV)/.installed
+	$(PY) -m pytest -n auto -m "not slow"
+
+# the whole suite, slow end-to-end tests included (what CI runs); plain `pytest` runs it in one process
+test-all: $(VENV)/.installed
 	$(PY) -m pytest -n auto
 
 lint: $(VENV)/.installed

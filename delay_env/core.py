@@ -37,6 +37,9 @@ from delay_env.core_numba import step_runs
 from delay_env.plant import HumanDriver, LinearPlant, ProportionalController
 
 NOISE_BLOCK = 1024
+#: Version of the physics' numbers: the simulator, both loop families, every plant of the zoo and the
+#: environments (:mod:`delay_env.versions`; bump it when any of their numbers changes).
+PHYSICS_VERSION = 1
 
 
 class LoopCore:

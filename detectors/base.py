@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -40,6 +42,12 @@ class Detector(ABC):
     threshold: float
     #: The statistic before any measurement (e.g. the prior), shown by environments at reset.
     initial_statistic: float = 0.0
+    #: Version of the numbers this class computes: every built-in declares its own and bumps it when a
+    #: number changes (``tests/test_golden_digests.py`` fails, naming it, when one changes without a bump).
+    #: Cached and committed results are keyed by it, not by the source (:mod:`delay_env.versions`).
+    version: ClassVar[int] = 0
+    #: Files or folders of ``detectors/models`` the defaults read (keyed by their content).
+    shipped_models: ClassVar[tuple[Path, ...]] = ()
 
     @abstractmethod
     def reset(self, n_runs: int, x0=None) -> None:

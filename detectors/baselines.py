@@ -389,6 +389,8 @@ class ChiSquareDetector(_PlantDetector):
         readable reference).
     """
 
+    version = 1
+
     alarm_on_low = False
 
     def __init__(self, plant: LinearPlant, window: int = 10, threshold: float | None = None,
@@ -431,6 +433,8 @@ class CUSUMDetector(_PlantDetector):
     backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
         readable reference).
     """
+
+    version = 1
 
     alarm_on_low = False
 
@@ -507,6 +511,8 @@ class MultipleHypothesisDetector(_BankDetector):
         readable reference).
     """
 
+    version = 1
+
     alarm_on_low = True
 
     def __init__(self, plant: LinearPlant, max_delay: int = 10, pi0: float = 0.9, threshold: float = 0.4,
@@ -567,6 +573,8 @@ class ShiryaevDelayDetector(_BankDetector):
         readable reference).
     """
 
+    version = 1
+
     alarm_on_low = True
     initial_statistic = 1.0
 
@@ -623,6 +631,8 @@ class GLRDelayDetector(_BankDetector):
     backend : "auto" (compiled for plants up to n_x = 6, n_y = n_u = 4, else numpy), "numba" or "numpy" (the
         readable reference).
     """
+
+    version = 1
 
     alarm_on_low = False
 

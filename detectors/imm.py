@@ -69,6 +69,8 @@ class IMMDelayDetector(Detector):
         "numba" or "numpy" (readable reference).
     """
 
+    version = 1
+
     alarm_on_low = True
 
     def __init__(

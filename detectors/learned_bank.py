@@ -305,6 +305,9 @@ class LearnedBankDetector(Detector):
         bank learned its training plant's loop.
     """
 
+    version = 1
+    shipped_models = (SHIPPED_MODEL,)
+
     alarm_on_low = False
 
     def __init__(self, model: str | Path | None = None, threshold: float = 15.0,

@@ -14,6 +14,8 @@ import scipy.stats
 
 from delay_env.validation import positive_float, probability
 
+#: Version of the metrics' numbers (keys the cached results that hold metrics; bump it when one changes).
+METRICS_VERSION = 1
 #: ADD is flagged as a lower bound when more than this share of the attacked runs is censored.
 CENSORED_FLAG = 0.05
 

@@ -24,6 +24,9 @@ class MLPBankDetector(LearnedBankDetector):
     """``learned-bank``'s detector on the shipped MLP-predictor model (module docstring); the parameters are
     :class:`~detectors.learned_bank.LearnedBankDetector`'s, ``model`` defaulting to :data:`SHIPPED_MODEL`."""
 
+    version = 1
+    shipped_models = (SHIPPED_MODEL,)
+
     def __init__(self, model: str | Path | None = None, threshold: float = 15.0,
                  plant: LinearPlant | None = None) -> None:
         super().__init__(SHIPPED_MODEL if model is None else model, threshold, plant)

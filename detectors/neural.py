@@ -186,6 +186,9 @@ class NeuralDelayDetector(_PlantDetector):
         reference, :func:`gru_step`).
     """
 
+    version = 1
+    shipped_models = (SHIPPED_MODEL,)
+
     alarm_on_low = False
     initial_statistic = 0.0
 

@@ -11,14 +11,13 @@ difference of the two statistics' peak quantiles at the same false-alarm rate on
 seeds (``python -m experiments.fit_neural_bank``), so that at a common threshold each part alone would raise
 about as many false alarms. Calibrate the threshold as for any detector.
 
-The fitted offsets are in :data:`SHIPPED_OFFSETS`, keyed by the SHA-256 of the GRU and bank model files and of
-the modules that compute the two statistics (:data:`STATISTIC_MODULES`), so that neither a retrained model nor
-a changed statistic is ever paired with a stale offset.
+The fitted offsets are in :data:`SHIPPED_OFFSETS`, keyed by the SHA-256 of the GRU and bank model files and by
+the declared versions of the two statistics (:func:`statistics_version`), so that neither a retrained model nor
+a changed statistic is ever paired with a stale offset (an edit that changes no number keeps them).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 
 from delay_env.plant import LinearPlant
 from delay_env.validation import finite_float
+from delay_env.versions import file_digest
 from detectors.base import DetectionResult, Detector, check_threshold
 from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
 from detectors.learned_bank import LearnedBankDetector
@@ -34,23 +34,16 @@ from detectors.neural import NeuralDelayDetector
 
 SHIPPED_OFFSETS = Path(__file__).with_name("models") / "neural_bank.npz"
 FIT_COMMAND = "python -m experiments.fit_neural_bank"
-#: The modules whose code computes the bank's and the GRU's statistics (part of every offset's key).
-STATISTIC_MODULES = tuple(Path(__file__).with_name(name) for name in ("learned_bank.py", "neural.py",
-                                                                        "neural_numba.py"))
 
 
-def file_hash(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def statistics_code_hash() -> str:
-    """SHA-256 of :data:`STATISTIC_MODULES`, the last part of every offset's key."""
-    return hashlib.sha256(b"".join(path.read_bytes() for path in STATISTIC_MODULES)).hexdigest()
+def statistics_version() -> str:
+    """The declared versions of the GRU's and the bank's statistics, the last part of every offset's key."""
+    return f"neural-v{NeuralDelayDetector.version}+bank-v{LearnedBankDetector.version}"
 
 
 def offset_key(neural_model: str | Path, bank_model: str | Path) -> str:
-    """The key of a (GRU, bank) pair in the offsets file: both files' SHA-256, then the statistics' code's."""
-    return f"{file_hash(neural_model)}+{file_hash(bank_model)}+{statistics_code_hash()}"
+    """The key of a (GRU, bank) pair in the offsets file: both files' SHA-256, then :func:`statistics_version`."""
+    return f"{file_digest(neural_model)}+{file_digest(bank_model)}+{statistics_version()}"
 
 
 def load_offsets(path: str | Path = SHIPPED_OFFSETS) -> dict:
@@ -81,6 +74,9 @@ class NeuralBankDetector(Detector):
         :data:`SHIPPED_OFFSETS`; a pair without a fitted offset is refused).
     threshold : alarm when the statistic >= threshold (a log likelihood ratio's scale; calibrate it).
     """
+
+    version = 1
+    shipped_models = (SHIPPED_GRU, SHIPPED_BANK, SHIPPED_OFFSETS)
 
     alarm_on_low = False
 

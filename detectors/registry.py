@@ -82,6 +82,9 @@ class ProtocolAdapter(Detector):
 #: ``neural-bank:PATH`` (that GRU with the shipped learned bank) and ``sb3:PATH`` (a ``model.zip`` of
 #: ``agents.train_rl_detector``).
 MODEL_PREFIXES = ("neural", "neural-bank", "sb3")
+#: The class each model prefix builds (its ``version`` keys the model's results with the file's content).
+MODEL_CLASSES: dict[str, type[Detector]] = {"neural": NeuralDelayDetector, "neural-bank": NeuralBankDetector,
+                                            "sb3": SB3PolicyDetector}
 
 
 def model_file(spec: str) -> str | None:

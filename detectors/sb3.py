@@ -72,6 +72,7 @@ class SB3PolicyDetector(Detector):
     ref : the reference subtracted from ``y_t`` in the observation (default the car's 60 km/h).
     """
 
+    version = 1
     alarm_on_low = False
     initial_statistic = 0.0
 
@@ -137,6 +138,9 @@ class ShippedPPODetector(SB3PolicyDetector):
     threshold : alarm when the policy's alarm probability >= threshold, in (0, 1).
     ref : the reference subtracted from ``y_t`` (default 60 km/h).
     """
+
+    version = 1
+    shipped_models = (SHIPPED_POLICY.parent,)
 
     def __init__(self, plant: LinearPlant | None = None, threshold: float = 0.5, ref: float = PAPER_SPEED) -> None:
         super().__init__(SHIPPED_POLICY, plant=plant, threshold=threshold, ref=ref)

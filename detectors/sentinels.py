@@ -64,6 +64,8 @@ class InputInversionSentinel(_Sentinel):
     backend : "auto" (compiled for scalar signals, else numpy), "numba" or "numpy" (the readable reference).
     """
 
+    version = 1
+
     def __init__(self, plant: LinearPlant | None = None, ref: float = PAPER_SPEED, gain: float = 1.0,
                  u_max: float = PAPER_U_MAX, threshold: float = 1e-6, backend: str = "auto") -> None:
         self._set_dims(plant, backend)
@@ -108,6 +110,8 @@ class ExactRepeatSentinel(_Sentinel):
     threshold : alarm level, > 0 (default 0.5: alarm on any repeat).
     backend : "auto" (compiled for scalar signals, else numpy), "numba" or "numpy" (the readable reference).
     """
+
+    version = 1
 
     _uses_input = False
 

@@ -33,6 +33,7 @@ from delay_env.arguments import (
     run_command,
 )
 from delay_env.results import write_atomic
+from delay_env.versions import package_versions
 from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import SHIPPED_MODEL as SHIPPED_GRU
@@ -42,7 +43,7 @@ from detectors.neural_bank import (
     load_offsets,
     log_odds,
     offset_key,
-    statistics_code_hash,
+    statistics_version,
 )
 from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
 from experiments.select_detector import simulate_scenario
@@ -102,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     traj = simulate_scenario(scenario, args.runs)
     u, y = traj.u[..., 0], traj.y[..., 0]
     table = load_offsets(args.out)
-    code = statistics_code_hash()  # entries fitted on other code of the statistics are stale: dropped
+    code = statistics_version()  # entries fitted on other versions of the statistics are stale: dropped
     table["offsets"] = {key: entry for key, entry in table["offsets"].items() if key.endswith(f"+{code}")}
     bank_peak = bank_peaks(args.bank_model, u, y)  # the same for every GRU
     simulated = time.perf_counter() - start
@@ -113,7 +114,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             **fitted, "training_seconds": simulated + time.perf_counter() - began, "neural_model": model.name,
             "bank_model": args.bank_model.name, "runs": args.runs,
             "steps": int(y.shape[1]), "fa_budget": args.fa_budget, "data_seed": scenario.seed,
-            "scenario": scenario.name, "command": provenance("experiments.fit_neural_bank", argv)}
+            "scenario": scenario.name, "packages": package_versions(),
+            "command": provenance("experiments.fit_neural_bank", argv)}
         print(f"{model.name} + {args.bank_model.name}: offset {fitted['offset']:.4f} (bank quantile "
               f"{fitted['bank_quantile']:.4f}, GRU log-odds quantile {fitted['gru_log_odds_quantile']:.4f})")
     path = save_offsets(table, args.out)

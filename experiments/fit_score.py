@@ -27,12 +27,9 @@ reproduces a number within the errors scores about 1 there; the score is the mea
 
 from __future__ import annotations
 
-import functools
-import hashlib
 import itertools
 import math
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -224,19 +221,22 @@ GRID = {**{name: CHOICES[name] for name in ("controller_measurement", "delayed_m
 #: Not ``paper_runs``: it only widens or narrows the paper's errors (a wider error always scores better), and
 #: the PFA column itself says 5000 (:func:`pfa_cells_fitting`).
 SCORING_GRID = {name: CHOICES[name] for name in SCORING_FIELDS if name != "paper_runs"}
-SOURCES = ("experiments/readings.py", "experiments/table1.py", "experiments/fit_score.py", "experiments/common.py",
-           "experiments/engine.py", "experiments/p1_sweep.py", "experiments/attack_level.py")
+#: Version of a candidate's numbers (the readings, Table I's and the figures' experiments and this score:
+#: ``experiments/readings.py``, ``table1.py``, ``engine.py``, ``p1_sweep.py``, ``attack_level.py``, this
+#: module); bump it when they change.
+READINGS_VERSION = 1
 
 
-@functools.cache
-def source_hash() -> str:
-    """SHA-256 over delay_env/, detectors/ and the experiment modules a candidate's numbers come from."""
-    root = Path(__file__).resolve().parents[1]
-    digest = hashlib.sha256()
-    paths = [p for package in ("delay_env", "detectors") for p in sorted((root / package).rglob("*.py"))]
-    for path in [*paths, *(root / name for name in SOURCES)]:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
+def numbers_version() -> dict:
+    """What a candidate's numbers depend on besides its fields, declared: :data:`READINGS_VERSION`, the
+    physics', the IMM's and the metrics' versions and the installed numerical packages."""
+    from delay_env.core import PHYSICS_VERSION
+    from delay_env.versions import package_versions
+    from detectors.imm import IMMDelayDetector
+    from detectors.metrics import METRICS_VERSION
+
+    return {"readings": READINGS_VERSION, "physics": PHYSICS_VERSION, "imm": IMMDelayDetector.version,
+            "metrics": METRICS_VERSION, "packages": package_versions()}
 
 
 def conventions() -> list[dict]:
@@ -255,7 +255,8 @@ class Candidate:
     seed: int
 
     def key(self) -> dict:
-        return {"code": source_hash(), "fields": [list(f) for f in self.fields], "runs": self.runs, "seed": self.seed}
+        return {"versions": numbers_version(), "fields": [list(f) for f in self.fields], "runs": self.runs,
+                "seed": self.seed}
 
     @property
     def cache_name(self) -> str:

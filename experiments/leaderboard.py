@@ -18,9 +18,12 @@ first false alarm, exposure / false alarms, with an exact interval), per-step fa
 runs, microseconds per run-step. The work is split into chunks of runs (``--chunk-runs``), run on isolated
 local worker processes or, with ``--scheduler``, on a Dask cluster. A detector that cannot be imported or
 built, raises, hangs past ``--task-timeout``, kills its process or breaks the detector protocol (NaN/inf,
-wrong shapes) becomes a FAILED row; the others go on. Finished chunks are cached under ``<out>/cache``
-(content-addressed: the key hashes the code, the detector's module file, the scenario and every
-parameter), so a rerun or an interrupted run (Ctrl-C) only computes what is missing. Writes
+wrong shapes) becomes a FAILED row; the others go on. After a detector's first timeout or worker death its
+remaining tasks fail at once with the same cause. A board with any FAILED row exits with status 1 once its
+report is written (usage errors: 2). Finished chunks are cached under ``<out>/cache``
+(content-addressed: the key holds the declared versions of the detector, physics, scenarios and board,
+the installed numerical packages, a plug-in's module file, the scenario and every parameter), so a rerun
+or an interrupted run (Ctrl-C) only computes what is missing. Writes
 ``leaderboard.md``, ``.csv``, ``.json``, ``.html``, ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png``
 into ``--out``, replacing the previous board there (use one ``--out`` per configuration to keep several).
 
@@ -55,6 +58,7 @@ from delay_env.arguments import (
     run_command,
 )
 from detectors.registry import BUILTIN
+from experiments.board.bound import BOUND_VERSION
 from experiments.board.cache import ResultCache
 from experiments.board.calibration import CONFIDENCE
 from experiments.board.compute import leaderboard
@@ -75,8 +79,8 @@ from experiments.board.scheduling import (
     process_pool,
     stop_interrupted,
 )
-from experiments.board.suite import FAMILIES, SUITE_VERSION, calibration_scenario, default_suite
-from experiments.board.work import code_hash
+from experiments.board.suite import FAMILIES, FAMILY_VERSIONS, SUITE_VERSION, calibration_scenario, default_suite
+from experiments.board.work import detector_identity, numbers_identity
 from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
@@ -86,6 +90,12 @@ __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 #: ``--detector NAME`` adds one.
 OPT_IN_DETECTORS = ("neural-bank", "mlp-bank")
 DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
+
+def versions(detectors: list[tuple[str, str]]) -> dict:
+    """The declared versions and packages behind the board's numbers (its ``meta.versions``)."""
+    return {**numbers_identity(), "families": dict(FAMILY_VERSIONS), "bound": BOUND_VERSION,
+            "detectors": {spec: detector_identity(spec) for spec, _ in detectors}}
+
 
 def summary(rows: list[dict]) -> str:
     """Per family, the calibrated detectors' ADD / detection rate per scenario (PFA on the clean one), the
@@ -218,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     meta = {"suite_version": SUITE_VERSION, "runs": args.runs, "calibration_runs": args.calibration_runs,
             "fa_budget": args.fa_budget, "families": sorted({s.family for s in suite}),
             "plants": list(args.plants), "command": command,
-            "task_timeout_s": args.task_timeout, "code_hash": code_hash(),
+            "task_timeout_s": args.task_timeout, "versions": versions(args.detectors),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
             "failed": failed, "curves": curves, "ranking": plant_ranking(rows),
             "descriptions": {f"{board_family(s.family, s.plant_name)}/{s.name}": s.description for s in suite},
@@ -234,6 +244,9 @@ def main(argv: list[str] | None = None) -> None:
               f"thresholds lie above every calibration run. Use --calibration-runs >= {needed}.")
     print(f"{meta['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in outputs))
     print(f"command: {command}")
+    if failed:
+        print(f"FAILED rows for {len(failed)} detector(s): {', '.join(failed)} (exit status 1)")
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,9 @@ greedy, CMA-ES) also within the IMM's hypotheses (``--within-delay``, 1 s). Each
 snapshot, strongest of the suite) on selection episodes and reported on disjoint evaluation episodes.
 
 Work runs as tasks on isolated local worker processes (or a Dask cluster), cached under ``<out>/cache``
-(an interrupted run resumes). Writes ``stress_test.json`` (strict JSON: ``meta``, ``rows`` with
+(an interrupted run resumes); after a detector's first timeout or worker death its remaining tasks fail at
+once, and a run with any failed task exits with status 1 once its report is written.
+Writes ``stress_test.json`` (strict JSON: ``meta``, ``rows`` with
 ``detector, family, threshold, objective, attacker, white_box, stealth, stealth_se, episodes, seed``,
 ``summary``, ``curves``), ``stress_test.csv``, ``stress_test.md`` and ``learning_curves.png`` into ``--out``;
 the leaderboard merges the summary into its "adaptive stealth" column when it finds that JSON.
@@ -45,12 +47,12 @@ from delay_env.plant import FAMILIES
 from delay_env.results import strict_json, write_atomic
 from detectors.registry import BUILTIN
 from experiments.board.cache import ResultCache
-from experiments.board.scheduling import backend, execute, stop_interrupted
+from experiments.board.scheduling import FailFast, backend, execute, stop_interrupted
 from experiments.common import write_csv
 from experiments.stress.learned import LEARNED
 from experiments.stress.report import markdown, plot_curves, summarise
 from experiments.stress.setting import HORIZON, OBJECTIVES, Setting
-from experiments.stress.tasks import SUITE, AttackTask, CalibrationTask, run_attack, run_calibration, stress_code_hash
+from experiments.stress.tasks import SUITE, AttackTask, CalibrationTask, run_attack, run_calibration, stress_identity
 
 DETECTORS = tuple(d for d in BUILTIN if not d.startswith("sentinel"))
 #: Budgets of the full run and of --quick: training steps (PPO, recurrent PPO), CMA-ES generations,
@@ -153,11 +155,12 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     try:
         calibrations = [CalibrationTask(d, args.family, objective, HORIZON, args.fa_budget, args.calibration_runs)
                         for d in args.detectors for objective in args.objectives]
-        done = execute(run_calibration, calibrations, cache, submit, progress, "calibration")
+        fail_fast = FailFast()  # a detector that timed out or killed its worker: its other tasks fail at once
+        done = execute(run_calibration, calibrations, cache, submit, progress, "calibration", fail_fast)
         calibrated = {(t.detector, t.objective): done[t] for t in calibrations if done[t]["status"] == "ok"}
         failed = {t.label: done[t]["error"] for t in calibrations if done[t]["status"] != "ok"}
         tasks = attack_tasks(args, calibrated)
-        results = execute(run_attack, tasks, cache, submit, progress, "attackers")
+        results = execute(run_attack, tasks, cache, submit, progress, "attackers", fail_fast)
     except KeyboardInterrupt:
         stop_interrupted(cache, "tasks")
     finally:
@@ -183,8 +186,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     meta = {"command": command, "family": args.family, "fa_budget": args.fa_budget, "horizon": HORIZON,
             "episodes": args.episodes, "seeds": args.seeds, "timesteps": args.timesteps,
             "recurrent_timesteps": args.recurrent_timesteps, "generations": args.generations,
-            "calibration_runs": args.calibration_runs, "quick": args.quick, "code_hash": stress_code_hash(),
-            "code_hashes": {d: stress_code_hash(d) for d in args.detectors},
+            "calibration_runs": args.calibration_runs, "quick": args.quick,
+            "versions": {d: stress_identity(d) for d in args.detectors},
             "calibration": by_detector, "failed": failed, "seconds": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     outputs = [args.out / "stress_test.json", args.out / "stress_test.csv", args.out / "stress_test.md"]
@@ -204,6 +207,10 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         print(f"FAILED {what}: {error}")
     print(f"{meta['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in outputs))
     print(f"command: {command}")
+    if failed:
+        names = sorted({t.detector for t in [*calibrations, *tasks] if t.label in failed})
+        print(f"FAILED tasks for {len(names)} detector(s): {', '.join(names)} (exit status 1)")
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

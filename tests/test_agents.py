@@ -32,6 +32,7 @@ def trained(tmp_path_factory):
     return path, out
 
 
+@pytest.mark.slow
 def test_tiny_training_improves_over_the_random_policy(trained):
     path, _ = trained
     model, config = load_model(path)

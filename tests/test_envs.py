@@ -269,6 +269,7 @@ def test_threshold_policy_return_equals_the_imm_detectors_outcome():
         assert ret == pytest.approx(expected)
 
 
+@pytest.mark.slow
 def test_pickle_round_trip_and_subprocess_vec_env():
     env = gym.make("DelayAttack-v0")
     env.reset(seed=0)

@@ -115,6 +115,7 @@ def test_multidimensional_plant_with_a_decoupled_state_equals_the_scalar_detecto
         np.testing.assert_allclose(two_d.log_statistic, scalar.log_statistic, rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_ten_million_steps_never_underflow_or_nan():
     rng = np.random.default_rng(0)
     n = 10_000_000

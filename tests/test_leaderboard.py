@@ -15,12 +15,11 @@ import pytest
 
 from delay_env import NoAttack, RampDelay, StepDelay
 from detectors import Detector
-from detectors.registry import BUILTIN, load_detector
-from experiments.board import calibration, work
+from experiments.board import calibration
 from experiments.board.cache import CacheWarning, ResultCache
 from experiments.board.report import ROW_FIELDS, merge
 from experiments.board.suite import Scenario
-from experiments.board.work import Task, code_hash, detector_files, probe_on, run_task, source_files
+from experiments.board.work import Task, probe_on, run_task
 from experiments.leaderboard import dask_cluster, in_process, leaderboard, process_pool
 from experiments.leaderboard import main as leaderboard_main
 
@@ -103,7 +102,7 @@ def test_cache_resumes_after_an_interruption(tmp_path):
     cache = ResultCache(tmp_path)
     computed = []
 
-    def interrupted(fn, tasks):
+    def interrupted(fn, tasks, skip=None):
         for k, task in enumerate(tasks):
             if fn is run_task and k == 5:
                 raise KeyboardInterrupt
@@ -116,7 +115,7 @@ def test_cache_resumes_after_an_interruption(tmp_path):
     assert len(list(tmp_path.glob("*.json"))) == 5  # the finished chunks are on disk
     rerun = []
 
-    def counting(fn, tasks):
+    def counting(fn, tasks, skip=None):
         for task in tasks:
             if fn is not probe_on:
                 rerun.append(task)
@@ -185,6 +184,7 @@ def test_calibration_helpers_against_hand_values():
     assert not infeasible.feasible and infeasible.allowed == 0 and infeasible.level > 9.0
 
 
+@pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results():
     distributed = pytest.importorskip("distributed")
     import dask
@@ -243,6 +243,7 @@ def cli(*args, pythonpath=(), **kwargs) -> subprocess.CompletedProcess:
                           env=env, capture_output=True, text=True, timeout=240, **kwargs)
 
 
+@pytest.mark.slow
 def test_misbehaving_detectors_become_failed_rows_through_the_command(tmp_path):
     expected = {"RaisesInInit": "RuntimeError: cannot build me", "RaisesInUpdate": "RuntimeError: update exploded",
                 "ReturnsNaN": "non-finite statistic nan", "ReturnsInf": "non-finite statistic inf",
@@ -255,13 +256,18 @@ def test_misbehaving_detectors_become_failed_rows_through_the_command(tmp_path):
         args += ["--detector", f"{PLUGINS}:{name}"]
     args += ["--detector", "no.such.module:Detector"]
     done = cli(*args)
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 1, done.stderr  # after writing the whole report
+    failed = sorted([f"{PLUGINS}:{name}" for name in expected] + ["no.such.module:Detector"])
+    assert f"FAILED rows for {len(failed)} detector(s): {', '.join(failed)} (exit status 1)" in done.stdout
     rows = strict_json(tmp_path / "leaderboard.json")["rows"]
     for name, error in expected.items():
         mine = [r for r in rows if r["detector"] == f"{PLUGINS}:{name}"]
         assert mine and all(r["status"] == "failed" and error in r["error"] for r in mine), (name, mine)
         assert f"FAILED {PLUGINS}:{name} on" in done.stdout
     assert any("cannot import module 'no.such.module'" in (r["error"] or "") for r in rows)
+    for name in ("Sleeps", "Exits"):  # fail fast: one timeout (worker death) per detector, its other tasks not run
+        assert done.stderr.count(f"FAILED {PLUGINS}:{name}:") == 1, done.stderr
+        assert any("its other tasks were not run" in r["error"] for r in rows if r["detector"] == f"{PLUGINS}:{name}")
     cusum = [r for r in rows if r["detector"] == "cusum"]
     assert len(cusum) == 2 and all(r["status"] == "ok" for r in cusum)  # default and calibrated on table1
     assert "FAILED" in (tmp_path / "leaderboard.md").read_text()
@@ -269,11 +275,12 @@ def test_misbehaving_detectors_become_failed_rows_through_the_command(tmp_path):
     assert "failed" in (tmp_path / "leaderboard.csv").read_text()
 
 
+@pytest.mark.slow
 def test_a_board_where_every_detector_fails_still_writes_a_report(tmp_path):
     done = cli("--runs", "10", "--calibration-runs", "10", "--family", "paper", "--scenario", "table1", "--out",
                str(tmp_path), "--detector", "nope.nope:Nope",
                "--detector", "cusum", "--detector-kwargs", "{}", "--detector-kwargs", '{"bogus": 1}')
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 1, done.stderr  # a plug-in author's CI goes red
     text = (tmp_path / "leaderboard.md").read_text()
     assert "No detector produced a result" in text and "cannot import module 'nope.nope'" in text
     assert "bogus" in text
@@ -300,6 +307,7 @@ class Plugin:
 '''
 
 
+@pytest.mark.slow
 def test_editing_a_detector_recomputes_and_failures_are_not_cached(tmp_path):
     plugin = tmp_path / "plugin_det.py"
     out = tmp_path / "board"
@@ -310,7 +318,7 @@ def test_editing_a_detector_recomputes_and_failures_are_not_cached(tmp_path):
     def run(scale, body="pass"):
         plugin.write_text(PLUGIN_SOURCE.format(scale=scale, body=body))
         done = cli(*args, pythonpath=[tmp_path])
-        assert done.returncode == 0, done.stderr
+        assert done.returncode == (1 if "raise" in body else 0), done.stderr
         rows = strict_json(out / "leaderboard.json")["rows"]
         return next(r for r in rows if r["detector"] == "plugin_det:Plugin" and r["variant"] == "default")
 
@@ -324,6 +332,7 @@ def test_editing_a_detector_recomputes_and_failures_are_not_cached(tmp_path):
     assert large["pfa"] == 1.0
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_quickly_and_the_rerun_resumes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     args = [sys.executable, "-m", "experiments.leaderboard", "--no-progress", "--runs", "40", "--calibration-runs",
@@ -351,6 +360,7 @@ def test_ctrl_c_stops_quickly_and_the_rerun_resumes(tmp_path):
     assert len(after) == 9  # cusum's 4 calibration and 4 table1 chunks, table1's bound; none of the sleeper's
 
 
+@pytest.mark.slow
 def test_two_boards_on_one_folder_do_not_corrupt_each_other(tmp_path):
     args = ["--runs", "30", "--calibration-runs", "30", "--chunk-runs", "10", "--family", "paper", "--scenario",
             "table1", "--out", str(tmp_path),
@@ -367,6 +377,7 @@ def test_two_boards_on_one_folder_do_not_corrupt_each_other(tmp_path):
     strict_json(tmp_path / "leaderboard.json")
 
 
+@pytest.mark.slow
 def test_sentinels_win_on_the_paper_family_and_lose_on_the_realistic_one():
     from experiments.board.suite import default_suite
 
@@ -393,6 +404,7 @@ def _plant_suite(plant: str, seed: int) -> list[Scenario]:
                      plant_name=plant)]
 
 
+@pytest.mark.slow
 def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
     from experiments.board.report import plant_ranking, ranking_lines
 
@@ -428,6 +440,7 @@ def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
     assert "neural: ValueError: model" in page  # where a detector fails, the page says why
 
 
+@pytest.mark.slow
 def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
     command = [sys.executable, "-m", "experiments.leaderboard", "--plant", "quadruple_tank", "--scenario", "ramp",
                "--family", "realistic", "--runs", "20", "--calibration-runs", "300", "--detector", "glr",
@@ -440,63 +453,3 @@ def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
     assert {r["plant"] for r in board["rows"]} == {"quadruple_tank"} and rows
     assert all(r["status"] == "ok" and r["scenario"] == "ramp" for r in rows)
     assert "quadruple_tank/realistic" in done.stdout and (tmp_path / "add_bars_quadruple_tank-realistic.png").is_file()
-
-
-@pytest.mark.parametrize("spec", sorted(BUILTIN))
-def test_detector_files_cover_the_code_a_detector_runs(spec):
-    """Every ``detectors/`` file whose code runs while a built-in is built, run and stepped is among the
-    files its cache key hashes (the key of one detector may ignore the others' files only)."""
-    files = set(detector_files(spec))
-    package = ROOT / "detectors"
-    prefix, ran = str(package), set()
-
-    def record(frame, event, arg):  # a global trace function: called once per Python call, no line events
-        if frame.f_code.co_filename.startswith(prefix):
-            ran.add(frame.f_code.co_filename)
-
-    scenario = TINY[2]
-    u, y, *_ = scenario.simulate(0, 2)
-
-    def use():
-        det = load_detector(spec, plant=scenario.plant())
-        det.run(u, y)
-        det.reset(2)
-        det.update(u[:, 0], y[:, 0])
-
-    use()  # compiles the numba kernels (the compiler's Python calls are not the detector's)
-    previous = sys.gettrace()  # e.g. coverage's: restored after
-    sys.settrace(record)
-    try:
-        use()
-    finally:
-        sys.settrace(previous)
-    ran = {Path(f) for f in ran}
-    assert ran and ran <= files, sorted(str(p.relative_to(package)) for p in ran - files)
-
-
-def test_detector_code_hash_is_per_detector():
-    package = ROOT / "detectors"
-    bank = set(detector_files("learned-bank"))
-    assert package / "learned_bank.py" in bank and package / "models" / "learned_bank.npz" in bank
-    assert package / "learned_bank.py" not in detector_files("imm")  # an edit to the bank keeps the IMM's cache
-    assert {package / "models" / n for n in ("learned_bank.npz", "neural_bank.npz", "neural_gru.npz")} <= set(
-        detector_files("neural-bank"))
-    assert detector_files(f"{PLUGINS}:RaisesInUpdate") == source_files(package)  # a plugin: all of it
-    assert code_hash("imm") != code_hash("learned-bank") != code_hash()
-
-
-def test_another_builtin_in_the_registry_keeps_a_builtins_hash(tmp_path, monkeypatch):
-    source = work.REGISTRY.read_text()
-    imm = work.registry_source("imm")
-    assert work.files_hash([work.REGISTRY], "imm") != work.files_hash([work.REGISTRY])  # the cut source enters
-    edited = tmp_path / "registry.py"
-    monkeypatch.setattr(work, "REGISTRY", edited)
-    added = source.replace("\nBUILTIN = {\n", "\nfrom detectors.learned_bank import LearnedBankDetector as Other\n"
-                           "\nBUILTIN = {\n    \"other\": Other,\n", 1)
-    edited.write_text(added)
-    assert added != source and work.registry_source("imm") == imm  # a new entry and its import
-    adapter = source.replace("self.alarm_on_low = bool(", "self.alarm_on_low = not bool(", 1)
-    edited.write_text(adapter)
-    assert adapter != source and work.registry_source("imm") != imm  # the rest of the registry decides numbers
-    edited.write_text(source)
-    assert work.registry_source("cusum") != imm  # and so does the class the name gives

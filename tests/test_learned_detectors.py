@@ -349,10 +349,11 @@ def test_sb3_detector_refuses_a_value_based_model(tmp_path):
         load_detector(f"sb3:{tmp_path / 'dqn.zip'}")
 
 
+@pytest.mark.slow
 def test_the_board_runs_the_learned_detectors_and_keys_the_cache_by_the_model_file(sb3_model, tmp_path):
     import shutil
 
-    from experiments.board.work import detector_source_hash
+    from experiments.board.work import detector_identity
     from experiments.leaderboard import main as leaderboard_main
 
     _, path = sb3_model
@@ -369,10 +370,11 @@ def test_the_board_runs_the_learned_detectors_and_keys_the_cache_by_the_model_fi
     rows = json.loads((tmp_path / "board" / "leaderboard.json").read_text())["rows"]
     calibrated = {r["detector"]: r for r in rows if r["variant"] == "calibrated" and r["scenario"] == "table1"}
     assert set(calibrated) == set(specs) and all(r["status"] == "ok" for r in calibrated.values())
-    before = detector_source_hash(f"neural:{neural}")
+    before = detector_identity(f"neural:{neural}")
+    detector_identity.cache_clear()
     _random_model(neural, seed=1)  # retrained: another model file, another cache key
-    assert detector_source_hash(f"neural:{neural}") != before
-    assert detector_source_hash("neural") == "builtin"  # the shipped model is part of the code hash
+    assert detector_identity(f"neural:{neural}")["model"] != before["model"]
+    assert "neural_gru.npz" in detector_identity("neural")["models"]  # the shipped model is part of its key
 
 
 def test_rl_detector_training_is_deterministic_for_a_seed(sb3_model):
@@ -385,6 +387,7 @@ def test_rl_detector_training_is_deterministic_for_a_seed(sb3_model):
     assert config["env_seeds"][0] == TRAIN_SEED + 500
 
 
+@pytest.mark.slow
 def test_selection_scores_candidates_on_seeds_of_their_own(tmp_path):
     from experiments.select_detector import SCENARIOS, score, selection_suite
 

@@ -84,9 +84,7 @@ def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused
         NeuralBankDetector(threshold=float("inf"))
     with pytest.raises(ValueError, match="plant"):
         NeuralBankDetector(plant=LinearPlant(A=[[0.9]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[0.01]], dt=0.1))
-    edited = tmp_path / "learned_bank.py"  # a changed statistic: the shipped models' offset is stale too
-    edited.write_bytes(neural_bank.STATISTIC_MODULES[0].read_bytes() + b"\n# edited\n")
-    monkeypatch.setattr(neural_bank, "STATISTIC_MODULES", (edited, *neural_bank.STATISTIC_MODULES[1:]))
+    monkeypatch.setattr(neural_bank.LearnedBankDetector, "version", 2)  # a changed statistic: the offset is stale
     with pytest.raises(ValueError, match="no fitted offset"):
         NeuralBankDetector()
 

@@ -230,6 +230,7 @@ def test_bad_plant_names_and_values_are_refused():
         HumanDriver(perception_std=[1.0, 1.0, 1.0]).check_plant(model.plant)
 
 
+@pytest.mark.slow
 def test_plant_pages_state_the_destabilising_delay(tmp_path):
     from experiments.plants import main
 

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -17,7 +19,7 @@ def test_readme_commands_are_make_targets():
     for command in ("make leaderboard", "make test"):
         assert command in readme
         assert command.split()[1] in targets
-    assert "make test" in (ROOT / ".ci" / "run").read_text()
+    assert "make test-all" in (ROOT / ".ci" / "run").read_text()  # CI runs the slow tier too
 
 
 def test_readme_python_blocks_run():
@@ -29,6 +31,7 @@ def test_readme_python_blocks_run():
     assert namespace["res"].statistic.shape == (100, 3500)
 
 
+@pytest.mark.slow
 def test_readme_put_your_detector_on_the_board_runs_as_written(tmp_path):
     readme = (ROOT / "README.md").read_text()
     plugin = next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if b.startswith("# my_detector.py"))

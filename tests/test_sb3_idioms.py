@@ -40,6 +40,7 @@ def test_ppo_with_the_bare_id():
     assert isinstance(model.get_env().envs[0].unwrapped, DelayAttackEnv)
 
 
+@pytest.mark.slow
 def test_subproc_vec_env_with_the_bare_id():
     # the child processes never import delay_env themselves: the forkserver does, as `import delay_env` asks
     venv = make_vec_env("DelayAttack-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)

@@ -17,7 +17,7 @@ from experiments.stress.report import adaptive_stealth, summarise
 from experiments.stress.setting import Setting
 from experiments.stress.stealth import NoAttack, Rollout, episode_scores, evaluate, rollout
 from experiments.stress.stealth import summarise as stealth_of
-from experiments.stress.tasks import stress_code_hash
+from experiments.stress.tasks import stress_identity
 
 ROOT = Path(__file__).resolve().parents[1]
 ROW_KEYS = {"detector", "family", "threshold", "objective", "attacker", "white_box", "stealth", "stealth_se",
@@ -133,11 +133,12 @@ def test_summary_verdicts():
 
 def test_leaderboard_merges_fresh_results_only(tmp_path):
     summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
-    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "code_hashes": {"d": stress_code_hash("d")},
+    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "versions": {"d": stress_identity("d")},
             "command": "c"}
     fresh, stale, quick = tmp_path / "fresh.json", tmp_path / "stale.json", tmp_path / "quick.json"
     fresh.write_text(json.dumps({"meta": meta, "summary": summary}))
-    stale.write_text(json.dumps({"meta": {**meta, "code_hashes": {"d": "old"}}, "summary": summary}))
+    bumped = {**stress_identity("d"), "stress": -1}
+    stale.write_text(json.dumps({"meta": {**meta, "versions": {"d": bumped}}, "summary": summary}))
     quick.write_text(json.dumps({"meta": {**meta, "quick": True}, "summary": summary}))
     found, notes = adaptive_stealth([tmp_path / "missing.json", stale, quick, fresh], {"realistic": 0.01})
     assert set(found) == {("d", "realistic")} and found[("d", "realistic")]["strongest"] == "greedy"
@@ -146,10 +147,11 @@ def test_leaderboard_merges_fresh_results_only(tmp_path):
     # a detector edited since the run is dropped (and named), the others' results stay
     other = [{**s, "detector": "e"} for s in summary]
     mixed = tmp_path / "mixed.json"
-    mixed.write_text(json.dumps({"meta": {**meta, "code_hashes": {"d": stress_code_hash("d"), "e": "old"}},
+    versions = {"d": stress_identity("d"), "e": {**stress_identity("e"), "stress": -1}}
+    mixed.write_text(json.dumps({"meta": {**meta, "versions": versions},
                                  "summary": summary + other}))
     partly, notes = adaptive_stealth([mixed], {"realistic": 0.01})
-    assert set(partly) == {("d", "realistic")} and any("e computed by other code" in n for n in notes)
+    assert set(partly) == {("d", "realistic")} and any("e stale (stress -1 -> 1)" in n for n in notes)
     malformed = tmp_path / "malformed.json"
     malformed.write_text(json.dumps({"meta": meta, "summary": [{"stealth": 1.0}]}))  # a row without its detector
     nothing, notes = adaptive_stealth([malformed], {"realistic": 0.01})
@@ -166,6 +168,7 @@ def _refuse(constant: str):
     raise ValueError(f"not strict JSON: {constant}")
 
 
+@pytest.mark.slow
 def test_quick_command_writes_strict_json_and_resumes(tmp_path):
     command = [sys.executable, "-m", "experiments.stress_test", "--quick", "--out", str(tmp_path), "--no-progress"]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)

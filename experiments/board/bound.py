@@ -227,6 +227,8 @@ def information_bound(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndar
 
 
 #: Attacked runs simulated per scenario for the bound.
+#: Version of the bound's numbers (:func:`information_bound`, :func:`run_bound`); bump it when they change.
+BOUND_VERSION = 1
 BOUND_RUNS = 200
 #: Offset of the bound's simulation seed from the scenario's (its runs are not the board's runs).
 BOUND_SEED_OFFSET = 7919
@@ -262,9 +264,9 @@ class BoundTask:
     runs: int = BOUND_RUNS
 
     def key(self) -> dict:
-        from experiments.board.work import RESULT_FORMAT, code_hash
+        from experiments.board.work import numbers_identity
 
-        return {"format": RESULT_FORMAT, "kind": "bound", "code": code_hash(), "budget": self.budget,
+        return {**numbers_identity(), "kind": "bound", "bound": BOUND_VERSION, "budget": self.budget,
                 "runs": self.runs, "scenario": self.scenario.definition()}
 
 

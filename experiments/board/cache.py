@@ -1,7 +1,7 @@
 """Content-addressed results cache: one strict-JSON file per finished task, verified on every read.
 
-The file name is a digest of the task's key (:meth:`experiments.board.work.Task.key`: code hashes,
-package version, the scenario's full definition and every parameter that changes a number). Every entry
+The file name is a digest of the task's key (:meth:`experiments.board.work.Task.key`: declared versions,
+installed numerical packages, the scenario's full definition and every parameter that changes a number). Every entry
 carries a SHA-256 checksum of its key and result; a corrupt, truncated, edited or foreign entry is a miss
 with a :class:`CacheWarning` naming the file. Writes go to a per-process temporary file and are renamed into
 place (atomic), so an interrupted run loses nothing finished and two processes sharing a directory never
@@ -22,12 +22,13 @@ class CacheWarning(UserWarning):
     """A cache entry could not be used (it is recomputed)."""
 
 
-def _canonical(value) -> str:
+def canonical(value) -> str:
+    """The canonical JSON text of a key or entry (sorted keys, no spaces, strict)."""
     return json.dumps(value, sort_keys=True, allow_nan=False, separators=(",", ":"))
 
 
 def checksum(key: dict, result: dict) -> str:
-    return hashlib.sha256(_canonical([key, result]).encode()).hexdigest()
+    return hashlib.sha256(canonical([key, result]).encode()).hexdigest()
 
 
 class ResultCache:
@@ -38,7 +39,7 @@ class ResultCache:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, task) -> Path:
-        digest = hashlib.sha256(_canonical(task.key()).encode()).hexdigest()[:32]
+        digest = hashlib.sha256(canonical(task.key()).encode()).hexdigest()[:32]
         name = getattr(task, "cache_name", None) or task.scenario.name
         return self.root / f"{name}-{digest}.json"
 
@@ -63,7 +64,7 @@ class ResultCache:
         if result.get("status") != "ok":
             return
         key = task.key()
-        text = _canonical({"key": key, "result": result, "checksum": checksum(key, result)})
+        text = canonical({"key": key, "result": result, "checksum": checksum(key, result)})
         fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f".tmp-{os.getpid()}-", suffix=".json")
         try:
             with os.fdopen(fd, "w") as f:

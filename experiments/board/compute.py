@@ -27,7 +27,7 @@ from experiments.board.report import (
     metrics_row,
     reference_rows,
 )
-from experiments.board.scheduling import Submit, execute
+from experiments.board.scheduling import FailFast, Submit, execute
 from experiments.board.suite import Scenario, calibration_scenario
 from experiments.board.work import Task, probe_on, run_task
 
@@ -59,7 +59,8 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
     rows: list[dict] = []
     plants = list(dict.fromkeys(s.plant_name for s in suite))
     items = [(d, plant) for d in dict.fromkeys(detectors) for plant in plants]
-    probes = execute(probe_on, items, None, submit, progress, "detectors")
+    fail_fast = FailFast()  # a detector that timed out or killed its worker: the rest of its tasks fail at once
+    probes = execute(probe_on, items, None, submit, progress, "detectors", fail_fast)
     # detector -> plant -> its probe, in the given order, where it builds (a learned detector: its plant only)
     working: dict = {}
     for d, plant in items:
@@ -71,7 +72,8 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
     # phase 1: calibration runs at the default threshold
     phase1 = {(d, c): chunks(d, ps[c.plant_name]["source"], c, n_cal, chunk_runs, (ps[c.plant_name]["threshold"],))
               for d, ps in working.items() for c in calibrations if c.plant_name in ps}
-    done = execute(run_task, [t for ts in phase1.values() for t in ts], cache, submit, progress, "calibration")
+    done = execute(run_task, [t for ts in phase1.values() for t in ts], cache, submit, progress, "calibration",
+                   fail_fast)
     calibrated: dict = {}  # (d, scenario) -> Calibration
     sweeps: dict = {}  # (d, calibration scenario) -> (levels, ARL points)
     calibration_errors: dict = {}
@@ -103,7 +105,8 @@ def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, 
                 levels = sweeps[(d, calibration_of[s])][0]
                 thresholds += [_threshold(calibrated[(d, s)].level, low), *(_threshold(v, low) for v in levels)]
             phase2[(d, s)] = chunks(d, p["source"], s, runs, chunk_runs, thresholds)
-    done = execute(run_task, [t for ts in phase2.values() for t in ts], cache, submit, progress, "scenarios")
+    done = execute(run_task, [t for ts in phase2.values() for t in ts], cache, submit, progress, "scenarios",
+                   fail_fast)
     curves: dict[str, dict] = {}
     reference_done = set()
     for (d, s), tasks in phase2.items():

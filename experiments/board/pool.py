@@ -94,15 +94,32 @@ class IsolatedPool:
         if preload:
             self.context.set_forkserver_preload(list(preload))
 
-    def map_unordered(self, fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[tuple[Any, Any]]:
-        """Yield ``(task, fn(task))`` as tasks finish, or ``(task, TaskFailure(why))``."""
+    def map_unordered(self, fn: Callable[[Any], Any], tasks: Iterable[Any],
+                      skip: Callable[[Any], str | None] | None = None) -> Iterator[tuple[Any, Any]]:
+        """Yield ``(task, fn(task))`` as tasks finish, or ``(task, TaskFailure(why))``; a task for which
+        ``skip(task)`` gives a cause when its turn comes is not run but yields that cause."""
         todo = list(tasks)[::-1]
         pool: list[_Worker] = []
+        skipped: list[tuple[Any, TaskFailure]] = []
+
+        def next_task():
+            while todo:
+                task = todo.pop()
+                cause = skip(task) if skip is not None else None
+                if cause is None:
+                    return task
+                skipped.append((task, TaskFailure(cause)))
+            return None
+
         try:
             pool = [_Worker(self.context) for _ in range(min(self.workers, len(todo)))]
             for worker in pool:
-                worker.give(fn, todo.pop())
-            while any(w.task is not None for w in pool):
+                task = next_task()
+                if task is not None:
+                    worker.give(fn, task)
+            while any(w.task is not None for w in pool) or skipped:
+                yield from skipped
+                skipped.clear()
                 busy = [w for w in pool if w.task is not None]
                 ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=POLL_S)
                 for k, worker in enumerate(pool):
@@ -116,8 +133,9 @@ class IsolatedPool:
                         worker.stop(graceful=False)
                         worker = pool[k] = _Worker(self.context)
                     yield task, outcome
-                    if todo:
-                        worker.give(fn, todo.pop())
+                    task = next_task()
+                    if task is not None:
+                        worker.give(fn, task)
         finally:  # also on Ctrl-C or when the consumer stops early: busy workers are killed at once
             for worker in pool:
                 worker.stop()

@@ -1,16 +1,18 @@
 """Where the board's tasks run: in this process, on isolated local worker processes, or on a Dask cluster;
 and :func:`execute`, which serves finished tasks from the cache and caches what it computes.
 
-A backend is a ``submit(fn, args)`` that yields ``(arg, fn(arg))`` as each task finishes, or
-``(arg, TaskFailure(why))`` when a task produced no result (its worker died, it timed out).
+A backend is a ``submit(fn, args, skip=None)`` that yields ``(arg, fn(arg))`` as each task finishes, or
+``(arg, TaskFailure(why))`` when a task produced no result (its worker died, it timed out) or was skipped:
+before it starts a task, a backend asks ``skip(arg)``, and a cause it returns fails the task at once
+(:class:`FailFast`: after a detector's first timeout or worker death, its other tasks are not run).
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
-from typing import NoReturn
+from collections.abc import Callable, Iterator
+from typing import Any, NoReturn
 
 from tqdm.auto import tqdm
 
@@ -21,15 +23,49 @@ from experiments.board.work import failure
 #: Default per-task limit: a default chunk takes well under a second, so this only catches hangs.
 DEFAULT_TASK_TIMEOUT_S = 600.0
 
-#: ``submit(fn, args)`` yields ``(arg, fn(arg))`` (or ``(arg, TaskFailure)``) as each finishes.
-Submit = Callable[[Callable, Iterable], Iterator[tuple]]
+#: ``skip(arg)``: why a task must not run (it fails with that cause), or None.
+Skip = Callable[[Any], "str | None"]
+#: ``submit(fn, args, skip=None)`` yields ``(arg, fn(arg))`` (or ``(arg, TaskFailure)``) as each finishes.
+Submit = Callable[..., Iterator[tuple]]
+
+
+def task_group(arg) -> str | None:
+    """The detector a task belongs to (its ``detector`` and ``detector_kwargs``; a probe's ``(detector,
+    plant)`` item), whose other tasks :class:`FailFast` fails after its first timeout or worker death."""
+    if isinstance(arg, tuple) and arg and isinstance(arg[0], tuple):
+        arg = dict(zip(("detector", "detector_kwargs"), arg[0], strict=False))
+    else:
+        arg = vars(arg) if hasattr(arg, "__dict__") else {}
+    detector, kwargs = arg.get("detector"), arg.get("detector_kwargs")
+    return detector if kwargs in (None, "", "{}") or detector is None else f"{detector} {kwargs}"
+
+
+class FailFast:
+    """After a detector's first timeout or worker death (a :class:`TaskFailure`), every remaining task of that
+    detector (:func:`task_group`) fails at once with the same cause, in this and later :func:`execute` calls
+    that share the object; one line on the console says so."""
+
+    def __init__(self) -> None:
+        self.causes: dict[str, str] = {}
+
+    def skip(self, arg) -> str | None:
+        group = task_group(arg)
+        return None if group is None else self.causes.get(group)
+
+    def record(self, arg, failure: str) -> None:
+        group = task_group(arg)
+        if group is None or group in self.causes:
+            return
+        self.causes[group] = f"{failure} (on {getattr(arg, 'label', arg)}; its other tasks were not run)"
+        tqdm.write(f"FAILED {group}: {failure}; failing its remaining tasks at once", file=sys.stderr)
 
 
 def in_process() -> Submit:
     """Run every task in this process, one after the other (tests, debugging: no isolation)."""
-    def submit(fn, args):
+    def submit(fn, args, skip: Skip | None = None):
         for arg in args:
-            yield arg, fn(arg)
+            cause = skip(arg) if skip is not None else None
+            yield arg, (TaskFailure(cause) if cause is not None else fn(arg))
     return submit
 
 
@@ -46,12 +82,27 @@ def dask_cluster(client, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Subm
     a task processing longer than ``timeout`` is cancelled and its worker restarted."""
     from distributed import wait as dask_wait
 
-    def submit(fn, args):
-        futures = {client.submit(fn, arg, pure=False): arg for arg in args}
+    def submit(fn, args, skip: Skip | None = None):
+        futures = {}
+        for arg in args:
+            cause = skip(arg) if skip is not None else None
+            if cause is None:
+                futures[client.submit(fn, arg, pure=False)] = arg
+            else:
+                yield arg, TaskFailure(cause)
         running_since: dict[tuple[str, str], float] = {}  # (task key, worker): first seen processing
         pending = set(futures)
         last_progress = time.monotonic()
         while pending:
+            skipped = {f: cause for f in pending if skip is not None and (cause := skip(futures[f])) is not None}
+            if skipped:  # a running task cannot be cancelled: its worker is restarted
+                keys = {f.key for f in skipped}
+                busy = [worker for worker, running in client.processing().items() if keys & set(running)]
+                for future, cause in skipped.items():
+                    future.cancel()
+                    pending.discard(future)
+                    yield futures[future], TaskFailure(cause)
+                _restart(client, busy)
             try:
                 done, pending = dask_wait(pending, timeout=0.5, return_when="FIRST_COMPLETED")
             except TimeoutError:
@@ -81,13 +132,20 @@ def dask_cluster(client, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Subm
                         future = by_key.pop(key)
                         future.cancel()
                         pending.discard(future)
-                        try:  # best effort: the worker may already be gone or restarting
-                            client.restart_workers([worker], raise_for_error=False)
-                        except Exception:  # noqa: BLE001, S110
-                            pass
+                        _restart(client, [worker])
                         yield futures[future], TaskFailure(f"timed out after {timeout:g} s (--task-timeout); "
                                                            "its worker was restarted")
     return submit
+
+
+def _restart(client, workers: list) -> None:
+    """Restart Dask workers, best effort (one may already be gone or restarting)."""
+    if not workers:
+        return
+    try:
+        client.restart_workers(workers, raise_for_error=False)
+    except Exception:  # noqa: BLE001, S110
+        pass
 
 
 def backend(scheduler: str | None, workers: int, timeout: float | None,
@@ -109,9 +167,12 @@ def stop_interrupted(cache: ResultCache | None, what: str) -> NoReturn:
     raise SystemExit(130)
 
 
-def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress: bool, description: str) -> dict:
+def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress: bool, description: str,
+            fail_fast: FailFast | None = None) -> dict:
     """Results of ``fn`` on ``args``: from the cache, or computed by ``submit`` (cached as each one
-    finishes, failures never)."""
+    finishes, failures never). ``fail_fast`` (a new one if None; share one across calls) fails a detector's
+    remaining tasks at once after its first timeout or worker death."""
+    fail_fast = FailFast() if fail_fast is None else fail_fast
     results = {}
     todo = []
     for arg in args:
@@ -121,8 +182,9 @@ def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress:
         else:
             results[arg] = hit
     with tqdm(total=len(args), initial=len(results), desc=description, unit="task", disable=not progress) as bar:
-        for arg, result in submit(fn, todo):
+        for arg, result in submit(fn, todo, fail_fast.skip):
             if isinstance(result, TaskFailure):
+                fail_fast.record(arg, str(result))
                 result = failure(str(result))
             if cache is not None:
                 cache.put(arg, result)

@@ -8,7 +8,8 @@
   (lagged, noisy perception of the true speed) and the sensor noise drawn after the channel
   (``y_t = C x_{t - delta_t} + v_t``), which removes both artefacts (``docs/driver_model.md``).
 
-Changing any scenario changes the numbers: bump ``SUITE_VERSION`` (it keys the results cache).
+Changing a family's scenarios changes its numbers: bump its entry of ``FAMILY_VERSIONS`` (adding or removing
+scenarios: ``SUITE_VERSION``); both key the results cache, with every scenario's full definition.
 Every scenario has its own seed; run ``r`` of a scenario is the same whatever the chunking.
 """
 
@@ -41,6 +42,8 @@ from delay_env.plant import FAMILIES
 from delay_env.plants import PLANTS, PlantModel
 
 SUITE_VERSION = "3"
+#: Version of each family's scenarios (their numbers beyond the physics', :data:`delay_env.core.PHYSICS_VERSION`).
+FAMILY_VERSIONS = {"paper": 1, "realistic": 1}
 ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
 #: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100.
@@ -141,8 +144,9 @@ class Scenario:
 
     def definition(self) -> str:
         """Everything that defines the scenario's numbers, as text: every field (a learned model by the
-        hash of its files, not its path) and the loop that :meth:`loop` builds from them."""
+        hash of its files, not its path), its family's version and the loop that :meth:`loop` builds."""
         fields = {k: v for k, v in self.__dict__.items() if k != "learned_model"}
+        fields["family_version"] = FAMILY_VERSIONS[self.family]
         if self.learned_model is not None:
             fields["learned_model"] = learned_model_hash(self.learned_model)
         plant, controller, noise_after_channel = self.loop()

@@ -1,6 +1,7 @@
 """Units of leaderboard work, reduced to plain JSON-able data (cached, sent between processes).
 
-- :func:`probe`: build a detector once, report its default threshold, alarm side and a hash of its source;
+- :func:`probe`: build a detector once, report its default threshold, alarm side and the digest of what
+  decides its numbers (:func:`detector_identity`: declared versions, model files, a plug-in's module file);
 - :func:`run_task`: a detector on a chunk of runs of a scenario, reduced to per-run numbers.
 
 Neither raises for a detector's fault: a detector that cannot be imported or built, raises, or breaks the
@@ -9,11 +10,9 @@ protocol (:mod:`detectors.protocol`) yields ``status = "failed"`` with the error
 
 from __future__ import annotations
 
-import ast
 import functools
 import hashlib
 import importlib.util
-import inspect
 import json
 import time
 from dataclasses import dataclass
@@ -21,128 +20,72 @@ from pathlib import Path
 
 import numpy as np
 
-import detectors
 from delay_env import PLANTS
+from delay_env.core import PHYSICS_VERSION
+from delay_env.versions import file_digest, package_versions
 from detectors.protocol import check_statistics
-from detectors.registry import BUILTIN, load_detector, model_file
+from detectors.registry import BUILTIN, MODEL_CLASSES, load_detector, model_file
 from detectors.sb3 import CONFIG_NAME
+from experiments.board.cache import canonical
 from experiments.board.suite import SUITE_VERSION, Scenario
 
-#: Bump when the layout of a cached result changes.
-RESULT_FORMAT = 3
-ROOT = Path(detectors.__file__).resolve().parents[1]
-REGISTRY = ROOT / "detectors" / "registry.py"
+#: Version of a cached chunk's numbers and layout (:func:`reduce`); bump it when either changes.
+BOARD_VERSION = 4
+
+
+def digest(value) -> str:
+    """SHA-256 of :func:`canonical` of ``value``."""
+    return hashlib.sha256(canonical(value).encode()).hexdigest()
+
+
+def class_identity(cls: type) -> dict:
+    """What decides the numbers of a detector class at its defaults, declared: its name, ``version`` and the
+    content of its ``shipped_models``."""
+    return {"class": f"{cls.__module__}:{cls.__qualname__}", "version": getattr(cls, "version", None),
+            "models": {Path(m).name: file_digest(m) for m in getattr(cls, "shipped_models", ())}}
 
 
 @functools.cache
-def code_hash(detector: str | None = None) -> str:
-    """SHA-256 over the source files that decide the board's numbers: the simulation (``delay_env/``), the
-    board's reduction (``experiments/board/``) and the detectors (all of ``detectors/``, or with a
-    ``detector`` spec the files behind it, :func:`detector_files`, so that an edit to one detector
-    invalidates the cached numbers of that detector alone)."""
-    files = [*package_files("delay_env"), *detector_files(detector), *package_files("experiments/board")]
-    return files_hash(files, detector)
+def detector_identity(spec: str) -> dict:
+    """What decides a detector spec's numbers (with :func:`kwargs_files` for files among its arguments).
 
-
-def files_hash(paths, spec: str | None = None) -> str:
-    """SHA-256 over the paths (relative to the repository) and bytes of ``paths``, in order; with a built-in
-    ``spec``, ``detectors/registry.py`` enters as :func:`registry_source` of it."""
-    digest = hashlib.sha256()
-    for path in paths:
-        digest.update(str(path.relative_to(ROOT)).encode())
-        digest.update(registry_source(spec) if path == REGISTRY and spec in BUILTIN else path.read_bytes())
-    return digest.hexdigest()
-
-
-def registry_source(spec: str) -> bytes:
-    """``detectors/registry.py`` as far as it decides a built-in's numbers: its source without its top-level
-    imports of ``detectors`` modules, its ``BUILTIN`` table and blank lines; the class ``spec`` names is written
-    out in the table's place (``module:qualname``), so that adding or editing another built-in keeps this one's
-    cache."""
-    source = REGISTRY.read_text()
-    cut: set[int] = set()
-    for node in ast.parse(source).body:
-        table = isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "BUILTIN" for t in node.targets)
-        if table or _imported_modules(node):
-            cut.update(range(node.lineno - 1, node.end_lineno or node.lineno))
-    kept = "".join(line for i, line in enumerate(source.splitlines(keepends=True)) if i not in cut and line.strip())
-    cls = BUILTIN[spec]
-    return f"{kept}BUILTIN[{spec!r}] = {cls.__module__}:{cls.__qualname__}\n".encode()
-
-
-def package_files(package: str) -> list[Path]:
-    """:func:`source_files` of a folder of the repository."""
-    return source_files(ROOT / package)
-
-
-def detector_files(spec: str | None) -> list[Path]:
-    """The files of ``detectors/`` that decide a built-in detector's numbers: the module of its class and
-    every ``detectors`` module it imports (transitively, lazy imports included), the package's
-    ``__init__.py`` and ``registry.py`` (hashed as :func:`registry_source`), and the shipped models (files or
-    folders of ``detectors/models``) those modules name in a string. Every source file of ``detectors/`` for
-    any other spec (or None)."""
-    if spec not in BUILTIN:
-        return package_files("detectors")
-    package = ROOT / "detectors"
-    modules: set[Path] = set()
-    names: set[str] = set()
-    todo = [Path(inspect.getfile(BUILTIN[spec])).resolve()]
-    while todo:
-        path = todo.pop()
-        if path in modules:
-            continue
-        modules.add(path)
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            if isinstance(node, ast.Constant) and isinstance(node.value, str):
-                names.add(node.value)
-            for name in _imported_modules(node):
-                found = package.joinpath(*name.split(".")[1:])
-                todo += [p for p in (found.with_suffix(".py"), found / "__init__.py") if p.is_file()]
-    models = sorted(p for p in (package / "models").glob("*") if p.name in names)
-    shipped = [f for m in models for f in ([m] if m.is_file() else sorted(q for q in m.rglob("*") if q.is_file()))]
-    return sorted(modules | {package / "__init__.py", package / "registry.py"}) + shipped
-
-
-def _imported_modules(node: ast.AST) -> list[str]:
-    """Submodules of ``detectors`` an import statement names (``from detectors import x`` names x; the
-    package's ``__init__`` is not followed: it imports every detector)."""
-    if isinstance(node, ast.Import):
-        names = [a.name for a in node.names]
-    elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-        names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
-    else:
-        return []
-    return [n for n in names if n.startswith("detectors.")]
-
-
-def source_files(folder: Path) -> list[Path]:
-    """The files under ``folder`` that decide numbers: Python source and shipped models (``.npz``, ``.zip``)."""
-    return sorted(p for p in folder.rglob("*") if p.suffix in (".py", ".npz", ".zip") and p.is_file())
-
-
-def detector_source_hash(spec: str) -> str:
-    """Hash of the code behind a detector spec: built-ins are covered by :func:`code_hash`; a trained model
-    ``neural:PATH`` / ``sb3:PATH`` by its file; a plugin ``package.module:Class`` by the bytes of its module
-    file (found without importing the module itself)."""
+    - a built-in: :func:`class_identity` of its class;
+    - a trained model ``neural:PATH``, ``neural-bank:PATH``, ``sb3:PATH``: its class's identity and the
+      content of the file and the config beside it;
+    - a plug-in ``package.module:Class``: the bytes of its module file (found without importing it), and the
+      identities of every built-in, which a plug-in may build on.
+    """
     if spec in BUILTIN:
-        return "builtin"
+        return class_identity(BUILTIN[spec])
     model = model_file(spec)
-    if model is not None:  # a trained model: its file and the config beside it
-        digest = hashlib.sha256()
-        for path in (Path(model), Path(model).with_name(CONFIG_NAME)):
-            digest.update(path.read_bytes() if path.is_file() else b"missing")
-        return digest.hexdigest()
+    if model is not None:
+        cls = MODEL_CLASSES[spec.partition(":")[0]]
+        return {**class_identity(cls), "model": file_digest(model, Path(model).with_name(CONFIG_NAME))}
     module = spec.partition(":")[0]
-    found = importlib.util.find_spec(module)
-    origin = getattr(found, "origin", None)
-    if origin is None or not Path(origin).is_file():
-        return f"no-file:{module}"
-    return hashlib.sha256(Path(origin).read_bytes()).hexdigest()
+    try:
+        origin = getattr(importlib.util.find_spec(module), "origin", None)
+    except (ImportError, ValueError):
+        origin = None
+    module_file = file_digest(origin) if origin is not None and Path(origin).is_file() else f"no-file:{module}"
+    return {"plugin": spec, "module_file": module_file,
+            "library": {name: class_identity(cls) for name, cls in BUILTIN.items()}}
+
+
+def kwargs_files(kwargs_json: str) -> dict[str, str]:
+    """The content digest of every constructor argument that names an existing file (e.g. ``model=``)."""
+    values = json.loads(kwargs_json).values()
+    return {v: file_digest(v) for v in values if isinstance(v, str) and Path(v).is_file()}
+
+
+def numbers_identity() -> dict:
+    """The declared versions and packages every board number depends on, besides the detector's own."""
+    return {"board": BOARD_VERSION, "suite": SUITE_VERSION, "physics": PHYSICS_VERSION,
+            "packages": package_versions()}
 
 
 @dataclass(frozen=True)
 class Task:
-    """A detector (registry spec + JSON kwargs, ``source`` the hash of its code) on runs
+    """A detector (registry spec + JSON kwargs, ``source`` the digest of its :func:`detector_identity`) on runs
     ``first_run ... + n_runs`` of ``scenario``, thresholded at each of ``thresholds`` (the first is the
     detector's own)."""
 
@@ -155,10 +98,10 @@ class Task:
     source: str = ""
 
     def key(self) -> dict:
-        """Everything that changes the numbers of this task (the cache key)."""
-        return {"format": RESULT_FORMAT, "suite": SUITE_VERSION, "version": _package_version(),
-                "code": code_hash(self.detector),
-                "detector": self.detector, "kwargs": self.detector_kwargs, "source": self.source,
+        """Everything that changes the numbers of this task (the cache key): declared versions, never source
+        bytes."""
+        return {**numbers_identity(), "detector": self.detector, "source": self.source,
+                "kwargs": self.detector_kwargs, "kwargs_files": kwargs_files(self.detector_kwargs),
                 "scenario": self.scenario.definition(), "first_run": self.first_run, "n_runs": self.n_runs,
                 "thresholds": [float(t) for t in self.thresholds]}
 
@@ -167,19 +110,10 @@ class Task:
         return f"{self.detector} on {self.scenario.name}, runs {self.first_run}..{self.first_run + self.n_runs - 1}"
 
 
-@functools.cache
-def _package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("delay-attack-testbed")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 def probe(detector: tuple[str, str], plant: str = "car") -> dict:
     """Build the detector ``(spec, JSON kwargs)`` once for ``plant`` (a key of :data:`delay_env.PLANTS`):
-    ``threshold``, ``alarm_on_low`` and ``source`` hash, or the failure."""
+    ``threshold``, ``alarm_on_low`` and ``source`` (the digest of its :func:`detector_identity`), or the
+    failure."""
     spec, kwargs_json = detector
     try:
         det = load_detector(spec, plant=PLANTS[plant]().plant, **json.loads(kwargs_json))
@@ -187,7 +121,7 @@ def probe(detector: tuple[str, str], plant: str = "car") -> dict:
         if not np.isfinite(threshold):
             raise ValueError(f"threshold must be finite, got {threshold}")
         return {"status": "ok", "error": None, "threshold": threshold,
-                "alarm_on_low": bool(getattr(det, "alarm_on_low", True)), "source": detector_source_hash(spec)}
+                "alarm_on_low": bool(getattr(det, "alarm_on_low", True)), "source": digest(detector_identity(spec))}
     except Exception as err:  # noqa: BLE001 - a broken detector is reported, the others go on
         return failure(err)
 

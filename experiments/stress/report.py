@@ -156,10 +156,11 @@ STRESS_RESULTS = (Path("results/stress_test/stress_test.json"), Path("docs/data/
 
 def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple[Path, dict] | None, list[str]]:
     """The first stress-test JSON among ``paths`` at one of ``family_budget``'s (family, false-alarm budget)
-    pairs, not a --quick run, with at least one detector whose code is this code's, as ``(path, data)`` with
+    pairs, not a --quick run, with at least one fresh detector (its recorded ``meta.versions`` entry equals
+    this installation's :func:`~experiments.stress.tasks.stress_identity`), as ``(path, data)`` with
     ``data["summary"]`` and ``data["rows"]`` cut to those detectors; and notes on what was not used and why
-    (missing files are skipped silently; a detector edited since the run is named stale)."""
-    from experiments.stress.tasks import stress_code_hash
+    (missing files are skipped silently; a stale detector is named with what changed)."""
+    from experiments.stress.tasks import stress_identity
 
     notes = []
     for path in paths:
@@ -169,7 +170,7 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
         try:
             data = json.loads(path.read_text())
             meta, summary = data["meta"], data["summary"]
-            hashes = meta.get("code_hashes") or {}
+            versions = meta.get("versions") or {}
             detectors = list(dict.fromkeys(s["detector"] for s in summary))
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             notes.append(f"stress test {path} not used: unreadable ({type(err).__name__}: {err})")
@@ -181,16 +182,32 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
             notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
                          f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
             continue
-        stale = [d for d in detectors if hashes.get(d) != stress_code_hash(d)]
+        changes = {d: identity_changes(versions.get(d), stress_identity(d)) for d in detectors}
+        stale = [d for d in detectors if changes[d]]
         if stale:
-            notes.append(f"stress test {path}: {', '.join(stale)} computed by other code (stale), not used; "
-                         "rerun python -m experiments.stress_test (the others' tasks come from its cache)")
+            notes.append(f"stress test {path}: " + "; ".join(f"{d} stale ({changes[d]})" for d in stale)
+                         + "; not used; rerun python -m experiments.stress_test (the others' tasks come from its "
+                         "cache)")
         if len(stale) == len(detectors):
             continue
         fresh = {**data, "summary": [s for s in summary if s["detector"] not in stale],
                  "rows": [r for r in data.get("rows", []) if r.get("detector") not in stale]}
         return (path, fresh), notes
     return None, notes
+
+
+def identity_changes(recorded, current, where: str = "") -> str:
+    """What differs between a recorded identity (nested dicts of versions) and the current one, e.g.
+    ``"detector.version 1 -> 2, packages.numpy '2.3.1' -> '2.4.6'"``; "" when they are equal."""
+    if recorded == current:
+        return ""
+    if recorded is None and not where:
+        return "no versions recorded"
+    if isinstance(recorded, dict) and isinstance(current, dict):
+        keys = sorted({*recorded, *current})
+        parts = [identity_changes(recorded.get(k), current.get(k), f"{where}{k}.") for k in keys]
+        return ", ".join(part for part in parts if part)
+    return f"{where.rstrip('.')} {recorded!r} -> {current!r}"
 
 
 def adaptive_stealth(paths, family_budget: dict[str, float]) -> tuple[dict, list[str]]:

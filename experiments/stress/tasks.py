@@ -17,23 +17,12 @@ Neither raises for a detector's or an attacker's fault: the result has ``status 
 from __future__ import annotations
 
 import functools
-import hashlib
 import time
 from dataclasses import asdict, dataclass
 
-from detectors.registry import BUILTIN
 from experiments.board import calibration as cal
-from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, Scenario, family_suite
-from experiments.board.work import (
-    ROOT,
-    detector_files,
-    detector_source_hash,
-    failure,
-    files_hash,
-    package_files,
-    probe,
-    run_task,
-)
+from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, FAMILY_VERSIONS, Scenario, family_suite
+from experiments.board.work import detector_identity, failure, numbers_identity, probe, run_task
 from experiments.stress.setting import CLOSING, Setting
 
 #: Bump when the layout of a cached result changes.
@@ -50,23 +39,19 @@ SUITE = ("scripted", "cma-es", "ppo", "recurrent-ppo", "ppo-whitebox")
 WHITE_BOX = {"ppo-whitebox": True, "white-box greedy": True}
 
 
-#: The source files that decide a task's numbers (the reports and the CLI do not).
-NUMBER_SOURCES = ("experiments/board/calibration.py", "experiments/board/suite.py", "experiments/board/work.py",
-                  "experiments/stress/setting.py", "experiments/stress/stealth.py", "experiments/stress/attackers.py",
-                  "experiments/stress/search.py", "experiments/stress/learned.py", "experiments/stress/tasks.py",
-                  "agents/policies.py")
+#: Version of the stress test's numbers: its attackers, episodes, scoring and training (``experiments/stress/``,
+#: ``agents/policies.py``); bump it when they change.
+STRESS_VERSION = 1
 
 
 @functools.cache
-def stress_code_hash(detector: str | None = None) -> str:
-    """SHA-256 over the simulation (``delay_env/``), the detectors and :data:`NUMBER_SOURCES`: with a
-    ``detector`` spec only the files of ``detectors/`` behind it (:func:`experiments.board.work.detector_files`)
-    and, for a trained model or a plugin, its own file (so an edit to one detector re-runs its tasks alone);
-    without, all of ``detectors/``."""
-    files = [*package_files("delay_env"), *detector_files(detector), *(ROOT / name for name in NUMBER_SOURCES)]
-    if detector is None or detector in BUILTIN:
-        return files_hash(files, detector)
-    return hashlib.sha256((files_hash(files) + detector_source_hash(detector)).encode()).hexdigest()
+def stress_identity(detector: str) -> dict:
+    """Everything besides a task's own fields that decides a detector's stress numbers, declared: the stress,
+    board, suite, families' and physics' versions, the installed numerical packages and the detector's
+    :func:`~experiments.board.work.detector_identity`. It keys every task and is recorded per detector in
+    ``stress_test.json`` (its ``meta.versions``), whose rows are fresh while it is unchanged."""
+    return {"stress": STRESS_VERSION, **numbers_identity(), "families": dict(FAMILY_VERSIONS),
+            "detector": detector_identity(detector)}
 
 
 @dataclass(frozen=True)
@@ -79,7 +64,7 @@ class CalibrationTask:
     runs: int
 
     def key(self) -> dict:
-        return {"format": RESULT_FORMAT, "code": stress_code_hash(self.detector), **asdict(self)}
+        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector), **asdict(self)}
 
     @property
     def cache_name(self) -> str:
@@ -144,7 +129,7 @@ class AttackTask:
     def key(self) -> dict:
         fields = asdict(self)
         fields["setting"] = asdict(self.setting)
-        return {"format": RESULT_FORMAT, "code": stress_code_hash(self.detector), **fields}
+        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector), **fields}
 
     @property
     def cache_name(self) -> str:
