@@ -16,7 +16,15 @@ from pathlib import Path
 
 from agents.config import ALGOS, TrainConfig, load_hyperparams, make_vector_env
 from delay_env import cruise_control
-from delay_env.arguments import command_parser, json_object, non_negative_int, positive_int, provenance, run_command
+from delay_env.arguments import (
+    command_parser,
+    json_object,
+    non_negative_int,
+    positive_int,
+    progress_on_terminal,
+    provenance,
+    run_command,
+)
 from detectors.registry import BUILTIN, load_detector
 
 ALGORITHM_KEYS = ("n_envs", "env_kwargs", "policy")
@@ -66,7 +74,7 @@ def train(config: TrainConfig, out: Path, *, progress_bar: bool = True, tensorbo
                            name_prefix="model"),
     ]
     start = time.perf_counter()
-    model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=progress_bar)
+    model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=progress_on_terminal(progress_bar))
     elapsed = time.perf_counter() - start
     path = out / "model.zip"
     model.save(path)

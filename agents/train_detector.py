@@ -7,7 +7,7 @@ the channel) under a mixture of the leaderboard's attack families (Table I step 
 intermittent, replay, beyond-N, the ramps the stress test's search finds strongest, a quarter of the runs
 without attack; 3 of the 20 simulation groups with the cruise controller engaged at 10, 30 or 60 s), from
 training seeds (:data:`TRAIN_SEED` on) that never meet the leaderboard's or the stress test's (checked by
-``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
+``experiments.seeds.check_disjoint`` in the tests and before the report ranks a model). The
 network (:mod:`detectors.neural`: a 16-step window of ``[e_t, y_t - ref, u_{t-1}]``) learns the per-step
 probability that the attack has started (binary cross-entropy on ``t >= onset``). The options below were
 measured and are off by default (``docs/learned_detectors.md``): ``--lag-differences D`` adds the features
@@ -52,6 +52,7 @@ from delay_env.arguments import (
     non_negative_int,
     positive_float,
     positive_int,
+    progress_disabled,
     provenance,
     run_command,
 )
@@ -298,7 +299,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
             def loss_fn(logit, label, weight=None, generator=generator):
                 return segment_loss(logit, label, generator, segment_steps, 8)
         curve = []
-        bar = tqdm(range(iterations), desc="training", unit="it", disable=not progress)
+        bar = tqdm(range(iterations), desc="training", unit="it", disable=progress_disabled(progress))
         for it in bar:
             rows = torch.randint(0, x.shape[0], (batch,), generator=generator)
             loss = loss_fn(network(x[rows]), label[rows], weight=weight[rows])
@@ -335,8 +336,8 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     return export(network, data.mean, data.std, config)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m agents.train_detector")
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m agents.train_detector")
     parser.add_argument("--out", type=Path, default=Path("results/neural_detector/model.npz"), help="model file")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (data and network)")
     parser.add_argument("--episodes", type=positive_int, default=8000, help="training runs")

@@ -38,7 +38,15 @@ import numpy as np
 
 from agents.train_detector import training_mixture, training_seeds
 from delay_env import cruise_control, simulate
-from delay_env.arguments import command_parser, non_negative_int, positive_float, positive_int, provenance, run_command
+from delay_env.arguments import (
+    command_parser,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    progress_disabled,
+    provenance,
+    run_command,
+)
 from delay_env.attacks import NoAttack, StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
 from detectors.learned_bank import CLOSED_WEIGHT, LearnedBankModel, closed_log_densities, observations, regressors
@@ -220,7 +228,7 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
                                           {"params": [heads_x, log_diag, lower], "lr": lr / 10}])
     opt = torch.optim.Adam(groups, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations)
-    bar = tqdm(range(iterations), desc="training", disable=not progress, mininterval=10)
+    bar = tqdm(range(iterations), desc="training", disable=progress_disabled(progress), mininterval=10)
     for _ in bar:
         idx = torch.multinomial(weight, batch, replacement=True, generator=gen)
         loss = -log_likelihood(X[idx], Obs[idx], H[idx]).mean()
@@ -263,8 +271,8 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
     return model
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m agents.train_learned_bank")
+def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m agents.train_learned_bank")
     parser.add_argument("--out", type=Path, required=True, help="model file (.npz)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (data and initialisation)")
     parser.add_argument("--runs", type=positive_int, default=4000, help="step-attack runs per delay")

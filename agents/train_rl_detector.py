@@ -5,7 +5,7 @@
 The hidden adversary draws from the training mixture of the neural detector (``agents.train_detector``:
 every attack family of the leaderboard and the stress test's strongest ramps, a quarter of the episodes
 clean), with episode seeds that never meet the leaderboard's or the stress test's (checked by
-``experiments.learned_detectors.check_disjoint`` in the tests and before the report ranks a model). The
+``experiments.seeds.check_disjoint`` in the tests and before the report ranks a model). The
 policy sees the last ``--history`` pairs ``(u_{t-1}, y_t - ref)`` (2 s by default); the cruise controller
 engages at a random step in a share of the episodes (:data:`CLOSING_RANGE`); reward ``-dt`` per undetected
 attacked step and ``-false_alarm_cost`` (10) for a false alarm. Writes ``model.zip`` and
@@ -20,7 +20,14 @@ import time
 from pathlib import Path
 
 from agents.train_detector import TRAIN_SEED, training_mixture
-from delay_env.arguments import command_parser, non_negative_int, positive_int, provenance, run_command
+from delay_env.arguments import (
+    command_parser,
+    non_negative_int,
+    positive_int,
+    progress_on_terminal,
+    provenance,
+    run_command,
+)
 from delay_env.plant import PAPER_SPEED
 from delay_env.validation import integer
 from detectors.sb3 import CONFIG_NAME
@@ -63,7 +70,7 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     try:
         model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **HYPERPARAMS)
         start = time.perf_counter()
-        model.learn(total_timesteps=timesteps, progress_bar=progress)
+        model.learn(total_timesteps=timesteps, progress_bar=progress_on_terminal(progress))
         seconds = time.perf_counter() - start
     finally:
         torch.set_num_threads(threads)
@@ -74,8 +81,8 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     return model, config
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m agents.train_rl_detector")
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m agents.train_rl_detector")
     parser.add_argument("--out", type=Path, default=Path("results/rl_detector"), help="output folder")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed (policy and episodes)")
     parser.add_argument("--timesteps", type=positive_int, default=2_000_000, help="environment steps")

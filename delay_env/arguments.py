@@ -100,6 +100,17 @@ def command_parser(doc: str | None, prog: str | None = None) -> argparse.Argumen
     return argparse.ArgumentParser(prog=prog, description=description, epilog=epilog, formatter_class=HelpFormatter)
 
 
+def progress_disabled(progress: bool) -> bool | None:
+    """tqdm's ``disable`` for a command's progress flag: True when it is off; else None, which shows the bar
+    on a terminal only (a piped log or CI gets no carriage-return lines)."""
+    return None if progress else True
+
+
+def progress_on_terminal(progress: bool) -> bool:
+    """Whether a progress bar that does not check for a terminal itself (stable-baselines3's) should run."""
+    return bool(progress) and sys.stderr.isatty()
+
+
 def provenance(module: str, argv: Sequence[str] | None) -> str:
     """``python -m module ARGS`` with the arguments actually given (``sys.argv`` when ``argv`` is None)."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -119,5 +130,6 @@ def run_command(main: Callable[[list[str] | None], object], argv: list[str] | No
     try:
         main(argv)
     except KeyboardInterrupt:
-        print(f"interrupted (Ctrl-C); {note}", file=sys.stderr)
+        start = "\n" if sys.stderr.isatty() else ""  # a progress bar may hold the terminal's line
+        print(f"{start}interrupted (Ctrl-C); {note}", file=sys.stderr)
         raise SystemExit(130) from None

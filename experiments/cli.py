@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import inspect
 
 from delay_env.arguments import command_parser, run_command
 
@@ -26,8 +25,16 @@ COMMANDS = {
     "fa-bound": ("experiments.fa_bound", "the IMM's per-step false-alarm bound given xi, against Monte Carlo"),
     "stress-test": ("experiments.stress_test", "adaptive attacks on every detector at the calibrated operating point"),
     "bench-training": ("experiments.bench_training", "PPO training throughput"),
+    "stress-retrain": ("experiments.stress.retrain", "retrain one learned attacker of the stress test"),
+    "learned-detectors": ("experiments.learned_detectors", "learned detectors against the baselines and the bound"),
+    "select-detector": ("experiments.select_detector", "score candidate learned detectors on selection seeds"),
+    "fit-neural-bank": ("experiments.fit_neural_bank", "fit neural-bank's offsets on clean training runs"),
+    "plants": ("experiments.plants", "the plant zoo's pages and figures"),
     "train": ("agents.train", "train a stable-baselines3 attacker"),
     "evaluate": ("agents.evaluate", "evaluate a trained attacker"),
+    "train-detector": ("agents.train_detector", "train the GRU delay detector"),
+    "train-learned-bank": ("agents.train_learned_bank", "train the learned likelihood-ratio bank"),
+    "train-rl-detector": ("agents.train_rl_detector", "train a PPO detector on DelayDetect-v0"),
 }
 
 PROG = "delay-attack"
@@ -40,10 +47,7 @@ def _main(argv: list[str] | None = None) -> None:
     parser.add_argument("args", nargs=argparse.REMAINDER, help="arguments of the subcommand")
     ns = parser.parse_args(argv)
     command = importlib.import_module(COMMANDS[ns.command][0]).main
-    if "prog" in inspect.signature(command).parameters:  # usage lines then say "delay-attack table1"
-        command(ns.args, prog=f"{PROG} {ns.command}")
-    else:
-        command(ns.args)
+    command(ns.args, prog=f"{PROG} {ns.command}")  # usage lines then say "delay-attack table1"
 
 
 def main(argv: list[str] | None = None) -> None:

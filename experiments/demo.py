@@ -29,6 +29,15 @@ HEADER = (f"{'scenario':<9} {'runs':>5} {'PFA (Def. 3)':>13} {'alarms/step':>13}
           f"{'':>9}")
 
 
+#: What the columns mean, printed under the table (tau: a run's first alarm, t*: its onset; Sec. II-B).
+LEGEND = """\
+columns: PFA = share of runs whose first alarm comes before the onset (a false alarm; Def. 3, with a 95 % interval in
+  the leaderboard); alarms/step = share of pre-onset steps with the alarm on; detected = share of attacked runs
+  whose first alarm is at or after the onset; ADD = mean of max(0, tau - t*) over the attacked runs, a false
+  alarm counting 0 (Def. 2); delay of true detections = mean of tau - t* over the detected runs; censored = the
+  number of attacked runs with no alarm at all (counted at the horizon in ADD)."""
+
+
 def summarise(name: str, alarm: np.ndarray, onset: np.ndarray, dt: float) -> str:
     """One table row of :func:`detectors.metrics.evaluate` on ``alarm`` (n_runs, n_steps) and the onsets
     (n_runs,; ``>= n_steps``: not attacked), steps of ``dt`` seconds; "n/a" where a metric is undefined."""
@@ -74,6 +83,11 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
         res = detector.run(traj.u, traj.y, x0=traj.x[:, 0])
         print(summarise(name, res.alarm, traj.onset, plant.dt))
         steps += traj.n_runs * traj.n_steps
+    print(LEGEND)
+    attacked = evaluate(res.alarm, traj.onset, plant.dt)
+    if attacked.pfa == 1.0:
+        print(f"Here every attacked run raised a false alarm before the onset at {args.onset_s:g} s, so none counts "
+              "as detected and ADD is 0 by Def. 2: the detector alarms, but not because of the attack.")
     print(f"{steps / (time.perf_counter() - start):,.0f} simulated+detected run-steps/s")
     print("Note: the per-episode false-alarm probability is far above the paper's Table I (about 0.005); "
           "see docs/design.md 'Reproduction caution'.")

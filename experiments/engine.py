@@ -14,6 +14,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from delay_env import DelaySchedule, LinearPlant, ProportionalController, simulate_stream
+from delay_env.arguments import progress_disabled
 from delay_env.plant import PAPER_SPEED, as_state
 from delay_env.validation import integer
 from detectors.base import Detector, shift_inputs
@@ -68,7 +69,7 @@ def monte_carlo(
     statistic = np.full((n_runs, n_steps), np.nan) if keep_statistic else None
     onset = np.empty(n_runs, dtype=np.int64)
     observed = np.empty(n_runs, dtype=np.int64)
-    for first in tqdm(range(0, n_runs, chunk_runs), desc=description, disable=not progress, unit="chunk",
+    for first in tqdm(range(0, n_runs, chunk_runs), desc=description, disable=progress_disabled(progress), unit="chunk",
                       leave=False):
         runs = slice(first, min(first + chunk_runs, n_runs))
         n = runs.stop - runs.start

@@ -45,7 +45,8 @@ from detectors.neural_bank import (
     offset_key,
     statistics_version,
 )
-from experiments.learned_detectors import HOLDOUT_MODEL, check_disjoint
+from experiments.learned_detectors import HOLDOUT_MODEL
+from experiments.seeds import check_disjoint
 from experiments.select_detector import simulate_scenario
 
 #: The training group whose seed simulates the clean runs (the GRU's data use groups 0 ... 20, the bank's 0 ... 81).
@@ -83,8 +84,8 @@ def save_offsets(table: dict, path: Path) -> Path:
     return write_atomic(path, buffer.getvalue())
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m experiments.fit_neural_bank")
+def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.fit_neural_bank")
     parser.add_argument("--neural-model", type=Path, action="append", default=None,
                         help=f"GRU model file (repeatable; default the shipped {SHIPPED_GRU.name} and "
                              f"{HOLDOUT_MODEL.name})")

@@ -30,12 +30,11 @@ from delay_env.results import strict_json, write_atomic
 from experiments.board.cache import ResultCache
 from experiments.board.scheduling import backend, execute, stop_interrupted
 from experiments.common import write_csv
-from experiments.fit_score import (
+from experiments.fit_score import LITERAL, TARGETS
+from experiments.reading_search import (
     CONTINUOUS,
     GRID,
-    LITERAL,
     SCORING_GRID,
-    TARGETS,
     Candidate,
     candidates,
     decode,
@@ -123,7 +122,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     args = parser.parse_args(argv)
     command = provenance("experiments.fit_readings", argv)
     cache = None if args.no_cache else ResultCache(args.out / "cache")
-    preload = ("experiments.fit_score", "experiments.table1", "experiments.p1_sweep", "experiments.attack_level")
+    preload = ("experiments.reading_search",)
     submit, _ = backend(None, args.workers, 3600.0, preload=preload)
     start = time.perf_counter()
     try:

@@ -136,8 +136,8 @@ def summary(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = command_parser(__doc__, prog="python -m experiments.leaderboard")
+def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Namespace:
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.leaderboard")
     parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario")
     parser.add_argument("--calibration-runs", type=positive_int, default=2000,
                         help="no-attack runs per family that set the calibrated thresholds (>= 299 to certify a "
@@ -201,8 +201,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
+    """Run the command with ``argv`` (default ``sys.argv[1:]``); ``prog`` names it in usage lines."""
+    args = parse_args(argv, prog)
     command = provenance("experiments.leaderboard", argv)
     cache = None if args.no_cache else ResultCache(args.out / "cache")
     submit, client = backend(args.scheduler, args.workers, args.task_timeout)

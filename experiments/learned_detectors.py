@@ -28,6 +28,8 @@ from detectors.mlp_bank import SHIPPED_MODEL as MLP_BANK_MODEL
 from detectors.neural import SHIPPED_MODEL, GRUModel
 from detectors.neural_bank import load_offsets, offset_key
 from detectors.sb3 import CONFIG_NAME, SHIPPED_POLICY
+from experiments.seeds import check_disjoint
+from experiments.select_detector import SELECTION_SEED, run_delays, simulate_scenario
 from experiments.stress.report import STRESS_RESULTS, Z95, usable_stress_results
 
 MODELS = SHIPPED_MODEL.parent
@@ -59,20 +61,6 @@ UNSEEN_BY_STEP_TRAINED = ("ramp", "random", "intermittent", "replay")
 BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
              "loop-cusum": "detectors.loop_bank:LoopCUSUMDetector"}
 GOAL_RATIO = 1.5  # the neural detector's target: ADD within 1.5x of the bound on table1
-
-
-def check_disjoint(seeds) -> None:
-    """Raise ValueError if a training seed is one of the leaderboard's scenario seeds or falls in a stress
-    test seed range: a learned detector must never see the episodes it is ranked on."""
-    from experiments.board.suite import default_suite
-    from experiments.stress.learned import BASELINE_SEED
-    from experiments.stress.tasks import EVAL_SEED, SEARCH_SEED, SELECTION_SEED
-
-    board = {s.seed for s in default_suite(learned_model=None)}
-    stress = [(first, first + 10_000_000) for first in (EVAL_SEED, SELECTION_SEED, SEARCH_SEED, BASELINE_SEED)]
-    for seed in seeds:
-        if seed in board or any(low <= seed < high for low, high in stress):
-            raise ValueError(f"training seed {seed} is used by the leaderboard or the stress test")
 
 
 def shipped_configs() -> dict[str, dict]:
@@ -201,7 +189,6 @@ def per_delay(data: dict, runs: int, detector: str = "neural",
     from detectors.metrics import mean_se
     from detectors.registry import load_detector
     from experiments.board.bound import BOUND_SEED_OFFSET, information_bound, loop_model
-    from experiments.select_detector import run_delays, simulate_scenario
 
     scenario = _table1()
     plant = scenario.loop().plant
@@ -248,7 +235,6 @@ def onset_response(data: dict, runs: int = RESPONSE_RUNS) -> dict:
     relative to the onset and the median steps to the board's calibrated table1 threshold."""
     from delay_env import StepDelay, simulate
     from detectors.registry import load_detector
-    from experiments.select_detector import SELECTION_SEED
 
     scenario = _table1()
     threshold = _table1_threshold(data, "neural")
@@ -416,8 +402,8 @@ def plot(table: dict, path: Path, command: str) -> Path | None:
     return save_figure(plt, fig, path)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m experiments.learned_detectors")
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.learned_detectors")
     parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario (the board's default)")
     parser.add_argument("--out", type=Path, default=Path("results/learned_detectors"), help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")

@@ -5,7 +5,7 @@
 Choosing among training recipes by their leaderboard numbers would tune the network to the board's own
 seeds. This command scores candidates on the board's realistic scenarios (the same schedules, horizons and
 loops) re-seeded from :data:`SELECTION_SEED` on, below every training seed and far from the board's and the
-stress test's (checked by ``experiments.learned_detectors.check_disjoint``): the threshold is set so that at
+stress test's (checked by ``experiments.seeds.check_disjoint``): the threshold is set so that at
 most ``--fa-budget`` of the clean calibration runs raise a false alarm (empirical, no confidence bound: a
 proxy of the board's calibration), then each attacked scenario's ADD (Def. 2: a false alarm counts 0, no
 alarm the horizon) with its standard error, its difference from the first model's on the same runs (paired
@@ -115,8 +115,8 @@ def score(model: str | Path, *, runs: int = 500, calibration_runs: int = 1000,
     return result, adds
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m experiments.select_detector")
+def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.select_detector")
     parser.add_argument("models", nargs="+", help="model files (.npz) or detector specs")
     parser.add_argument("--runs", type=positive_int, default=500, help="runs per attacked scenario")
     parser.add_argument("--calibration-runs", type=positive_int, default=1000, help="clean runs for the threshold")
@@ -124,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the scores to this JSON file")
     args = parser.parse_args(argv)
     from detectors.metrics import mean_se
-    from experiments.learned_detectors import check_disjoint
+    from experiments.seeds import check_disjoint
 
     check_disjoint([s.seed for s in selection_suite().values()])
     for model in args.models:

@@ -96,27 +96,27 @@ def test_attack_level_terms_small_at_the_paper_values():
 
 
 def test_search_candidates_cover_the_grid_and_run_cached(tmp_path, monkeypatch):
-    from experiments import fit_score
+    from experiments import reading_search
     from experiments.board.cache import ResultCache
     from experiments.board.scheduling import execute, in_process
 
-    assert len(fit_score.candidates(10, 0)) == math.prod(len(v) for v in fit_score.GRID.values())
+    assert len(reading_search.candidates(10, 0)) == math.prod(len(v) for v in reading_search.GRID.values())
     small = {"controller_measurement": ("undelayed", "delayed"), "filter_q": (1.0,)}
-    grid = fit_score.candidates(5, 0, small)
+    grid = reading_search.candidates(5, 0, small)
     assert [c.reading().controller_measurement for c in grid] == ["undelayed", "delayed"]
     cache = ResultCache(tmp_path)
-    first = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
+    first = execute(reading_search.run_candidate, grid, cache, in_process(), False, "search")
     assert all(r["status"] == "ok" and r["score"] > 0 and len(r["measured"]["table1"]) == 12
                and len(r["scores"]) == 4 and r["score"] == min(s["score"] for s in r["scores"])
                for r in first.values())
-    monkeypatch.setattr(fit_score, "run_candidate", lambda c: pytest.fail("recomputed a cached candidate"))
-    again = execute(fit_score.run_candidate, grid, cache, in_process(), False, "search")
+    monkeypatch.setattr(reading_search, "run_candidate", lambda c: pytest.fail("recomputed a cached candidate"))
+    again = execute(reading_search.run_candidate, grid, cache, in_process(), False, "search")
     assert again == first
 
 
 def test_optimiser_points_decode_encode_and_cma_finds_a_known_optimum():
     from experiments.fit_readings import optimise
-    from experiments.fit_score import CONTINUOUS, Candidate, decode, encode
+    from experiments.reading_search import CONTINUOUS, Candidate, decode, encode
 
     base = Candidate((("controller_measurement", "delayed"), ("filter_q", 10.0)), 5, 0)
     point = encode(base)
@@ -148,7 +148,7 @@ def test_optimiser_points_decode_encode_and_cma_finds_a_known_optimum():
 
 def test_optimiser_starts_from_a_named_reading_or_the_grid_best():
     from experiments.fit_readings import starting_point
-    from experiments.fit_score import Candidate
+    from experiments.reading_search import Candidate
     from experiments.readings import READINGS
 
     grid_best = Candidate((("controller_measurement", "delayed"),), 100, 0)
@@ -164,7 +164,7 @@ def test_optimiser_starts_from_a_named_reading_or_the_grid_best():
 
 def test_report_rows_of_failed_and_scored_candidates_have_the_same_columns():
     from experiments.fit_readings import _row
-    from experiments.fit_score import Candidate
+    from experiments.reading_search import Candidate
 
     scored = {"status": "ok", "error": None, "scores": [
         {"conventions": {"add_convention": "def2", "pfa_convention": "episode"}, "score": 1.0,

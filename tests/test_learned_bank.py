@@ -20,7 +20,7 @@ from detectors.learned_bank import (
     reference_statistic,
     regressors,
 )
-from experiments.learned_detectors import check_disjoint
+from experiments.seeds import check_disjoint
 
 CONFIG = {"window": 3, "taus": [5], "max_delay": 3, "ages": 4, "y_scale": 3.0, "u_scale": 2.0, "ref": 60.0}
 

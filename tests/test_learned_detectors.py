@@ -21,7 +21,8 @@ from detectors.neural import (
     stack_window,
 )
 from detectors.registry import load_detector
-from experiments.learned_detectors import check_disjoint, training_seeds_of_shipped_models
+from experiments.learned_detectors import training_seeds_of_shipped_models
+from experiments.seeds import check_disjoint
 
 torch = pytest.importorskip("torch")
 

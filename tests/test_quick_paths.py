@@ -61,9 +61,13 @@ def test_demo_table_matches_the_metrics_module(capsys):
     runs, delay, onset_s, horizon_s, seed = 20, 5, 5.0, 20.0, 1
     demo.main(["--runs", str(runs), "--delay", str(delay), "--onset-s", str(onset_s), "--horizon-s", str(horizon_s),
                "--seed", str(seed)])
-    lines = capsys.readouterr().out.splitlines()
+    out = capsys.readouterr().out
+    lines = out.splitlines()
     rows = {line.split()[0]: line.split()[1:] for line in lines if line.split()[:1] in (["clean"], ["attacked"])}
     assert set(rows) == {"clean", "attacked"}
+    assert demo.LEGEND in out  # the table says what its columns mean
+    everyone_false_alarmed = float(rows["attacked"][1]) == 1.0
+    assert ("none counts as detected and ADD is 0 by Def. 2" in out) == everyone_false_alarmed
     plant = cruise_control()
     n_steps, onset = round(horizon_s / plant.dt), round(onset_s / plant.dt)
     detector = load_detector("imm", plant=plant, **paper.IMM)

@@ -23,12 +23,19 @@ def test_readme_commands_are_make_targets():
 
 
 def test_readme_python_blocks_run():
+    """Each block runs on its own (a fresh namespace), as a reader copies one."""
     readme = (ROOT / "README.md").read_text()
-    namespace: dict = {}
+    ran = {}
     for block in re.findall(r"```python\n(.*?)```", readme, re.S):
+        if block.startswith("# my_detector.py"):  # a plug-in's file, run by the board test below
+            continue
         code = "\n".join(line for line in block.splitlines() if "mypackage" not in line)
+        namespace: dict = {}
         exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own examples
-    assert namespace["res"].statistic.shape == (100, 3500)
+        ran.update(namespace)
+    assert ran["res"].statistic.shape == (100, 3500)
+    assert ran["sb3_venv"].num_envs == 8 and ran["sb3_venv"].reset().shape == (8, 5)
+    assert ran["det"].threshold == 20.0
 
 
 @pytest.mark.slow

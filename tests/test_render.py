@@ -1,7 +1,11 @@
 """Rendering of the envs: rgb_array frames, human mode, RecordVideo, env checkers with a render mode."""
 
+import os
 import pickle
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +26,8 @@ from delay_env.envs import (
 )
 from delay_env.envs.rendering import FRAME_SIZE
 from delay_env.envs.sb3 import SB3VecEnv
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SHAPE = (FRAME_SIZE[1], FRAME_SIZE[0], 3)
 STAT_GREEN, DELAY_RED = 1, 0  # the dominant channel of matplotlib's C2 (statistic) and C3 (delay, alarms)
@@ -173,14 +179,46 @@ def test_vector_render_gives_a_frame_per_sub_env():
     assert sb3.render().shape == (2 * SHAPE[0], SHAPE[1], 3)
 
 
-def test_human_mode_without_a_display_fails_clearly(monkeypatch):
+def test_human_mode_without_a_display_warns_at_the_first_frame_and_draws_nothing(monkeypatch):
     import matplotlib.pyplot as plt
 
     monkeypatch.setattr(plt, "get_backend", lambda: "agg")
     for make in (lambda: gym.make("DelayAttack-v0", render_mode="human"), lambda: DelayDetectEnv(render_mode="human"),
                  lambda: DelayAttackVectorEnv(render_mode="human")):
-        with pytest.raises(RuntimeError, match="needs a display.*rgb_array"):
-            make()
+        env = make()  # construction needs no display (gymnasium's check_env builds every declared mode)
+        with pytest.warns(UserWarning, match="needs a display.*nothing is drawn.*rgb_array"):
+            env.reset(seed=0)
+            assert env.render() is None
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # one warning, not one per frame
+            env.step(np.ones(env.action_space.shape, dtype=np.int64) if env.action_space.shape else 1)
+            assert env.render() is None
+        assert plt.get_fignums() == []
+        env.close()
+
+
+def test_a_vector_env_of_one_sub_env_logs_and_draws_its_episode():
+    venv = DelayAttackVectorEnv(num_envs=1, horizon=50, render_mode="rgb_array")  # its log once had no room
+    venv.reset(seed=0)
+    for _ in range(3):
+        venv.step(np.array([2]))
+    assert venv.step_log.series(0)["delay"].tolist() == [2.0, 2.0, 2.0]
+    (frame,) = venv.render()  # one frame per sub-env
+    assert frame.shape == SHAPE
+    venv.close()
+
+
+def test_check_env_with_default_arguments_passes_without_a_display():
+    """gymnasium's check_env builds the env once per declared render mode, "human" included, and renders it."""
+    script = ("import gymnasium as gym, delay_env\n"
+              "from gymnasium.utils.env_checker import check_env\n"
+              "for env_id in ('DelayAttack-v0', 'DelayDetect-v0'):\n"
+              "    check_env(gym.make(env_id))\n"
+              "print('ok')\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MPLBACKEND")}
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
 
 
 def test_human_mode_updates_the_window_after_every_reset_and_step(fake_display):

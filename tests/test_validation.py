@@ -8,6 +8,7 @@ import functools
 import importlib
 import inspect
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -111,6 +112,32 @@ def test_the_console_script_names_the_subcommand_in_its_errors(capsys):
     assert "delay-attack: error: argument command: invalid choice: 'nope'" in err
 
 
+def test_every_command_is_a_subcommand_whose_help_names_it(capsys):
+    """Every module of experiments/ and agents/ with a ``main`` is a ``delay-attack`` subcommand, and its
+    ``--help`` says the name it was called by."""
+    from experiments import cli
+
+    modules = {".".join(path.relative_to(ROOT).with_suffix("").parts)
+               for package in ("experiments", "agents") for path in (ROOT / package).rglob("*.py")
+               if re.search(r"^def main\(", path.read_text(), re.M)} - {"experiments.cli"}
+    by_module = {module: name for name, (module, _) in cli.COMMANDS.items()}
+    assert modules == set(by_module), modules ^ set(by_module)
+    for name in sorted(by_module.values()):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main([name, "--help"])
+        assert exit_info.value.code == 0, name
+        assert capsys.readouterr().out.startswith(f"usage: delay-attack {name} "), name
+
+
+def test_progress_bars_stay_off_a_piped_log(tmp_path):
+    """Without --no-progress, a command whose output goes to a pipe (CI, a log file) writes no bar lines."""
+    done = subprocess.run([sys.executable, "-m", "experiments.leaderboard", "--runs", "20", "--calibration-runs", "20",
+                           "--family", "paper", "--scenario", "table1", "--detector", "cusum", "--workers", "1",
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "\r" not in done.stderr and "task/s" not in done.stderr, done.stderr[-2000:]
+
+
 def parser_of(module: str, monkeypatch) -> argparse.ArgumentParser:
     """The parser a command's ``main`` builds (captured at ``parse_args``, before any work)."""
     captured = []
@@ -161,22 +188,45 @@ def test_run_command_turns_ctrl_c_into_exit_130(capsys):
 
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT delivery")
 def test_ctrl_c_in_a_running_command_exits_130_without_traceback(tmp_path):
-    # the console script's entry point, mid-way through a Monte Carlo run (its progress bar has started)
+    # the console script's entry point, mid-way through a Monte Carlo run (its progress bar has started; the
+    # bar is drawn on a terminal only, so stderr is a pseudo-terminal here)
+    import fcntl
+    import struct
+    import termios
+
+    master, terminal = os.openpty()
+    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a window tqdm can draw in
     process = subprocess.Popen(
         [sys.executable, "-m", "experiments.cli", "table1", "--runs", "20000", "--out", str(tmp_path)],
-        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+        cwd=ROOT, stderr=terminal, stdout=subprocess.DEVNULL,
         preexec_fn=functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL))  # even if run from `cmd &`
+    os.close(terminal)
+    seen = b""
     try:
-        while process.stderr.read(1) not in ("%", ""):  # tqdm's bar ("  0%|"): main is running
-            pass
+        while b"%" not in seen:  # tqdm's bar ("  0%|"): main is running
+            chunk = _read_terminal(master)
+            assert chunk, f"the command ended before its progress bar: {seen!r}"
+            seen += chunk
         process.send_signal(signal.SIGINT)
-        _, err = process.communicate(timeout=30)
+        process.wait(timeout=30)
+        while chunk := _read_terminal(master):
+            seen += chunk
     finally:
         process.kill()
+        os.close(master)
+    err = seen.decode(errors="replace").replace("\r\n", "\n")
     assert process.returncode == 130, err
     assert "Traceback" not in err
-    assert err.rstrip().splitlines()[-1].startswith("interrupted (Ctrl-C); ")
+    assert err.rstrip().splitlines()[-1].startswith("interrupted (Ctrl-C); "), repr(err[-500:])
     assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def _read_terminal(fd: int) -> bytes:
+    """What a pseudo-terminal's program wrote since the last read (b"" once it has exited)."""
+    try:
+        return os.read(fd, 4096)
+    except OSError:  # EIO: the other end is closed
+        return b""
 
 
 def test_provenance_line_holds_the_full_command(capsys, monkeypatch):

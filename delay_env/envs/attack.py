@@ -237,8 +237,9 @@ DOC_RENDER = """
     runs (``DetectorWrapper``, ``DetectorObservation``, a vector env's detector), its statistic, threshold
     and alarms -- drawn off screen with matplotlib (Agg), e.g. for :class:`gymnasium.wrappers.RecordVideo`
     (``pip install 'delay-attack-testbed[video]'``). ``"human"``: the same in a matplotlib window, updated
-    after every reset and step at ``metadata["render_fps"]`` (needs a display; without one the
-    constructor raises). ``render_mode=None`` (default) keeps no history: as fast as without rendering.
+    after every reset and step at ``metadata["render_fps"]`` (needs a display; without one, as on a server or
+    in CI, the first frame warns once and nothing is drawn, so gymnasium's ``check_env`` passes headless).
+    ``render_mode=None`` (default) keeps no history: as fast as without rendering.
 """
 
 
@@ -413,7 +414,7 @@ class LogicVectorEnv(VectorEnv):
         self._rngs: list[np.random.Generator] = []
         self._done = np.zeros(self.num_envs, dtype=bool)
         fields = self.LOG_FIELDS + (() if tracker is None else ("statistic", "alarm"))
-        self.step_log = None if render_mode is None else StepLog(fields, n_runs=self.num_envs)
+        self.step_log = None if render_mode is None else StepLog(fields, n_runs=self.num_envs, vector=True)
         self._plot = None if render_mode is None else EpisodePlot(
             render_mode, self.TITLE, logic.plant.dt, logic.horizon, fps=self.metadata["render_fps"])
         self._detector_name = detector_name

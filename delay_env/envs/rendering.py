@@ -11,6 +11,7 @@ Needs matplotlib (the ``plot`` or ``video`` extra); :class:`gymnasium.wrappers.R
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,14 +24,12 @@ _DPI = 80
 
 
 def check_render_mode(render_mode) -> str | None:
-    """``render_mode`` if it is None or one of :data:`RENDER_MODES`; for "human", check that a window can
-    open (fails now with a clear error rather than at the first frame). "rgb_array" needs matplotlib only
-    at the first frame (SB3's ``make_vec_env`` asks every env for "rgb_array", and may never render)."""
+    """``render_mode`` if it is None or one of :data:`RENDER_MODES`. Neither mode needs matplotlib or a display
+    before the first frame (SB3's ``make_vec_env`` asks every env for "rgb_array" and may never render;
+    gymnasium's ``check_env`` builds every declared mode); "human" without a display draws nothing, with one
+    warning at its first frame (:meth:`EpisodePlot.draw`), as a headless server or CI has no window."""
     if render_mode is not None and render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
-    if render_mode == "human":
-        _matplotlib()
-        _check_display()
     return render_mode
 
 
@@ -43,32 +42,40 @@ def _matplotlib():
     return matplotlib
 
 
-def _check_display() -> None:
+#: matplotlib's non-interactive backends: "human" has no window to draw in with one of them.
+HEADLESS_BACKENDS = ("agg", "cairo", "pdf", "pgf", "ps", "svg", "template")
+
+
+def has_display() -> bool:
+    """Whether matplotlib chose an interactive backend (a window can open), warning once when not."""
     import matplotlib.pyplot as plt
 
     backend = str(plt.get_backend()).lower()  # resolves matplotlib's automatic choice
-    if backend in ("agg", "cairo", "pdf", "pgf", "ps", "svg", "template"):
-        raise RuntimeError(f"render_mode='human' needs a display and an interactive matplotlib backend, but "
-                           f"matplotlib chose the non-interactive {backend!r} (no DISPLAY, or MPLBACKEND set?); "
-                           "use render_mode='rgb_array' (e.g. with gymnasium.wrappers.RecordVideo) instead")
+    if backend not in HEADLESS_BACKENDS:
+        return True
+    warnings.warn(f"render_mode='human' needs a display and an interactive matplotlib backend, but matplotlib "
+                  f"chose the non-interactive {backend!r} (no DISPLAY, or MPLBACKEND set?): nothing is drawn; use "
+                  "render_mode='rgb_array' (e.g. with gymnasium.wrappers.RecordVideo) instead", stacklevel=4)
+    return False
 
 
 class StepLog:
     """Rows of named floats per step for ``n_runs`` runs; restartable per run, growing as needed.
 
-    Rows of a single run are Python tuples appended to a list (the cheapest per-step record); several runs
-    write one column of an array per step.
+    Rows of a single env are Python tuples appended to a list (:meth:`append`, the cheapest per-step record);
+    a vector env's runs (``vector=True``, any number of them) write one column of an array per step
+    (:meth:`append_runs`).
     """
 
-    def __init__(self, fields: Sequence[str], n_runs: int = 1, capacity: int = 256) -> None:
-        self.fields, self.n_runs = tuple(fields), n_runs
+    def __init__(self, fields: Sequence[str], n_runs: int = 1, capacity: int = 256, *, vector: bool = False) -> None:
+        self.fields, self.n_runs, self.vector = tuple(fields), n_runs, vector
         self._col = {name: i for i, name in enumerate(self.fields)}
         self.rows: list[tuple] = []
-        self.data = np.full((len(self.fields), n_runs, capacity if n_runs > 1 else 0), np.nan)
+        self.data = np.full((len(self.fields), n_runs, capacity if vector else 0), np.nan)
         self.length = np.zeros(n_runs, dtype=np.int64)
 
     def reset_runs(self, runs: np.ndarray | None = None) -> None:
-        if self.n_runs == 1:
+        if not self.vector:
             self.rows.clear()
         self.length[slice(None) if runs is None else runs] = 0
 
@@ -91,7 +98,7 @@ class StepLog:
 
     def series(self, run: int = 0) -> dict[str, np.ndarray]:
         """The episode so far of ``run``: one array per field."""
-        if self.n_runs == 1:
+        if not self.vector:
             table = np.array(self.rows, dtype=float).reshape(-1, len(self.fields))
             return {name: table[:, i] for i, name in enumerate(self.fields)}
         n = int(self.length[run])
@@ -122,9 +129,11 @@ class EpisodePlot:
     def __init__(self, render_mode: str, title: str, dt: float, horizon: int, fps: float = 10.0) -> None:
         self.render_mode, self.title, self.dt, self.horizon, self.fps = render_mode, title, dt, horizon, fps
         self._fig = None
+        self.headless: bool | None = None  # human mode: whether no window can open (known at the first frame)
 
     def __getstate__(self) -> dict:
-        return {key: value for key, value in self.__dict__.items() if not key.startswith("_")} | {"_fig": None}
+        return ({key: value for key, value in self.__dict__.items() if not key.startswith("_")}
+                | {"_fig": None, "headless": None})  # the display is the unpickling machine's
 
     def _make(self, agent: bool) -> None:
         width, height = FRAME_SIZE[0] / _DPI, FRAME_SIZE[1] / _DPI
@@ -197,6 +206,11 @@ class EpisodePlot:
         (-1: none yet); ``threshold`` the detector's; ``detector`` its name for the title; ``scale_with``
         other episodes the axes' limits also cover (a vector env's sub-envs share one scale).
         """
+        if self.render_mode == "human" and self.headless is None:
+            _matplotlib()
+            self.headless = not has_display()
+        if self.headless:
+            return None
         if self._fig is None:
             self._make(agent="agent_alarm" in steps)
         group = [steps, *scale_with]

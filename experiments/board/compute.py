@@ -31,10 +31,10 @@ from experiments.board.scheduling import FailFast, Submit, execute
 from experiments.board.suite import Scenario, calibration_scenario
 from experiments.board.work import Task, probe_on, run_task
 
-Detector = tuple[str, str]  # (spec, canonical JSON kwargs)
+DetectorSpec = tuple[str, str]  # (spec, canonical JSON kwargs)
 
 
-def chunks(detector: Detector, source: str, scenario: Scenario, n_runs: int, chunk_runs: int,
+def chunks(detector: DetectorSpec, source: str, scenario: Scenario, n_runs: int, chunk_runs: int,
            thresholds) -> list[Task]:
     return [Task(*detector, scenario, first, min(chunk_runs, n_runs - first), tuple(thresholds), source)
             for first in range(0, n_runs, chunk_runs)]
@@ -45,7 +45,7 @@ def _threshold(level: float, low: bool) -> float:
     return -level if low else level
 
 
-def leaderboard(detectors: list[Detector], suite: list[Scenario], *, runs: int, chunk_runs: int,
+def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: int, chunk_runs: int,
                 fa_budget: float, submit: Submit, cache: ResultCache | None, calibration_runs: int | None = None,
                 progress: bool = True) -> tuple[list[dict], dict]:
     """The board's rows and its ADD-vs-ARL curves (``{"family/scenario": {detector: [points]}}``, the family

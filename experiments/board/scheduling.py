@@ -16,6 +16,7 @@ from typing import Any, NoReturn
 
 from tqdm.auto import tqdm
 
+from delay_env.arguments import progress_disabled
 from experiments.board.cache import ResultCache
 from experiments.board.pool import IsolatedPool, TaskFailure
 from experiments.board.work import failure
@@ -181,7 +182,8 @@ def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress:
             todo.append(arg)
         else:
             results[arg] = hit
-    with tqdm(total=len(args), initial=len(results), desc=description, unit="task", disable=not progress) as bar:
+    with tqdm(total=len(args), initial=len(results), desc=description, unit="task",
+              disable=progress_disabled(progress)) as bar:
         for arg, result in submit(fn, todo, fail_fast.skip):
             if isinstance(result, TaskFailure):
                 fail_fast.record(arg, str(result))

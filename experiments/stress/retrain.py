@@ -48,8 +48,8 @@ def retrain(report: dict, row: dict) -> list[dict]:
     return curve
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = command_parser(__doc__, prog="python -m experiments.stress.retrain")
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
+    parser = command_parser(__doc__, prog=prog or "python -m experiments.stress.retrain")
     parser.add_argument("detector", help="the row's detector (as in the JSON)")
     parser.add_argument("objective", choices=OBJECTIVES)
     parser.add_argument("attacker", choices=LEARNED)
