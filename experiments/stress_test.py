@@ -2,7 +2,7 @@
 suite (scripted schedules, a white-box greedy attacker, CMA-ES search, PPO, recurrent PPO and white-box
 PPO, several seeds each), scored by stealth with common random numbers.
 
-    python -m experiments.stress_test [--detectors imm chi2 cusum mht shiryaev glr] [--family realistic]
+    python -m experiments.stress_test [--detector imm --detector cusum ...] [--family realistic]
                                       [--objectives delay damage] [--seeds 3] [--episodes 500]
                                       [--workers 2] [--scheduler tcp://HOST:PORT] [--quick] [--out results/stress_test]
 
@@ -30,6 +30,7 @@ the leaderboard merges the summary into its "adaptive stealth" column when it fi
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -67,9 +68,12 @@ PRELOAD = ("experiments.stress.tasks", "experiments.stress.learned", "stable_bas
 
 def parse_args(argv, prog: str | None = None):
     parser = command_parser(__doc__, prog=prog or "python -m experiments.stress_test")
+    parser.add_argument("--detector", action="append", default=None, metavar="DETECTOR",
+                        help=f"detector spec, repeatable as on the leaderboard: a registry name ({', '.join(BUILTIN)}) "
+                             f"or package.module:Class (default: {' '.join(DETECTORS)}; with --quick: "
+                             f"{' '.join(QUICK_DETECTORS)})")
     parser.add_argument("--detectors", nargs="+", default=None, metavar="DETECTOR",
-                        help=f"registry names ({', '.join(BUILTIN)}) or package.module:Class (default: "
-                             f"{' '.join(DETECTORS)}; with --quick: {' '.join(QUICK_DETECTORS)})")
+                        help="deprecated spelling of repeated --detector (still accepted)")
     parser.add_argument("--family", choices=FAMILIES, default="realistic", help="scenario family")
     parser.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=list(OBJECTIVES),
                         help="what the attacker maximises (see above)")
@@ -110,10 +114,13 @@ def parse_args(argv, prog: str | None = None):
     for key, value in budget.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
-    args.detectors = args.detectors or list(QUICK_DETECTORS if args.quick else DETECTORS)
+    if args.detectors is not None:
+        print("warning: --detectors A B is deprecated; use --detector A --detector B", file=sys.stderr)
+    given = [*(args.detector or []), *(args.detectors or [])]
+    args.detectors = list(dict.fromkeys(given)) or list(QUICK_DETECTORS if args.quick else DETECTORS)
     for spec in args.detectors:  # a typo is a usage error now, not after the first task
         if (problem := detector_problem(spec)) is not None:
-            parser.error(f"argument --detectors: {problem[1]}")
+            parser.error(f"argument --detector: {problem[1]}")
     if args.within_delay >= args.max_attack_delay:
         parser.error(f"argument --within-delay: must be below --max-attack-delay ({args.max_attack_delay}), got "
                      f"{args.within_delay}")

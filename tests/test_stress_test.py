@@ -266,3 +266,13 @@ def test_retrain_names_a_missing_row_or_report(capsys):
         with pytest.raises(SystemExit):
             main(argv)
         assert "argument --json" in capsys.readouterr().err
+
+
+def test_detector_is_repeated_as_on_the_board_and_the_old_spelling_still_works(capsys):
+    from experiments.stress_test import parse_args
+
+    new = parse_args(["--detector", "imm", "--detector", "cusum"])
+    assert capsys.readouterr().err == ""
+    old = parse_args(["--detectors", "imm", "cusum"])
+    assert new.detectors == old.detectors == ["imm", "cusum"]
+    assert "--detectors A B is deprecated; use --detector A --detector B" in capsys.readouterr().err
