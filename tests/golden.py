@@ -5,8 +5,8 @@ recorded in ``tests/golden_digests.json`` with the declared versions they were c
 means numbers changed without a version bump (the failure names the version to bump); after a bump, record
 the new digests with
 
-    python tests/golden.py            # records new and re-versioned cases only
-    python tests/golden.py --check    # prints what differs, writes nothing
+    python -m tests.golden            # records new and re-versioned cases only
+    python -m tests.golden --check    # prints what differs, writes nothing
 
 A recorded case whose versions are unchanged is never overwritten: that is the check this file exists for.
 Numbers enter the digest rounded to :data:`SIGNIFICANT` significant digits, so that a rounding-level change
@@ -18,25 +18,19 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `python tests/golden.py` from anywhere
-    sys.path.insert(0, str(ROOT))
-
-import gymnasium as gym  # noqa: E402
-
-import delay_env  # noqa: E402, F401  (registers the environments)
-from delay_env import PLANTS, LinearPlant, StepDelay, cruise_control, simulate  # noqa: E402
-from delay_env.core import PHYSICS_VERSION  # noqa: E402
-from delay_env.plant import FAMILIES  # noqa: E402
-from delay_env.versions import package_versions  # noqa: E402
-from detectors.registry import BUILTIN, load_detector  # noqa: E402
-from experiments.board.suite import FAMILY_VERSIONS, SUITE_VERSION, family_suite  # noqa: E402
+import delay_env  # noqa: F401  (registers the environments)
+from delay_env import PLANTS, LinearPlant, StepDelay, cruise_control, simulate
+from delay_env.core import PHYSICS_VERSION
+from delay_env.plant import FAMILIES
+from delay_env.versions import package_versions
+from detectors.registry import BUILTIN, load_detector
+from experiments.board.suite import FAMILY_VERSIONS, SUITE_VERSION, family_suite
 
 GOLDEN_FILE = Path(__file__).with_name("golden_digests.json")
 #: Significant digits of a float in a digest.
@@ -217,7 +211,7 @@ def load() -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], prog="python tests/golden.py")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], prog="python -m tests.golden")
     parser.add_argument("--check", action="store_true", help="print what differs, write nothing")
     parser.add_argument("names", nargs="*", help="cases (default: all)")
     args = parser.parse_args(argv)

@@ -18,16 +18,16 @@ RECORDED = golden.load()
 @pytest.mark.parametrize("name", list(CASES))
 def test_numbers_match_the_digest_recorded_under_the_same_versions(name):
     case, recorded = CASES[name], RECORDED["cases"].get(name)
-    assert recorded is not None, f"no golden digest for {name}: record it with `python tests/golden.py {name}`"
+    assert recorded is not None, f"no golden digest for {name}: record it with `python -m tests.golden {name}`"
     now = case.record()
     assert now["versions"] == recorded["versions"], (
         f"{name}: versions {recorded['versions']} -> {now['versions']}; record the new digest with "
-        f"`python tests/golden.py {name}`")
+        f"`python -m tests.golden {name}`")
     packages = "" if RECORDED["packages"] == package_versions() else (
         f" (recorded with {RECORDED['packages']}, installed {package_versions()}: if only the packages differ, "
         "that is where the numbers moved)")
     assert now["digest"] == recorded["digest"], (
-        f"{name}: numbers changed without a version bump: bump {case.bump}, then `python tests/golden.py "
+        f"{name}: numbers changed without a version bump: bump {case.bump}, then `python -m tests.golden "
         f"{name}`{packages}")
 
 
