@@ -288,3 +288,17 @@ def test_pickled_and_collected_frames():
     frames = collected.render()
     assert isinstance(frames, list) and len(frames) == 2 and frames[1].shape == SHAPE
     np.testing.assert_array_equal(frames[1], frame)
+
+
+def test_the_statistic_panel_names_only_the_lines_it_draws():
+    def legend_entries(env):
+        env.reset(seed=0)
+        env.step(0)
+        env.render()
+        legend = env.unwrapped._plot._axes[2].get_legend()
+        return [] if legend is None else [t.get_text() for t in legend.get_texts()]
+
+    assert legend_entries(DelayDetectEnv(render_mode="rgb_array")) == ["agent alarm"]  # no detector runs
+    assert legend_entries(DetectorObservation(DelayDetectEnv(render_mode="rgb_array"), "imm")) == [
+        "statistic", "threshold", "detector alarm", "agent alarm"]
+    assert legend_entries(DelayAttackEnv(render_mode="rgb_array")) == []  # bare: "no detector" says it

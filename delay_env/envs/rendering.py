@@ -135,7 +135,7 @@ class EpisodePlot:
         return ({key: value for key, value in self.__dict__.items() if not key.startswith("_")}
                 | {"_fig": None, "headless": None})  # the display is the unpickling machine's
 
-    def _make(self, agent: bool) -> None:
+    def _make(self, agent: bool, detector: bool) -> None:
         width, height = FRAME_SIZE[0] / _DPI, FRAME_SIZE[1] / _DPI
         if self.render_mode == "human":
             import matplotlib.pyplot as plt
@@ -164,8 +164,10 @@ class EpisodePlot:
                                  **moving)
         ax_s.set_ylabel("statistic")
         ax_s.set_xlabel("time, s")
-        handles = [self._stat, self._threshold, self._alarms] + ([self._agent] if agent else [])
-        ax_s.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
+        # the legend names only what this episode draws: a detector's lines, the agent's alarms
+        handles = ([self._stat, self._threshold, self._alarms] if detector else []) + ([self._agent] if agent else [])
+        if handles:
+            ax_s.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
         self._no_detector = ax_s.text(0.5, 0.5, "no detector", transform=ax_s.transAxes, ha="center",
                                       va="center", color="0.5")
         self._onsets = [ax.axvline(np.nan, color="C3", ls=":", lw=1.0, **moving) for ax in (ax_y, ax_d, ax_s)]
@@ -212,7 +214,7 @@ class EpisodePlot:
         if self.headless:
             return None
         if self._fig is None:
-            self._make(agent="agent_alarm" in steps)
+            self._make(agent="agent_alarm" in steps, detector=steps.get("statistic") is not None)
         group = [steps, *scale_with]
         last = max(int(s["t"][-1]) if s["t"].size else 0 for s in group)
         span = min(64 * 2 ** max(0, int(np.ceil(np.log2((last + 1) / 64)))), self.horizon)
