@@ -24,7 +24,8 @@ import json
 import detectors
 from detectors.registry import BUILTIN
 from experiments.board.suite import family_suite
-from experiments.board.work import Task, detector_identity, digest
+from experiments.board.cache import digest
+from experiments.board.work import Task, detector_identity
 from experiments.stress.report import STRESS_RESULTS, usable_stress_results
 from experiments.stress.tasks import stress_identity
 specs = [*BUILTIN, {PLUGIN!r}]

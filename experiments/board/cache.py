@@ -27,8 +27,13 @@ def canonical(value) -> str:
     return json.dumps(value, sort_keys=True, allow_nan=False, separators=(",", ":"))
 
 
+def digest(value) -> str:
+    """SHA-256 of :func:`canonical` of ``value``."""
+    return hashlib.sha256(canonical(value).encode()).hexdigest()
+
+
 def checksum(key: dict, result: dict) -> str:
-    return hashlib.sha256(canonical([key, result]).encode()).hexdigest()
+    return digest([key, result])
 
 
 class ResultCache:
@@ -39,9 +44,8 @@ class ResultCache:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, task) -> Path:
-        digest = hashlib.sha256(canonical(task.key()).encode()).hexdigest()[:32]
         name = getattr(task, "cache_name", None) or task.scenario.name
-        return self.root / f"{name}-{digest}.json"
+        return self.root / f"{name}-{digest(task.key())[:32]}.json"
 
     def get(self, task) -> dict | None:
         path = self.path(task)

@@ -105,8 +105,7 @@ class IsolatedPool:
         def next_task():
             while todo:
                 task = todo.pop()
-                cause = skip(task) if skip is not None else None
-                if cause is None:
+                if skip is None or (cause := skip(task)) is None:
                     return task
                 skipped.append((task, TaskFailure(cause)))
             return None

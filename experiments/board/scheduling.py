@@ -30,6 +30,11 @@ Skip = Callable[[Any], "str | None"]
 Submit = Callable[..., Iterator[tuple]]
 
 
+def run_every_task(arg) -> None:
+    """The ``skip`` of a backend given none: no task is skipped."""
+    return None
+
+
 def task_group(arg) -> str | None:
     """The detector a task belongs to (its ``detector`` and ``detector_kwargs``; a probe's ``(detector,
     plant)`` item), whose other tasks :class:`FailFast` fails after its first timeout or worker death."""
@@ -63,9 +68,9 @@ class FailFast:
 
 def in_process() -> Submit:
     """Run every task in this process, one after the other (tests, debugging: no isolation)."""
-    def submit(fn, args, skip: Skip | None = None):
+    def submit(fn, args, skip: Skip = run_every_task):
         for arg in args:
-            cause = skip(arg) if skip is not None else None
+            cause = skip(arg)
             yield arg, (TaskFailure(cause) if cause is not None else fn(arg))
     return submit
 
@@ -83,10 +88,10 @@ def dask_cluster(client, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Subm
     a task processing longer than ``timeout`` is cancelled and its worker restarted."""
     from distributed import wait as dask_wait
 
-    def submit(fn, args, skip: Skip | None = None):
+    def submit(fn, args, skip: Skip = run_every_task):
         futures = {}
         for arg in args:
-            cause = skip(arg) if skip is not None else None
+            cause = skip(arg)
             if cause is None:
                 futures[client.submit(fn, arg, pure=False)] = arg
             else:
@@ -95,7 +100,7 @@ def dask_cluster(client, timeout: float | None = DEFAULT_TASK_TIMEOUT_S) -> Subm
         pending = set(futures)
         last_progress = time.monotonic()
         while pending:
-            skipped = {f: cause for f in pending if skip is not None and (cause := skip(futures[f])) is not None}
+            skipped = {f: cause for f in pending if (cause := skip(futures[f])) is not None}
             if skipped:  # a running task cannot be cancelled: its worker is restarted
                 keys = {f.key for f in skipped}
                 busy = [worker for worker, running in client.processing().items() if keys & set(running)]

@@ -11,7 +11,6 @@ protocol (:mod:`detectors.protocol`) yields ``status = "failed"`` with the error
 from __future__ import annotations
 
 import functools
-import hashlib
 import importlib.util
 import json
 import time
@@ -26,16 +25,11 @@ from delay_env.versions import file_digest, package_versions
 from detectors.protocol import check_statistics
 from detectors.registry import BUILTIN, MODEL_CLASSES, load_detector, model_file
 from detectors.sb3 import CONFIG_NAME
-from experiments.board.cache import canonical
+from experiments.board.cache import digest
 from experiments.board.suite import SUITE_VERSION, Scenario
 
 #: Version of a cached chunk's numbers and layout (:func:`reduce`); bump it when either changes.
 BOARD_VERSION = 4
-
-
-def digest(value) -> str:
-    """SHA-256 of :func:`canonical` of ``value``."""
-    return hashlib.sha256(canonical(value).encode()).hexdigest()
 
 
 def class_identity(cls: type) -> dict:
