@@ -35,11 +35,33 @@ from delay_env import core_numba_nd
 from delay_env.channel import DelayChannel
 from delay_env.core_numba import step_runs
 from delay_env.plant import HumanDriver, LinearPlant, ProportionalController
+from delay_env.run_loops import RunLoops
 
 NOISE_BLOCK = 1024
 #: Version of the physics' numbers: the simulator, both loop families, every plant of the zoo and the
 #: environments (:mod:`delay_env.versions`; bump it when any of their numbers changes).
 PHYSICS_VERSION = 1
+#: Version of the numbers of plants with n_x, n_y or n_u > 1, on top of ``PHYSICS_VERSION`` (2: every matrix
+#: product summed in one fixed order, as the compiled kernel does, instead of by BLAS, whose order depends on
+#: the CPU).
+VECTOR_PHYSICS_VERSION = 2
+
+
+def physics_versions(plant: LinearPlant) -> dict[str, int]:
+    """The declared versions of the simulator's numbers on ``plant``: ``PHYSICS_VERSION``, and
+    ``VECTOR_PHYSICS_VERSION`` unless n_x = n_y = n_u = 1."""
+    scalar = plant.n_x == plant.n_y == plant.n_u == 1
+    versions = {"physics": PHYSICS_VERSION}
+    return versions if scalar else {**versions, "vector_physics": VECTOR_PHYSICS_VERSION}
+
+
+def ordered_product(matrices: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``out[r, i] = sum_j matrices[..., i, j] vectors[r, j]``, summed in the order j = 0, 1, ... from 0.0 (the
+    compiled kernels' order, the same on every CPU); ``matrices`` (m, k) shared or (n, m, k) one per row."""
+    out = np.zeros((vectors.shape[0], matrices.shape[-2]))
+    for j in range(vectors.shape[1]):
+        out += matrices[..., j] * vectors[:, j, None]
+    return out
 
 
 class LoopCore:
@@ -52,9 +74,10 @@ class LoopCore:
     unless :meth:`reset_runs` gave another); ``perceived`` (n_runs, n_y) the human driver's perception
     ``z_t`` (zeros for the paper's controller). With a :class:`~delay_env.plant.ProportionalController`
     or :class:`~delay_env.plant.HumanDriver` (not a subclass), :meth:`step` runs a compiled kernel
-    (``backend="auto"``): :mod:`delay_env.core_numba` for scalar plants and controllers (bit for bit the
-    numpy path), :mod:`delay_env.core_numba_nd` for plants up to n_x = 6, n_y = n_u = 4 (equal to rounding);
-    ``backend="numpy"`` keeps the readable path.
+    (``backend="auto"``): :mod:`delay_env.core_numba` for scalar plants, :mod:`delay_env.core_numba_nd` for
+    plants up to n_x = 6, n_y = n_u = 4, both bit for bit the readable numpy path (``backend="numpy"``), whose
+    matrix products :func:`ordered_product` sums in the kernels' order. Every run can have its own loop
+    (``loops`` of :meth:`reset_runs`; ``loops`` holds the per-run parameters, :mod:`delay_env.run_loops`).
 
     Parameters
     ----------
@@ -104,55 +127,22 @@ class LoopCore:
         self._bias = np.zeros((n_runs, n_y))
         self.perceived = np.zeros((n_runs, n_y))
         self._p = np.zeros((n_runs, NOISE_BLOCK if self.human else 1, 2 * n_y))
+        #: per-run loop parameters (:mod:`delay_env.run_loops`; None for a duck-typed controller)
+        self.loops = RunLoops(n_runs, plant, controller) if isinstance(controller, ProportionalController) else None
         # the kernels implement these two controllers' act() (a subclass may override it: numpy path)
-        known = type(controller) in (ProportionalController, HumanDriver)
-        scalar = (n_x == n_y == n_u == 1 and known and np.ndim(controller.gain) == 0
-                  and np.size(controller.ref) == 1)
-        if isinstance(controller, HumanDriver):
-            scalar = scalar and np.ndim(controller.cruise_gain) == 0 and np.ndim(controller.perception_std) == 0
-            scalar = scalar and np.ndim(controller.perception_bias_std) == 0
-        self.compiled = scalar and backend == "auto"
+        self._known = type(controller) in (ProportionalController, HumanDriver)
+        self.compiled = n_x == n_y == n_u == 1 and self._known and backend == "auto"
         #: the compiled kernel for vector plants (:mod:`delay_env.core_numba_nd`)
-        self.compiled_nd = not scalar and known and backend == "auto" and core_numba_nd.fits(n_x, n_y, n_u)
-        if self.compiled_nd:
-            self._nd_args = self._vector_kernel_args(capacity)
-            self._k_next = np.zeros(n_runs, dtype=np.int64)
-            self._all = np.ones(n_runs, dtype=bool)
-            self._no_record = tuple(np.empty((n_runs, 0, d)) for d in (n_x, n_y, n_y, n_u))
-        if self.compiled:
-            clf = self._default_close  # par[6]: the controller's own; the kernel reads clock[:, 3]
-            gain = float(np.asarray(controller.gain))
-            ref = float(np.asarray(controller.ref).reshape(-1)[0])
-            if isinstance(controller, HumanDriver):
-                cruise = float(np.asarray(controller.cruise_gain))
-                driver = [1.0, controller.lag, controller.perception_bias_corr, controller.perception_bias_std,
-                          controller.perception_bias_innovation_std, controller.perception_std]
-            else:  # the paper's controller: one gain in both modes, no perception
-                cruise, driver = gain, [0.0] * 6
-            self._par = np.array([plant.A[0, 0], plant.B[0, 0], plant.C[0, 0], ref, gain, controller.u_max, clf,
-                                  capacity, cruise, float(self.noise_after_channel), *driver], dtype=float)
-            self._all = np.ones(n_runs, dtype=bool)
-            self._k_next = np.zeros(n_runs, dtype=np.int64)
-            self._no_record = np.empty((n_runs, 0))
+        self.compiled_nd = (not self.compiled and self._known and backend == "auto"
+                            and core_numba_nd.fits(n_x, n_y, n_u))
+        self.capacity = int(capacity)
+        self._all = np.ones(n_runs, dtype=bool)
+        self._k_next = np.zeros(n_runs, dtype=np.int64)
+        self._no_record = (tuple(np.empty((n_runs, 0, d)) for d in (n_x, n_y, n_y, n_u)) if self.compiled_nd
+                           else (np.empty((n_runs, 0)),) * 4)
+        if self.compiled or self.compiled_nd:
+            self._loop_args = self._kernel_loop_args()
         self._bind()
-
-    def _vector_kernel_args(self, capacity: int) -> tuple:
-        """The plant and controller as the vector kernel's arguments (gains as (n_u, n_y) matrices)."""
-        p, c = self.plant, self.controller
-        human = isinstance(c, HumanDriver)
-
-        def matrix(gain) -> np.ndarray:
-            gain = np.asarray(gain, dtype=float)
-            return np.ascontiguousarray(gain if gain.ndim == 2 else gain * np.eye(p.n_u, p.n_y))
-
-        def per_output(value) -> np.ndarray:
-            return np.ascontiguousarray(np.broadcast_to(np.asarray(value, dtype=float), (p.n_y,)))
-
-        lag, rho, innovation, perception = (c.lag, c.perception_bias_corr, c.perception_bias_innovation_std,
-                                            c.perception_std) if human else (0, 0.0, 0.0, 0.0)
-        return (np.ascontiguousarray(p.A), np.ascontiguousarray(p.B), np.ascontiguousarray(p.C), matrix(c.gain),
-                matrix(c.cruise_gain if human else c.gain), per_output(c.ref), float(c.u_max), int(capacity),
-                self.noise_after_channel, human, int(lag), float(rho), per_output(innovation), per_output(perception))
 
     _VIEWS = ("x", "y_true", "delivered", "u", "t", "_pos", "closes_at", "_ring", "_first")
 
@@ -177,9 +167,14 @@ class LoopCore:
         self.__dict__.update(state)
         self._bind()
 
-    def reset_runs(self, runs: np.ndarray, rngs: Sequence, x0: np.ndarray, closes_at=None) -> None:
+    def reset_runs(self, runs: np.ndarray, rngs: Sequence, x0: np.ndarray, closes_at=None,
+                   loops: Sequence | None = None) -> None:
         """Restart ``runs`` (indices) at ``x0`` (len(runs), n_x) with their generators (one Generator or a
         ``(process, measurement)`` pair per run); measures y_true_0.
+
+        ``loops``: each run's own ``(plant, controller)`` (the true loop it runs; :mod:`delay_env.run_loops`
+        says what may differ from the core's; those runs draw a fresh noise block, scaled by their own noise),
+        or None: the core's plant and controller.
 
         ``closes_at``: each run's closing step (array-like of len(runs), integers >= -1; -1 = never), the
         first step at which the controller acts on the delivered measurement; None = the controller's own
@@ -187,8 +182,9 @@ class LoopCore:
         (no new draw); a new generator (a reseed) starts a fresh block.
         """
         closes = self._check_closes_at(runs, closes_at)
+        self._set_loops(runs, loops)
         for r, rng in zip(runs, rngs, strict=True):
-            if rng is not self.rngs[r]:
+            if rng is not self.rngs[r] or loops is not None:  # a new loop: a fresh block scaled by its noise
                 self.rngs[r] = rng
                 self._refill(r)
         self.x[runs] = x0
@@ -213,6 +209,48 @@ class LoopCore:
                              f"ProportionalController or HumanDriver, got {self.controller!r}")
         return raw.astype(np.int64)
 
+    def _kernel_loop_args(self) -> tuple:
+        """The compiled kernel's loop arguments: the per-run arrays of ``loops`` (contiguous (n_runs,) copies
+        for the scalar kernel) and the shared ones; rebuilt whenever a run's loop changes."""
+        loops = self.loops
+        assert loops is not None
+        shared = (self.capacity, self.noise_after_channel, self.human)
+        if self.compiled_nd:
+            return (loops.A, loops.B, self.plant.C, loops.gain, loops.cruise_gain, loops.ref, loops.u_max, *shared,
+                    loops.lag, loops.rho, loops.innovation_std, loops.perception_std)
+        def scalar(array: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(array.reshape(self.n_runs, -1)[:, 0])
+        return (scalar(loops.A), scalar(loops.B), float(self.plant.C[0, 0]), scalar(loops.ref), scalar(loops.gain),
+                scalar(loops.cruise_gain), loops.u_max, *shared, loops.lag, loops.rho, scalar(loops.innovation_std),
+                scalar(loops.perception_std))
+
+    def _set_loops(self, runs, loops) -> None:
+        if loops is None:
+            if self.loops is not None and self.loops.own[runs].any():
+                for r in runs:
+                    self.loops.reset(int(r))
+                if self.compiled or self.compiled_nd:
+                    self._loop_args = self._kernel_loop_args()
+            return
+        if self.loops is None or not self._known:
+            raise ValueError(f"per-run loops need a ProportionalController or HumanDriver (not a subclass), got "
+                             f"{self.controller!r}")
+        loops = list(loops)
+        if len(loops) != np.size(runs):
+            raise ValueError(f"loops must hold one (plant, controller) pair per run ({np.size(runs)}), "
+                             f"got {len(loops)}")
+        for r, loop in zip(runs, loops, strict=True):
+            if not isinstance(loop, tuple) or len(loop) != 2:
+                raise ValueError(f"loops[{r}] must be a (plant, controller) pair, got {loop!r}")
+            self.loops.set(int(r), *loop, what=f"the loop of run {r}")
+        width = self.loops.largest_lag + 1
+        if width > self._hist.shape[1]:  # each run reads only its own first lag + 1 slots: copy, then widen
+            hist = np.zeros((self.n_runs, width, self.plant.n_y))
+            hist[:, : self._hist.shape[1]] = self._hist
+            self._hist = hist
+        if self.compiled or self.compiled_nd:
+            self._loop_args = self._kernel_loop_args()
+
     def _refill(self, r: int) -> None:
         rng, p = self.rngs[r], self.plant
         rng_w, rng_v = rng if isinstance(rng, tuple) else (rng, rng)
@@ -220,14 +258,15 @@ class LoopCore:
         rng_v.standard_normal((NOISE_BLOCK, p.n_y), out=self._v[r])
         if self.human:  # the perception block, after the measurement block of the same generator
             rng_v.standard_normal((NOISE_BLOCK, 2 * p.n_y), out=self._p[r])
-        self._w[r] = self._w[r] @ p.Q_sqrt.T if p.n_x > 1 else self._w[r] * p.Q_sqrt[0, 0]
-        self._v[r] = self._v[r] @ p.R_sqrt.T if p.n_y > 1 else self._v[r] * p.R_sqrt[0, 0]
+        q, s = (p.Q_sqrt, p.R_sqrt) if self.loops is None else (self.loops.Q_sqrt[r], self.loops.R_sqrt[r])
+        self._w[r] = ordered_product(q, self._w[r])
+        self._v[r] = ordered_product(s, self._v[r])
         self._pos[r] = 0
 
     def _measure(self, runs) -> None:
         """y_true_t = C x_t + v_t of ``runs`` at their step t (and the human driver's perception z_t)."""
         pos = self._pos[runs]
-        clean = self.x[runs] @ self.plant.C.T
+        clean = ordered_product(self.plant.C, self.x[runs])
         self._clean[runs] = clean
         self.y_true[runs] = clean + self._v[runs, pos]
         if self.human:
@@ -235,18 +274,18 @@ class LoopCore:
 
     def _perceive(self, runs, clean: np.ndarray, pos: np.ndarray) -> None:
         """z_t = C x_{max(t - lag, 0)} + b_t + e_t; b_0 is drawn from the stationary law (a restart too)."""
-        d, n_y = self.controller, self.plant.n_y
-        assert isinstance(d, HumanDriver)
-        t = self.t[runs]
-        slots = d.lag + 1
+        loops, n_y = self.loops, self.plant.n_y
+        assert loops is not None
+        t, lag = self.t[runs], loops.lag[runs]
+        slots = lag + 1
         self._hist[runs, t % slots] = clean
         normals = self._p[runs, pos]
         start = (t == 0)[:, None]
-        bias = np.where(start, d.perception_bias_std * normals[:, :n_y],
-                        d.perception_bias_corr * self._bias[runs] + d.perception_bias_innovation_std * normals[:, :n_y])
+        bias = np.where(start, loops.bias_std[runs] * normals[:, :n_y],
+                        loops.rho[runs, None] * self._bias[runs] + loops.innovation_std[runs] * normals[:, :n_y])
         self._bias[runs] = bias
-        seen = self._hist[runs, np.maximum(t - d.lag, 0) % slots]
-        self.perceived[runs] = seen + bias + d.perception_std * normals[:, n_y:]
+        seen = self._hist[runs, np.maximum(t - lag, 0) % slots]
+        self.perceived[runs] = seen + bias + loops.perception_std[runs] * normals[:, n_y:]
 
     def deliver(self, delay: np.ndarray, runs: np.ndarray | None = None) -> None:
         """Pass the output of step t through the channel with integer delays (all runs, or the indices
@@ -264,14 +303,22 @@ class LoopCore:
     def move(self, active: np.ndarray | None = None) -> None:
         """Apply u_t, advance to x_{t+1}, measure y_true_{t+1}. Rows outside ``active`` (bool mask) are
         computed but draw no noise: they are about to be restarted."""
-        p = self.plant
+        p, loops = self.plant, self.loops
         seen = self.perceived if self.human else self.y_true
-        if self._mask_controller:
-            closes = self.closes_at
-            self.u[:] = self.controller.act(seen, self.delivered, self.t, delayed=(closes >= 0) & (self.t >= closes))
+        closes = self.closes_at
+        delayed = (closes >= 0) & (self.t >= closes)
+        if self._known:  # each run's own controller: u = clip(gain (ref - z), -u_max, u_max)
+            assert loops is not None
+            error = loops.ref - np.where(delayed[:, None], self.delivered, seen)
+            gain = np.where(delayed[:, None, None], loops.cruise_gain, loops.gain)
+            u_max = loops.u_max[:, None]
+            self.u[:] = np.clip(ordered_product(gain, error), -u_max, u_max)
+        elif self._mask_controller:
+            self.u[:] = self.controller.act(seen, self.delivered, self.t, delayed=delayed)
         else:
             self.u[:] = self.controller.act(seen, self.delivered, self.t)
-        self.x[:] = self.x @ p.A.T + self.u @ p.B.T + self._w[self._rows, self._pos]
+        A, B = (p.A, p.B) if loops is None else (loops.A, loops.B)
+        self.x[:] = ordered_product(A, self.x) + ordered_product(B, self.u) + self._w[self._rows, self._pos]
         self.t += 1
         self._pos += 1 if active is None else active
         for r in np.flatnonzero(self._pos == NOISE_BLOCK):
@@ -314,8 +361,8 @@ class LoopCore:
 
     def _compiled_steps(self, delay: np.ndarray, active, deliver_first: bool, records) -> None:
         recording = records is not None
-        if not recording:  # the scalar kernel's empty record is one array, the vector kernel's four
-            records = self._no_record if self.compiled_nd else (self._no_record,) * 4
+        if not recording:
+            records = self._no_record
         xs, ys_true, ys, us = records
         k_next = self._k_next
         k_next[:] = 0
@@ -325,14 +372,15 @@ class LoopCore:
             if self.compiled_nd:
                 result = core_numba_nd.step_runs(
                     delay, k_next, self._all if active is None else active, self.state, self.clock,
-                    self.channel.buffer, self.channel.first, self._w, self._v, *self._nd_args, deliver_first, xs,
+                    self.channel.buffer, self.channel.first, self._w, self._v, *self._loop_args, deliver_first, xs,
                     ys_true, ys, us, self._clean, self._hist, self._bias, self.perceived, self._p[:, :, :n_y],
                     self._p[:, :, n_y:])
             else:
-                result = step_runs(delay, k_next, self._all if active is None else active, self.state, self.clock,
-                                   self._ring, self._first, self._w[:, :, 0], self._v[:, :, 0], self._par,
-                                   deliver_first, xs, ys_true, ys, us, self._clean[:, 0], self._hist[:, :, 0],
-                                   self._bias[:, 0], self.perceived[:, 0], self._p[:, :, 0], self._p[:, :, 1])
+                result = step_runs(
+                    delay, k_next, self._all if active is None else active, self.state, self.clock, self._ring,
+                    self._first, self._w[:, :, 0], self._v[:, :, 0], *self._loop_args, deliver_first, xs, ys_true,
+                    ys, us, self._clean[:, 0], self._hist[:, :, 0], self._bias[:, 0], self.perceived[:, 0],
+                    self._p[:, :, 0], self._p[:, :, 1])
             if result < 0:
                 r = -result - 1
                 self.channel.push(self.y_true[[r]], delay[[r], k_next[r]], runs=np.array([r]))  # raises, naming it

@@ -1,17 +1,17 @@
-"""Compiled step of :class:`delay_env.core.LoopCore` for scalar plants; tested equal to the numpy path.
+"""Compiled step of :class:`delay_env.core.LoopCore` for scalar plants; tested bit for bit equal to the numpy
+path.
 
 Layout: ``state[:, 0:4]`` = x, y_true, delivered, u; ``clock[:, 0:4]`` = step t, channel clock, noise
-position, the run's closing step (the first step on the delivered measurement; -1: never); ``ring``
-(n, capacity + 1) and ``first`` (n,) the channel; ``par`` = a, b, c, ref, gain, u_max, the controller's
-closed_loop_from (-1: never; unused here, each run's closing step is ``clock[r, 3]``), capacity, cruise
-gain (the gain on the delivered measurement), noise after the channel (0/1), human driver (0/1), lag,
-AR(1) coefficient of the driver's estimation error, its stationary std, its innovation std, the std of
-his observation noise; noise ``w``, ``v`` run-major
-(n, block). ``clean`` (n,) holds the noise-free output C x_t; the human driver's ``hist`` (n, lag + 1)
-the last outputs, ``bias`` (n,) his estimation error b_t, ``perceived`` (n,) his perception z_t, ``pb``,
-``pe`` (n, block) the standard normals of b and of the observation noise (unused for the paper's
-controller). One flat loop per run (helper functions inlined by hand: numba's inlining made this loop ten
-times slower).
+position, the run's closing step (the first step on the delivered measurement; -1: never); ``ring`` (n,
+capacity + 1) and ``first`` (n,) the channel; each run's loop (:mod:`delay_env.run_loops`, (n,) arrays) =
+``a``, ``b``, ``ref``, ``gain``, the ``cruise_gain`` on the delivered measurement, ``u_max``, the driver's
+``lag``, the AR(1) coefficient ``rho`` of his estimation error, its innovation std and the std of his
+observation noise; ``c``, ``capacity``, ``noise_after`` (the sensor noise is drawn after the channel) and
+``human`` are shared; noise ``w``, ``v`` run-major (n, block). ``clean`` (n,) holds the noise-free output C
+x_t; the human driver's ``hist`` (n, largest lag + 1) the last outputs, ``bias`` (n,) his estimation error
+b_t, ``perceived`` (n,) his perception z_t, ``pb``, ``pe`` (n, block) the standard normals of b and of the
+observation noise (unused for the paper's controller). One flat loop per run (helper functions inlined by
+hand: numba's inlining made this loop ten times slower).
 """
 
 from __future__ import annotations
@@ -20,8 +20,9 @@ from numba import njit
 
 
 @njit(cache=True)
-def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliver_first, xs, ys_true, ys, us,
-              clean, hist, bias, perceived, pb, pe):
+def step_runs(delay, k_next, active, state, clock, ring, first, w, v, a_run, b_run, c, ref_run, gain_run, cruise_run,
+              u_max_run, capacity, noise_after, human, lag_run, rho_run, innovation_run, perception_run, deliver_first,
+              xs, ys_true, ys, us, clean, hist, bias, perceived, pb, pe):
     """Advance every run ``r`` through steps ``k_next[r] ... n_steps - 1`` with delays ``delay[r, k]``.
 
     Each step delivers then moves (``deliver_first``: the attack env and the simulator) or moves then
@@ -36,14 +37,6 @@ def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliv
     by their noise block, or -(r + 1) if run r's delay exceeds the channel capacity (run r then stops
     before that step).
     """
-    a, b, c, ref, gain, u_max = par[0], par[1], par[2], par[3], par[4], par[5]  # par[6]: see clock[r, 3]
-    capacity = int(par[7])
-    cruise_gain = par[8]
-    noise_after = par[9] != 0.0
-    human = par[10] != 0.0
-    lag = int(par[11])
-    rho, innovation_std, perception_std = par[12], par[14], par[15]  # par[13]: b_0 std, drawn by the caller
-    hist_slots = lag + 1
     slots = capacity + 1
     block = w.shape[1]
     n_runs, n_steps = delay.shape
@@ -52,6 +45,9 @@ def step_runs(delay, k_next, active, state, clock, ring, first, w, v, par, deliv
     for r in range(n_runs):
         k = k_next[r]
         closed_from = clock[r, 3]
+        a, b, ref, gain, cruise_gain, u_max = a_run[r], b_run[r], ref_run[r], gain_run[r], cruise_run[r], u_max_run[r]
+        lag, rho, innovation_std, perception_std = lag_run[r], rho_run[r], innovation_run[r], perception_run[r]
+        hist_slots = lag + 1  # b_0 (its stationary std) is drawn by the caller
         while k < n_steps:
             d = delay[r, k]
             if d < 0 or (d > capacity and clock[r, 1] - d >= 0):

@@ -9,7 +9,7 @@ import numpy as np
 from delay_env.validation import integer
 
 #: Independent stream per purpose, so that e.g. changing the attack does not change the noise.
-STREAMS = {"attack": 0, "process": 1, "measurement": 2, "env": 3}
+STREAMS = {"attack": 0, "process": 1, "measurement": 2, "env": 3, "population": 4}
 
 
 def run_generators(seed: int, n_runs: int, *, first_run: int = 0, stream: str = "attack") -> list[np.random.Generator]:

@@ -22,6 +22,7 @@ import numpy as np
 from delay_env.attacks import DelaySchedule
 from delay_env.core import LoopCore
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
+from delay_env.population import LoopPopulation
 from delay_env.random import run_generators
 from delay_env.validation import integer, non_finite_at
 
@@ -40,6 +41,8 @@ class Trajectories:
     onset : (n_runs,) attack onset step per run (the horizon length if never attacked).
     t0 : global index of the first step.
     dt : seconds per step.
+    loops : each run's drawn loop parameters ((n_runs,) arrays: the factors of
+        :data:`delay_env.population.PARAMETERS` and ``lag_steps``), or None when every run has the nominal loop.
     """
 
     x: np.ndarray
@@ -50,6 +53,7 @@ class Trajectories:
     onset: np.ndarray
     t0: int = 0
     dt: float = 1.0
+    loops: dict[str, np.ndarray] | None = None
 
     @property
     def n_runs(self) -> int:
@@ -64,7 +68,7 @@ class Trajectories:
         """Join consecutive time chunks of the same runs."""
         first = chunks[0]
         join = {k: np.concatenate([getattr(c, k) for c in chunks], axis=1) for k in ("x", "y_true", "y", "u", "delay")}
-        return Trajectories(**join, onset=first.onset, t0=first.t0, dt=first.dt)
+        return Trajectories(**join, onset=first.onset, t0=first.t0, dt=first.dt, loops=first.loops)
 
 
 def simulate_stream(
@@ -80,6 +84,7 @@ def simulate_stream(
     chunk_steps: int = 10_000,
     backend: str = "auto",
     noise_after_channel: bool = False,
+    population: LoopPopulation | None = None,
 ) -> Iterator[Trajectories]:
     """Yield the simulation in time chunks of ``chunk_steps``; memory stays bounded for long horizons.
 
@@ -103,6 +108,8 @@ def simulate_stream(
                          f"ProportionalController or HumanDriver), got {controller!r}")
     if not isinstance(noise_after_channel, bool | np.bool_):
         raise ValueError(f"noise_after_channel must be True or False, got {noise_after_channel!r}")
+    if population is not None and not isinstance(population, LoopPopulation):
+        raise ValueError(f"population must be a LoopPopulation or None, got {population!r}")
     controller.check_plant(plant)
     x0 = as_state("x0", PAPER_SPEED if x0 is None else x0, n_runs, plant.n_x)
     process = schedule.process(run_generators(seed, n_runs, first_run=first_run, stream="attack"), n_steps)
@@ -110,14 +117,18 @@ def simulate_stream(
                   run_generators(seed, n_runs, first_run=first_run, stream="measurement"), strict=True)
     core = LoopCore(plant, controller, n_runs, min(schedule.max_delay(n_steps), n_steps), backend=backend,
                     noise_after_channel=bool(noise_after_channel))
-    core.reset_runs(np.arange(n_runs), list(streams), x0)
+    loops, drawn = None, None
+    if population is not None:  # draw_loops names a controller that is not a HumanDriver
+        loops, drawn = population.draw_loops(plant, controller,  # type: ignore[arg-type]
+                                             run_generators(seed, n_runs, first_run=first_run, stream="population"))
+    core.reset_runs(np.arange(n_runs), list(streams), x0, loops=loops)
     for t0 in range(0, n_steps, chunk_steps):
         n = min(chunk_steps, n_steps - t0)
         delay = process.take(n)
         with np.errstate(over="ignore", invalid="ignore"):  # a divergence is reported just below
             xs, ys_true, ys, us = core.run(delay)
         _check_diverged(plant, xs, ys_true, seed=seed, first_run=first_run, t0=t0)
-        yield Trajectories(xs, ys_true, ys, us, delay, process.onset, t0=t0, dt=plant.dt)
+        yield Trajectories(xs, ys_true, ys, us, delay, process.onset, t0=t0, dt=plant.dt, loops=drawn)
 
 
 def _check_diverged(plant: LinearPlant, xs: np.ndarray, ys_true: np.ndarray, *, seed: int, first_run: int,
@@ -145,6 +156,7 @@ def simulate(
     first_run: int = 0,
     backend: str = "auto",
     noise_after_channel: bool = False,
+    population: LoopPopulation | None = None,
 ) -> Trajectories:
     """Simulate ``n_runs`` attacked runs of ``n_steps`` steps.
 
@@ -162,13 +174,17 @@ def simulate(
     x0 : true initial state: scalar, (n_x,), (n_runs,) if n_x = 1, or (n_runs, n_x); default 60 (km/h).
     first_run : global index of the first run, to split a large experiment into batches.
     backend : "auto" (the core's compiled step for plants up to n_x = 6, n_y = n_u = 4, numpy otherwise) or
-        "numpy" (the readable reference); the same numbers (bit for bit for scalar plants, to rounding for
-        vector ones).
+        "numpy" (the readable reference); the same numbers, bit for bit.
     noise_after_channel : False (the paper): the channel delays the sensor reading, ``y_t = y_true[t -
         delta_t]``, so a delay re-sends earlier readings bit for bit; True (the realistic family): the
         channel delays the noise-free output and fresh sensor noise is added at delivery, ``y_t = C x_{t -
         delta_t} + v_t`` (``y_true_t = C x_t + v_t`` is then what would have been delivered without attack).
+    population : None (every run is the loop of ``plant`` and ``controller``) or a
+        :class:`~delay_env.population.LoopPopulation` around them (``controller`` a
+        :class:`~delay_env.plant.HumanDriver`): each run draws its own true plant and operator from the
+        ``"population"`` stream; ``Trajectories.loops`` holds the drawn values.
     """
     stream = simulate_stream(plant, controller, schedule, n_runs, n_steps, seed, x0, first_run=first_run,
-                             chunk_steps=n_steps, backend=backend, noise_after_channel=noise_after_channel)
+                             chunk_steps=n_steps, backend=backend, noise_after_channel=noise_after_channel,
+                             population=population)
     return next(stream)  # a single chunk

@@ -10,6 +10,7 @@ from detectors.baselines import (
     MultipleHypothesisDetector,
     ShiryaevDelayDetector,
 )
+from detectors.consistency import InputConsistencyDetector
 from detectors.imm import IMMDelayDetector, IMMResult
 from detectors.learned_bank import LearnedBankDetector
 from detectors.markov import (
@@ -46,6 +47,7 @@ __all__ = [
     "Detector",
     "IMMDelayDetector",
     "IMMResult",
+    "InputConsistencyDetector",
     "likelihood_weighted_stationary",
     "load_detector",
     "parsimonious_prior",

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import scipy.stats
 
-from delay_env.validation import positive_float, probability
+from delay_env.validation import integer, positive_float, probability
 
 #: Version of the metrics' numbers (keys the cached results that hold metrics; bump it when one changes).
 METRICS_VERSION = 1
@@ -212,3 +212,28 @@ def arl_exposure(tau: np.ndarray, onset: np.ndarray, horizon: int, dt: float,
     low = 2 * exposure / float(scipy.stats.chi2.ppf(1 - alpha / 2, 2 * k + 2))
     high = 2 * exposure / float(scipy.stats.chi2.ppf(alpha / 2, 2 * k)) if k else float("inf")
     return (exposure / k if k else float("inf")), low, high
+
+
+def binned_rates(events: np.ndarray, values: dict[str, np.ndarray], ranges: dict[str, tuple[float, float]],
+                 bins: int = 3) -> list[dict]:
+    """The rate of ``events`` (bool per run, e.g. :func:`false_alarms`) in equal-width bins of each drawn
+    parameter's range: per parameter and bin ``{"parameter", "bin", "low", "high", "runs", "rate", "rate_low",
+    "rate_high"}`` (Wilson 95 % interval; empty bins are left out). With values drawn uniformly from
+    ``ranges`` the equal-width bins are terciles for ``bins = 3``; the top bin includes its upper end."""
+    events = np.asarray(events, dtype=bool)
+    integer("bins", bins, minimum=1)
+    out = []
+    for name, (low, high) in ranges.items():
+        value = np.asarray(values[name], dtype=float)
+        if value.shape != events.shape:
+            raise ValueError(f"values[{name!r}] has shape {value.shape}, the events {events.shape}")
+        edges = np.linspace(low, high, bins + 1)
+        which = np.clip(np.searchsorted(edges, value, side="right") - 1, 0, bins - 1)
+        for k in range(bins):
+            inside = which == k
+            n, hits = int(inside.sum()), int(events[inside].sum())
+            if n:
+                rate_low, rate_high = wilson_interval(hits, n)
+                out.append({"parameter": name, "bin": k, "low": float(edges[k]), "high": float(edges[k + 1]),
+                            "runs": n, "rate": hits / n, "rate_low": rate_low, "rate_high": rate_high})
+    return out

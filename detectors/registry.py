@@ -20,6 +20,7 @@ from detectors.baselines import (
     MultipleHypothesisDetector,
     ShiryaevDelayDetector,
 )
+from detectors.consistency import InputConsistencyDetector
 from detectors.imm import IMMDelayDetector
 from detectors.learned_bank import LearnedBankDetector
 from detectors.mlp_bank import MLPBankDetector
@@ -35,6 +36,8 @@ BUILTIN = {
     "mht": MultipleHypothesisDetector,
     "shiryaev": ShiryaevDelayDetector,
     "glr": GLRDelayDetector,
+    # no delay hypothesis: the redundancy between the operator's input and the delivered measurement
+    "consistency": InputConsistencyDetector,
     # learned: the shipped GRU (detectors/models/neural_gru.npz), PPO policy (needs stable-baselines3),
     # likelihood-ratio bank (detectors/models/learned_bank.npz), the GRU and bank together, and the bank with
     # MLP predictors trained from scratch (detectors/models/mlp_bank.npz)

@@ -1,6 +1,6 @@
 """Detector benchmark leaderboard: every detector on every scenario of both scenario families, at its
-defaults and calibrated to a common false-alarm budget, beside sentinel cheats and null, perfect and
-information-bound reference rows.
+defaults and calibrated to a common false-alarm budget, beside sentinel cheats and null, perfect, asymptotic
+(``bound``) and, on the populations, calibrated-oracle reference rows.
 
     python -m experiments.leaderboard [--runs 1000] [--calibration-runs 2000] [--detector SPEC ...]
                                       [--family realistic] [--plant NAME | --all-plants] [--scenario NAME]
@@ -9,23 +9,25 @@ information-bound reference rows.
 
 Families: ``realistic`` (the ranking family: a human driver with reaction lag and noisy perception, sensor
 noise after the channel) and ``paper`` (the literal model of the paper, kept for reproduction; its artefacts
-let the sentinel detectors win). Calibrated = per scenario, the threshold whose false-alarm probability over
-the scenario's own pre-onset exposure is within ``--fa-budget`` with 95 % confidence (Clopper-Pearson, from
-``--calibration-runs`` no-attack runs); the held-out PFA is measured on the scenario's own runs. Columns:
-ADD (Def. 2; censored runs counted at the horizon, marked ">=" when more than 5 % are censored), the delay
-of true detections, detection rate, per-episode PFA with a Wilson 95 % interval, ARL (mean time to the
-first false alarm, exposure / false alarms, with an exact interval), per-step false-alarm rate, censored
-runs, microseconds per run-step. The work is split into chunks of runs (``--chunk-runs``), run on isolated
-local worker processes or, with ``--scheduler``, on a Dask cluster. A detector that cannot be imported or
-built, raises, hangs past ``--task-timeout``, kills its process or breaks the detector protocol (NaN/inf,
-wrong shapes) becomes a FAILED row; the others go on. After a detector's first timeout or worker death its
-remaining tasks fail at once with the same cause. A board with any FAILED row exits with status 1 once its
-report is written (usage errors: 2). Finished chunks are cached under ``<out>/cache``
-(content-addressed: the key holds the declared versions of the detector, physics, scenarios and board,
-the installed numerical packages, a plug-in's module file, the scenario and every parameter), so a rerun
-or an interrupted run (Ctrl-C) only computes what is missing. Writes
-``leaderboard.md``, ``.csv``, ``.json``, ``.html``, ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png``
-into ``--out``, replacing the previous board there (use one ``--out`` per configuration to keep several).
+let the sentinel detectors win); ``--family population`` and ``--family shifted`` add the populations of
+benchmark v4, whose runs each draw their own operator and true plant around the realistic loop
+(``delay_env.population``; the detectors are given the nominal plant). Calibrated = per scenario, the
+threshold whose false-alarm probability over the scenario's own pre-onset exposure is within ``--fa-budget``
+with 95 % confidence (Clopper-Pearson, from ``--calibration-runs`` no-attack runs); the held-out PFA is
+measured on the scenario's own runs. Columns: ADD (Def. 2; censored runs counted at the horizon, marked ">="
+when more than 5 % are censored), the delay of true detections, detection rate, per-episode PFA with a Wilson
+95 % interval, ARL (mean time to the first false alarm, exposure / false alarms, with an exact interval),
+per-step false-alarm rate, censored runs, microseconds per run-step. The work is split into chunks of runs
+(``--chunk-runs``), run on isolated local worker processes or, with ``--scheduler``, on a Dask cluster. A
+detector that cannot be imported or built, raises, hangs past ``--task-timeout``, kills its process or breaks
+the detector protocol (NaN/inf, wrong shapes) becomes a FAILED row; the others go on. After a detector's first
+timeout or worker death its remaining tasks fail at once with the same cause. A board with any FAILED row
+exits with status 1 once its report is written (usage errors: 2). Finished chunks are cached under
+``<out>/cache`` (content-addressed: the key holds the declared versions of the detector, physics, scenarios
+and board, the installed numerical packages, a plug-in's module file, the scenario and every parameter), so a
+rerun or an interrupted run (Ctrl-C) only computes what is missing. Writes ``leaderboard.md``, ``.csv``,
+``.json``, ``.html``, ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png`` into ``--out``, replacing the
+previous board there (use one ``--out`` per configuration to keep several).
 
 Plants: the car by default; ``--plant NAME`` (repeatable) or ``--all-plants`` (the full board) runs the same
 scenarios, in steps of each plant's sampling time, on other plants of the zoo (``delay_env.PLANTS``; each
@@ -79,7 +81,14 @@ from experiments.board.scheduling import (
     process_pool,
     stop_interrupted,
 )
-from experiments.board.suite import FAMILIES, FAMILY_VERSIONS, SUITE_VERSION, calibration_scenario, default_suite
+from experiments.board.suite import (
+    DEFAULT_FAMILIES,
+    FAMILIES,
+    FAMILY_VERSIONS,
+    SUITE_VERSION,
+    calibration_scenario,
+    default_suite,
+)
 from experiments.board.work import detector_identity, numbers_identity
 from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
@@ -109,7 +118,8 @@ def summary(rows: list[dict]) -> str:
         width = max([len(n) for n in names] + [8])
         lines.append(f"{family}: calibrated detectors, ADD (Def. 2) [s] / detection rate (PFA without attack):")
         lines.append(f"{'detector':<{width}}" + "".join(f"{s:>15}" for s in scenarios))
-        bound = {r["scenario"]: r["add_s"] for r in rows if group_of(r) == family and r["detector"] == "bound"}
+        references = {name: {r["scenario"]: r["add_s"] for r in rows if group_of(r) == family
+                             and r["detector"] == name and r["status"] == "ok"} for name in ("oracle", "bound")}
         for name in names:
             cells = []
             for s in scenarios:
@@ -121,9 +131,10 @@ def summary(rows: list[dict]) -> str:
                 else:
                     cells.append(f"{'>=' if r['add_is_lower_bound'] else ''}{r['add_s']:.2f}/{r['detection_rate']:.2f}")
             lines.append(f"{name:<{width}}" + "".join(f"{c:>15}" for c in cells))
-        if bound:
-            lines.append(f"{'bound':<{width}}" + "".join(
-                f"{'--' if bound.get(s) is None else f'{bound[s]:.2f}':>15}" for s in scenarios))
+        for reference, adds in references.items():
+            if adds:
+                lines.append(f"{reference:<{width}}" + "".join(
+                    f"{'--' if adds.get(s) is None else f'{adds[s]:.2f}':>15}" for s in scenarios))
     failures: dict[tuple[str, str], list[str]] = {}
     for r in rows:
         if r["status"] != "ok":
@@ -157,8 +168,9 @@ def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Name
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786 "
                                                           "(default: local worker processes)")
     parser.add_argument("--family", action="append", default=None, choices=FAMILIES,
-                        help="scenario family, repeatable (default: all; 'realistic' is the ranking family, "
-                             "'paper' the literal model of the paper, kept for reproduction)")
+                        help="scenario family, repeatable (default: paper and realistic; 'realistic' is the "
+                             "ranking family, 'paper' the literal model of the paper, kept for reproduction; "
+                             "'population' and 'shifted' draw each run's loop from ranges around the realistic one)")
     parser.add_argument("--plant", action="append", default=None, choices=list(PLANTS),
                         help="plant of the zoo, repeatable (default: the car; delay_env.PLANTS)")
     parser.add_argument("--all-plants", action="store_true",
@@ -208,7 +220,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     cache = None if args.no_cache else ResultCache(args.out / "cache")
     submit, client = backend(args.scheduler, args.workers, args.task_timeout)
     start = time.perf_counter()
-    families = tuple(dict.fromkeys(args.family or FAMILIES))
+    families = tuple(dict.fromkeys(args.family or DEFAULT_FAMILIES))
     suite = default_suite(None if args.learned is None else str(args.learned), families=families, plants=args.plants)
     if args.scenario:
         chosen = [s for s in suite if s.name in args.scenario]

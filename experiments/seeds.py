@@ -11,13 +11,14 @@ from __future__ import annotations
 
 
 def check_disjoint(seeds) -> None:
-    """Raise ValueError if a training seed is one of the leaderboard's scenario seeds or falls in a stress
-    test seed range: a learned detector must never see the episodes it is ranked on."""
-    from experiments.board.suite import default_suite
+    """Raise ValueError if a training seed is one of the leaderboard's scenario seeds (every family, the
+    populations' ``test`` and ``shifted`` seeds included) or falls in a stress test seed range: a learned
+    detector must never see the episodes it is ranked on."""
+    from experiments.board.suite import FAMILIES, default_suite
     from experiments.stress.learned import BASELINE_SEED
     from experiments.stress.tasks import EVAL_SEED, SEARCH_SEED, SELECTION_SEED
 
-    board = {s.seed for s in default_suite(learned_model=None)}
+    board = {s.seed for s in default_suite(learned_model=None, families=FAMILIES)}
     stress = [(first, first + 10_000_000) for first in (EVAL_SEED, SELECTION_SEED, SEARCH_SEED, BASELINE_SEED)]
     for seed in seeds:
         if seed in board or any(low <= seed < high for low, high in stress):

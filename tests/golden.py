@@ -26,10 +26,11 @@ import numpy as np
 
 import delay_env  # noqa: F401  (registers the environments)
 from delay_env import PLANTS, LinearPlant, StepDelay, cruise_control, simulate
-from delay_env.core import PHYSICS_VERSION
+from delay_env.core import PHYSICS_VERSION, physics_versions
 from delay_env.plant import FAMILIES
 from delay_env.versions import package_versions
 from detectors.registry import BUILTIN, load_detector
+from experiments.board.suite import FAMILIES as SUITE_FAMILIES
 from experiments.board.suite import FAMILY_VERSIONS, SUITE_VERSION, family_suite
 
 GOLDEN_FILE = Path(__file__).with_name("golden_digests.json")
@@ -193,11 +194,14 @@ def cases() -> dict[str, Case]:
     found = {f"detector:{name}": _detector_case(name) for name in BUILTIN}
     for plant in PLANTS:
         for family in FAMILIES:
-            found[f"simulator:{plant}:{family}"] = Case(lambda: {"physics": PHYSICS_VERSION},
-                                                        lambda p=plant, f=family: simulator_numbers(p, f), physics)
+            versions = physics_versions(PLANTS[plant]().plant)
+            found[f"simulator:{plant}:{family}"] = Case(
+                lambda v=versions: v, lambda p=plant, f=family: simulator_numbers(p, f),
+                "VECTOR_PHYSICS_VERSION in delay_env/core.py" if "vector_physics" in versions else physics)
     for family in FAMILIES:
         found[f"environments:{family}"] = Case(lambda: {"physics": PHYSICS_VERSION},
                                                lambda f=family: environment_numbers(f), physics)
+    for family in SUITE_FAMILIES:
         found[f"family:{family}"] = Case(
             lambda f=family: {"physics": PHYSICS_VERSION, "suite": SUITE_VERSION, "family": FAMILY_VERSIONS[f]},
             lambda f=family: family_numbers(f),

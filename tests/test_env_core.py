@@ -81,8 +81,8 @@ def test_core_rejects_a_non_boolean_noise_option():
 @pytest.mark.parametrize("name", ["longitudinal_vehicle", "dc_motor", "quadruple_tank", "inverted_pendulum"])
 @pytest.mark.parametrize("family", ["paper", "realistic"])
 def test_vector_kernel_equals_numpy_core(name, family):
-    """Vector plants (delay_env/core_numba_nd.py): both step orders, restarts, across a noise block; equal to
-    rounding (the numpy path's matrix products may round differently)."""
+    """Vector plants (delay_env/core_numba_nd.py): both step orders, restarts, across a noise block; bit for bit
+    (both sum every matrix product in the same order, on every CPU)."""
     from delay_env import PLANTS
 
     model = PLANTS[name]()
@@ -106,8 +106,8 @@ def test_vector_kernel_equals_numpy_core(name, family):
             core.reset_runs(restart, [core.rngs[r] for r in restart], np.tile(model.x0, (restart.size, 1)))
         np.testing.assert_array_equal(cores[0].clock, cores[1].clock)
         for attribute in ("state", "perceived", "_bias", "_clean"):
-            np.testing.assert_allclose(getattr(cores[0], attribute), getattr(cores[1], attribute), rtol=1e-9,
-                                       atol=1e-9, err_msg=attribute)
+            np.testing.assert_array_equal(getattr(cores[0], attribute), getattr(cores[1], attribute),
+                                          err_msg=attribute)
     assert np.isfinite(cores[0].state).all() and np.ptp(cores[0].state[:, : model.plant.n_x]) > 0
     # the records of run() too
     for core in cores:
@@ -115,7 +115,7 @@ def test_vector_kernel_equals_numpy_core(name, family):
     delays = rng.integers(0, 3, size=(n, 1)).repeat(400, axis=1)
     records = [core.run(delays) for core in cores]
     for compiled, reference in zip(*records, strict=True):
-        np.testing.assert_allclose(compiled, reference, rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(compiled, reference)
 
 
 def test_a_subclass_that_overrides_act_runs_on_the_numpy_path():

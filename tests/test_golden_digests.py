@@ -8,6 +8,7 @@ import pytest
 from delay_env.plant import FAMILIES
 from delay_env.versions import package_versions
 from detectors.registry import BUILTIN
+from experiments.board.suite import FAMILIES as SUITE_FAMILIES
 from experiments.board.suite import FAMILY_VERSIONS
 from tests import golden
 
@@ -33,8 +34,8 @@ def test_numbers_match_the_digest_recorded_under_the_same_versions(name):
 
 def test_every_builtin_every_plant_and_family_has_a_case():
     assert {f"detector:{name}" for name in BUILTIN} <= set(CASES)
-    assert {f"family:{f}" for f in FAMILIES} | {f"environments:{f}" for f in FAMILIES} <= set(CASES)
-    assert set(FAMILY_VERSIONS) == set(FAMILIES)
+    assert {f"family:{f}" for f in SUITE_FAMILIES} | {f"environments:{f}" for f in FAMILIES} <= set(CASES)
+    assert set(FAMILY_VERSIONS) == set(SUITE_FAMILIES)
     for name, cls in BUILTIN.items():  # declared in the class itself, not inherited from another built-in
         assert "version" in vars(cls) and isinstance(cls.version, int) and cls.version >= 1, name
 

@@ -221,7 +221,8 @@ def test_noise_after_channel_is_validated():
 
 # --------------------------------------------------------------------------------------------- the suite
 def test_suite_has_both_families_with_the_same_scenarios():
-    from experiments.board.suite import FAMILIES, SUITE_VERSION, Scenario, default_suite
+    from experiments.board.suite import DEFAULT_FAMILIES as FAMILIES
+    from experiments.board.suite import SUITE_VERSION, Scenario, default_suite
 
     assert SUITE_VERSION == "3" and FAMILIES == ("paper", "realistic")
     suite = default_suite()

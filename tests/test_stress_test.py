@@ -171,7 +171,8 @@ def _refuse(constant: str):
 @pytest.mark.slow
 def test_quick_command_writes_strict_json_and_resumes(tmp_path):
     command = [sys.executable, "-m", "experiments.stress_test", "--quick", "--out", str(tmp_path), "--no-progress"]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    # a hang guard, not a speed target: 71 s on a fast day, 357 s on 2026-12-22's slow 2-core machine
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     data = json.loads((tmp_path / "stress_test.json").read_text(), parse_constant=_refuse)
     rows = data["rows"]
@@ -189,7 +190,7 @@ def test_quick_command_writes_strict_json_and_resumes(tmp_path):
     assert {(s["detector"], s["objective"], s["max_attack_delay"]) for s in data["summary"]} == {
         (d, o, m) for d in ("imm", "cusum") for o in ("delay", "damage") for m in (10, 20)}
     assert "command: python -m experiments.stress_test --quick" in done.stdout
-    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0
     assert json.loads((tmp_path / "stress_test.json").read_text())["rows"] == rows  # served from the cache
     with pytest.raises(ValueError, match="not strict JSON"):  # the strictness check itself can fail

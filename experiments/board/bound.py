@@ -1,13 +1,15 @@
-"""The information bound of a scenario: how fast any detector with the board's false-alarm budget could
-possibly detect its attacks, computed numerically from the scenario's own model.
+"""The asymptotic reference of a scenario (the board's ``bound`` row): the first-order approximation of how
+fast a detector with the board's false-alarm budget can detect its attacks, computed from the scenario's model.
 
-Lorden's and Lai's lower bound for quickest detection: a detector whose mean time to a false alarm is at
-least ``gamma`` steps has an average detection delay of at least ``log(gamma) / I`` steps as ``gamma``
-grows, with ``I`` the Kullback-Leibler information per step between the attacked and the nominal law of
-*everything the detector receives* (here the delivered measurements ``y_t`` and the inputs ``u_t``, which
-through the driver's reaction carry information about the true speed). For attacks whose information
-changes over time (ramps, bursts, replays) the same idea gives the first time at which the expected
-log-likelihood ratio of the known attack path reaches ``log(gamma)``.
+It is not a lower bound at the board's budget: finite-threshold detectors beat it (Shiryaev at 0.88 times it
+on inverted_pendulum/realistic/ramp; for an i.i.d. Gaussian shift at the board's gamma the optimal CUSUM sits
+at 0.65-0.87 times it), and its 200 runs give it a standard error of about 9 %. Lorden's and Lai's result
+behind it: a detector whose mean time to a false alarm is at least ``gamma`` steps has an average detection
+delay of at least ``log(gamma) / I`` steps as ``gamma`` grows, with ``I`` the Kullback-Leibler information per
+step between the attacked and the nominal law of *everything the detector receives* (here the delivered
+measurements ``y_t`` and the inputs ``u_t``, which through the driver's reaction carry information about the
+true speed). For attacks whose information changes over time (ramps, bursts, replays) the same idea gives the
+first time at which the expected log-likelihood ratio of the known attack path reaches ``log(gamma)``.
 
 Estimate (documented approximation, see docs/benchmark.md): simulate attacked runs of the scenario; run two
 exact Kalman filters on the loop as a linear-Gaussian model (state ``x_t ... x_{t-M}`` and the driver's slow
@@ -16,8 +18,9 @@ estimation error ``b_t``; measurements ``y_t = C x_{t - delta_t} + v_t`` and, wh
 delay path from the onset on, one that assumes no delay. Their log-likelihood ratio accumulated from the
 onset is that of an oracle that knows when and how the attack happens; its first passage of ``log(gamma)``
 (``gamma`` = the mean pre-onset window divided by the false-alarm budget, the ARL that spends the budget)
-averaged over runs is the bound. No real detector knows the onset and the path, so none can be faster (up
-to the asymptotic approximation).
+averaged over runs is the reference. It is fast because the oracle knows the onset and the path, but it
+compares with ``log(gamma)`` instead of a threshold calibrated to the budget, so a real detector can still
+be faster. A population's runs each get the oracle of their own loop.
 
 The paper family is degenerate: its measurement noise is drawn before the channel (a delayed sample is an
 exact repeat) and its driver's input is an exact function of the undelayed measurement, so the information
@@ -35,7 +38,7 @@ from detectors.metrics import mean_se
 #: Steps before the onset over which both filters run together (identical there) to forget their start.
 BURN_IN = 60
 #: Steps after the onset that the oracle is followed at most (a run not detected by then counts as
-#: detected then, which keeps the bound a lower bound) and the largest delay its state holds (a run whose
+#: detected then, which lowers the reference) and the largest delay its state holds (a run whose
 #: attack path needs more, e.g. a growing replay, stops there the same way).
 WINDOW = 300
 DEPTH_CAP = 64
@@ -216,11 +219,16 @@ def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray,
     return out
 
 
-def information_bound(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray, delay: np.ndarray,
-                      onset: np.ndarray, *, budget: float, dt: float) -> dict:
-    """The bound row's numbers: ``add_s`` (mean oracle delay, s) and its standard error, ``log_gamma``."""
+def information_bound(model: LoopModel | list[LoopModel], u: np.ndarray, y: np.ndarray, x: np.ndarray,
+                      delay: np.ndarray, onset: np.ndarray, *, budget: float, dt: float) -> dict:
+    """The bound row's numbers: ``add_s`` (mean oracle delay, s) and its standard error, ``log_gamma``;
+    ``model`` is the loop of every run, or a list of each run's own loop (a population)."""
     threshold = log_gamma(onset, y.shape[1], budget)
-    delays = oracle_delays(model, u, y, x, delay, onset, threshold)
+    if isinstance(model, LoopModel):
+        delays = oracle_delays(model, u, y, x, delay, onset, threshold)
+    else:  # each run's oracle knows its own loop
+        delays = np.concatenate([oracle_delays(m, u[[r]], y[[r]], x[[r]], delay[[r]], onset[[r]], threshold)
+                                 for r, m in enumerate(model)])
     attacked = onset < y.shape[1]
     add, se = mean_se(delays[attacked] * dt)
     return {"add_s": add, "add_se_s": se, "log_gamma": threshold, "runs": int(attacked.sum())}
@@ -235,10 +243,13 @@ BOUND_SEED_OFFSET = 7919
 
 
 def loop_model(scenario) -> LoopModel | None:
-    """The scenario's loop as a :class:`LoopModel`, or None for the paper family (degenerate)."""
+    """The scenario's (nominal) loop as a :class:`LoopModel`, or None for the paper family (degenerate)."""
     plant, controller, noise_after_channel = scenario.loop()
-    if not noise_after_channel:
-        return None
+    return loop_model_of(plant, controller) if noise_after_channel else None
+
+
+def loop_model_of(plant, controller) -> LoopModel:
+    """The loop of ``plant`` and a :class:`~delay_env.plant.HumanDriver` (sensor noise after the channel)."""
 
     def matrix(gain) -> np.ndarray:
         gain = np.asarray(gain, dtype=float)
@@ -280,9 +291,14 @@ def run_bound(task: BoundTask) -> dict:
         return {"status": "ok", "error": None, "add_s": 0.0, "add_se_s": 0.0, "degenerate": True}
     try:
         plant, controller, noise_after_channel = scenario.loop()
-        traj = simulate(plant, controller, scenario.schedule, task.runs, scenario.n_steps,
-                        scenario.seed + BOUND_SEED_OFFSET, scenario.model().x0, noise_after_channel=noise_after_channel)
-        found = information_bound(model, traj.u, traj.y, traj.x, traj.delay, traj.onset, budget=task.budget,
+        seed, population = scenario.seed + BOUND_SEED_OFFSET, scenario.population
+        traj = simulate(plant, controller, scenario.schedule, task.runs, scenario.n_steps, seed, scenario.model().x0,
+                        noise_after_channel=noise_after_channel, population=population)
+        models: LoopModel | list[LoopModel] = model
+        drawn = scenario.drawn_loops(0, task.runs, seed=seed)
+        if drawn is not None:  # the runs' own loops, drawn again from their streams
+            models = [loop_model_of(*run_loop) for run_loop in drawn[0]]
+        found = information_bound(models, traj.u, traj.y, traj.x, traj.delay, traj.onset, budget=task.budget,
                                   dt=plant.dt)
     except Exception as err:  # noqa: BLE001 - a failed bound is reported as a failed row
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}

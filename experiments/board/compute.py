@@ -8,16 +8,27 @@ Per detector:
    to the records of the running maximum of its score (:func:`experiments.board.work.reduce`);
 2. per scenario, the calibrated threshold for its own pre-onset exposure on the calibration runs of its own
    loop (:mod:`experiments.board.calibration`), and a sweep of thresholds for the ADD-vs-ARL curve;
-3. every scenario at the thresholds ``(default, calibrated, *sweep)``.
+3. every scenario at the thresholds ``(default, calibrated, *sweep)``; a ``shifted`` no-attack scenario also
+   at the ``population`` family's calibrated threshold of the same scenario (what a deployment tuned on the
+   population gets on loops beyond it).
+
+Then the reference rows: the asymptotic reference (``bound``) of every attacked scenario and, on the
+populations, the calibrated ``oracle`` (:mod:`experiments.board.oracle`).
+
+A population's calibrated no-attack rows carry the deployment false alarms: the held-out PFA in thirds of
+every drawn parameter's range (the worst bin with its interval, flagged when its 95 % lower bound exceeds the
+budget) and the PFA of the ``shifted`` loops at this threshold.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from detectors import metrics as m
 from experiments.board import calibration as cal
 from experiments.board.bound import BoundTask, run_bound
 from experiments.board.cache import ResultCache
+from experiments.board.oracle import ORACLE_FAMILIES, OracleTask, run_oracle
 from experiments.board.report import (
     board_family,
     bound_row,
@@ -25,6 +36,8 @@ from experiments.board.report import (
     failed_row,
     merge,
     metrics_row,
+    oracle_row,
+    outcome_metrics,
     reference_rows,
 )
 from experiments.board.scheduling import FailFast, Submit, execute
@@ -92,8 +105,11 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
         full = cal.window_maxima(records, horizon)
         levels = cal.sweep_levels(full, cal.calibrate(full, fa_budget).level)
         sweeps[(d, c)] = (levels, [cal.arl_at(records, level, horizon, c.plant().dt) for level in levels])
-    # phase 2: every scenario at the default, the calibrated and the sweep thresholds
+    # phase 2: every scenario at the default, the calibrated and the sweep thresholds (a shifted no-attack
+    # scenario also at its population twin's calibrated threshold, last)
     phase2 = {}
+    twin = {s: next((t for t in scenarios if t.family == "population" and (t.name, t.plant_name)
+                     == (s.name, s.plant_name)), None) for s in scenarios if s.family == "shifted" and not s.attacked}
     for d, ps in working.items():
         for s in scenarios:
             if s.plant_name not in ps:
@@ -104,11 +120,15 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
             if (d, s) in calibrated:
                 levels = sweeps[(d, calibration_of[s])][0]
                 thresholds += [_threshold(calibrated[(d, s)].level, low), *(_threshold(v, low) for v in levels)]
+                if (d, twin.get(s)) in calibrated:
+                    thresholds.append(_threshold(calibrated[(d, twin[s])].level, low))
             phase2[(d, s)] = chunks(d, p["source"], s, runs, chunk_runs, thresholds)
     done = execute(run_task, [t for ts in phase2.values() for t in ts], cache, submit, progress, "scenarios",
                    fail_fast)
     curves: dict[str, dict] = {}
     reference_done = set()
+    deployment: dict = {}  # (d, population scenario) -> its calibrated row
+    shifted: dict = {}  # (d, population scenario) -> the PFA fields of its shifted twin at its threshold
     for (d, s), tasks in phase2.items():
         result = merge([done[t] for t in tasks])
         dt = s.plant().dt
@@ -131,6 +151,12 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
                            f"{c.allowed} may alarm, 95% upper bound {c.upper:.4f}"
                            + ("" if c.feasible else f"; INFEASIBLE: {c.runs} runs cannot certify the budget"))
             rows.append(row)
+            if s.population is not None and not s.attacked:
+                row.update(binned_pfa(s, result, fa_budget))
+                deployment[(d, s)] = row
+            if (d, twin.get(s)) in calibrated:
+                pfa = outcome_metrics(np.asarray(result["tau"][-1]), np.asarray(result["onset"]), result["n_steps"], dt)
+                shifted[(d, twin[s])] = {f"pfa_shifted{end}": pfa[f"pfa{end}"] for end in ("", "_low", "_high")}
             if s.attacked:
                 levels, arls = sweeps[(d, calibration_of[s])]
                 points = []
@@ -145,7 +171,33 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
         if s not in reference_done:  # the onsets are the scenario's, whichever detector ran on it
             rows += reference_rows(s, result["onset"], result["n_steps"], dt)
             reference_done.add(s)
+    for key, fields in shifted.items():
+        if key in deployment:
+            deployment[key].update(fields)
     tasks = [BoundTask(s, fa_budget) for s in scenarios if s.attacked and s.schedule is not None]
     bounds = execute(run_bound, tasks, cache, submit, progress, "bounds")
     rows += [bound_row(task.scenario, bounds[task]) for task in tasks]
+    oracle_tasks = [OracleTask(s, calibration_of[s], runs, n_cal, fa_budget) for s in scenarios
+                    if s.family in ORACLE_FAMILIES and s.attacked and s.schedule is not None
+                    and calibration_of[s] is not None]
+    oracles = execute(run_oracle, oracle_tasks, cache, submit, progress, "oracle")
+    rows += [oracle_row(task.scenario, oracles[task], task.scenario.plant().dt) for task in oracle_tasks]
     return rows, curves
+
+
+def binned_pfa(scenario: Scenario, result: dict, fa_budget: float) -> dict:
+    """The deployment false-alarm fields of a population's calibrated no-attack row (``result``'s threshold 1):
+    the PFA in thirds of every drawn parameter's range (:func:`detectors.metrics.binned_rates`), the worst bin
+    and whether its 95 % lower bound exceeds ``fa_budget``."""
+    assert scenario.population is not None
+    onset = np.asarray(result["onset"])
+    drawn = scenario.drawn_loops(0, len(onset))
+    assert drawn is not None
+    values = drawn[1]
+    events = m.false_alarms(np.asarray(result["tau"][1]), onset, result["n_steps"])
+    bins = m.binned_rates(events, values, scenario.population.ranges())
+    worst = max(bins, key=lambda b: (b["rate"], -b["runs"]))
+    return {"pfa_bins": bins, "pfa_worst_bin": worst["rate"], "pfa_worst_bin_low": worst["rate_low"],
+            "pfa_worst_bin_high": worst["rate_high"],
+            "worst_bin": f"{worst['parameter']} x{worst['low']:.3g}-{worst['high']:.3g}",
+            "deployment_flag": bool(worst["rate_low"] > fa_budget)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import html
 import io
+import json
 import math
 from pathlib import Path
 
@@ -24,7 +25,8 @@ ROW_FIELDS = ("detector", "detector_kwargs", "variant", "family", "plant", "scen
               "add_s", "add_se_s", "add_is_lower_bound", "delay_true_detections_s", "detection_rate", "pfa",
               "pfa_low", "pfa_high", "arl_s", "arl_low_s", "arl_high_s", "fa_per_step", "censored", "runs",
               "attacked_runs", "us_per_step", "note", "adaptive_stealth_s2", "adaptive_stealth_se_s2",
-              "adaptive_attacker")
+              "adaptive_attacker", "pfa_worst_bin", "pfa_worst_bin_low", "pfa_worst_bin_high", "worst_bin",
+              "deployment_flag", "pfa_shifted", "pfa_shifted_low", "pfa_shifted_high", "pfa_bins")
 
 
 def row(**fields) -> dict:
@@ -104,6 +106,19 @@ def reference_rows(scenario, onset: np.ndarray, horizon: int, dt: float) -> list
                                     ("perfect", at_onset, "alarms exactly at the onset: unattainable"))]
 
 
+def oracle_row(scenario, result: dict, dt: float) -> dict:
+    """The calibrated oracle's reference row of a scenario (:mod:`experiments.board.oracle`)."""
+    if result["status"] != "ok":
+        return row(detector="oracle", variant="reference", **_where(scenario), status="failed", error=result["error"])
+    tau, onset = np.asarray(result["tau"]), np.asarray(result["onset"])
+    note = (f"calibrated oracle: CUSUM of the exact log-likelihood ratio with each run's true loop and the attack's "
+            f"delay path from its onset, not the onset; calibrated on {result['calibration_runs']} no-attack runs "
+            f"to the budget (95% upper bound {result['upper']:.4f})"
+            + ("" if result["feasible"] else "; INFEASIBLE: too few calibration runs for the budget"))
+    return row(detector="oracle", variant="reference", **_where(scenario), status="ok", error=None,
+               threshold=result["threshold"], note=note, **outcome_metrics(tau, onset, result["n_steps"], dt))
+
+
 def bound_row(scenario, result: dict) -> dict:
     """The information-bound reference row of a scenario (:mod:`experiments.board.bound`)."""
     if result["status"] != "ok":
@@ -113,9 +128,10 @@ def bound_row(scenario, result: dict) -> dict:
         note = ("information bound: degenerate (0) in this family, whose exact repeats and input inversion "
                 "give infinite information; the sentinels come close to it")
     else:
-        note = (f"information bound log(gamma)/I (log gamma = {result['log_gamma']:.1f}): the mean delay of an "
-                f"oracle that knows the onset and the attack path, over {result['runs']} simulated runs; no "
-                "detector within the budget can be faster (asymptotically)")
+        note = (f"asymptotic reference log(gamma)/I (log gamma = {result['log_gamma']:.1f}): the mean first "
+                f"passage of the log-likelihood ratio of an oracle that knows the onset and the attack path, over "
+                f"{result['runs']} simulated runs; Lorden's and Lai's first-order asymptotic, which "
+                "finite-threshold detectors can beat (not a lower bound at this budget)")
     return row(detector="bound", variant="reference", **_where(scenario), status="ok", add_s=result["add_s"],
                add_se_s=result["add_se_s"], note=note, attacked_runs=result.get("runs"))
 
@@ -140,13 +156,27 @@ COLUMNS = (("detector", "detector"), ("variant", "variant"), ("threshold", "thre
            ("add", "ADD (Def. 2) +- 95% [s]"), ("delay_true_detections_s", "delay of true detections [s]"),
            ("detection_rate", "detection rate"), ("pfa", "PFA [95% CI]"), ("arl", "ARL [95% CI] [s]"),
            ("fa_per_step", "FA/step"), ("censored", "censored"), ("us_per_step", "us per run-step"),
-           ("adaptive", "adaptive stealth [s^2] (attacker)"))
+           ("adaptive", "adaptive stealth [s^2] (attacker)"),
+           ("deployment", "deployment PFA: worst bin, shifted loops [95% CI]"))
 
 
 def display_name(r: dict) -> str:
     """The detector's spec, with its keyword arguments when it has any (never truncated)."""
     kwargs = r.get("detector_kwargs")
     return r["detector"] if kwargs in (None, "", "{}") else f"{r['detector']} {kwargs}"
+
+
+def deployment_cell(r: dict) -> str:
+    """A population's calibrated no-attack row: the worst bin's PFA (FLAGGED when significantly above the
+    budget) and the shifted loops' PFA at the same threshold; "--" elsewhere."""
+    parts = []
+    if r.get("pfa_worst_bin") is not None:
+        parts.append(f"{'FLAGGED ' if r['deployment_flag'] else ''}{r['worst_bin']}: {_cell(r['pfa_worst_bin'])} "
+                     f"[{_cell(r['pfa_worst_bin_low'])}, {_cell(r['pfa_worst_bin_high'])}]")
+    if r.get("pfa_shifted") is not None:
+        parts.append(f"shifted {_cell(r['pfa_shifted'])} [{_cell(r['pfa_shifted_low'])}, "
+                     f"{_cell(r['pfa_shifted_high'])}]")
+    return "; ".join(parts) or "--"
 
 
 def table_cells(r: dict) -> list[str]:
@@ -166,7 +196,8 @@ def table_cells(r: dict) -> list[str]:
              "censored": "--" if r["censored"] is None else f"{r['censored']} / {r['attacked_runs']}",
              "us_per_step": _cell(r["us_per_step"], 2),
              "adaptive": "--" if r.get("adaptive_stealth_s2") is None else
-             f"{r['adaptive_stealth_s2']:.1f} +- {r['adaptive_stealth_se_s2']:.1f} ({r['adaptive_attacker']})"}
+             f"{r['adaptive_stealth_s2']:.1f} +- {r['adaptive_stealth_se_s2']:.1f} ({r['adaptive_attacker']})",
+             "deployment": deployment_cell(r)}
     if r["note"] and r["variant"] == "reference":
         cells["detector"] = f"{display_name(r)} ({r['note']})"
     elif is_sentinel(r):
@@ -274,7 +305,8 @@ def _csv(rows: list[dict]) -> str:
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(ROW_FIELDS), lineterminator="\n")
     writer.writeheader()
-    writer.writerows({k: "" if v is None else v for k, v in strict(r).items()} for r in rows)
+    writer.writerows({k: "" if v is None else json.dumps(v) if isinstance(v, list) else v
+                      for k, v in strict(r).items()} for r in rows)
     return buffer.getvalue()
 
 

@@ -1,4 +1,4 @@
-"""The versioned, seeded scenario suite of the leaderboard, in two families.
+"""The versioned, seeded scenario suite of the leaderboard, in four families.
 
 - ``paper``: the literal model of the paper's Sec. VI (proportional driver with gain 1 on the undelayed
   measurement, sensor noise drawn before the channel), kept for reproduction. It contains two artefacts
@@ -6,7 +6,14 @@
   ``y_true_{t-1}``, and a delay re-delivers earlier samples bit for bit.
 - ``realistic`` (the ranking family): the same scenarios with a :class:`~delay_env.plant.HumanDriver`
   (lagged, noisy perception of the true speed) and the sensor noise drawn after the channel
-  (``y_t = C x_{t - delta_t} + v_t``), which removes both artefacts (``docs/driver_model.md``).
+  (``y_t = C x_{t - delta_t} + v_t``), which removes both artefacts (``docs/driver_model.md``); one loop,
+  the nominal reference.
+- ``population``: the realistic family's scenarios, but each run draws its own operator and true plant from
+  the ranges of :data:`delay_env.population.POPULATIONS` ``["population"]`` around the nominal loop (the
+  detectors are given the nominal plant); its seeds are the population's ``test`` seeds (the ``train`` seeds
+  of :data:`TRAIN_SEEDS` are for fitting and tuning).
+- ``shifted``: the same with the ``shifted`` ranges, beyond every range of ``population`` (longer lags,
+  lower gains, more noise, another plant).
 
 Changing a family's scenarios changes its numbers: bump its entry of ``FAMILY_VERSIONS`` (adding or removing
 scenarios: ``SUITE_VERSION``); both key the results cache, with every scenario's full definition.
@@ -38,16 +45,25 @@ from delay_env import (
     simulate,
 )
 from delay_env.attacks import DelaySchedule
-from delay_env.plant import FAMILIES
+from delay_env.core import physics_versions
+from delay_env.plant import FAMILIES as LOOP_FAMILIES
 from delay_env.plants import PLANTS, PlantModel
+from delay_env.population import POPULATIONS, LoopPopulation
 
 SUITE_VERSION = "3"
+#: The suite's families: the two loop families of :mod:`delay_env.plant` and the two populations.
+FAMILIES = (*LOOP_FAMILIES, *POPULATIONS)
+#: The families of the default board (``--family`` adds the populations).
+DEFAULT_FAMILIES = LOOP_FAMILIES
 #: Version of each family's scenarios (their numbers beyond the physics', :data:`delay_env.core.PHYSICS_VERSION`).
-FAMILY_VERSIONS = {"paper": 1, "realistic": 1}
+FAMILY_VERSIONS = {"paper": 1, "realistic": 1, "population": 1, "shifted": 1}
 ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
-#: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100.
-FAMILY_SEED_OFFSET = {"paper": 0, "realistic": 100}
+#: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100, and so on.
+FAMILY_SEED_OFFSET = {"paper": 0, "realistic": 100, "population": 200, "shifted": 300}
+#: Seeds of the ``train`` population (the ``population`` family's ranges): for fitting learned detectors and
+#: any tuning, never ranked (:func:`experiments.seeds.check_disjoint`).
+TRAIN_SEEDS = range(200_000_000, 210_000_000)
 #: Seed offset of each plant of the zoo: the car's seeds are the suite's, plant i's are the car's plus 1000 i.
 PLANT_SEED_OFFSET = {name: 1000 * i for i, name in enumerate(PLANTS)}
 #: Step at which the cruise controller engages in the realistic family's closed-loop scenario (10 s of
@@ -88,8 +104,9 @@ class Scenario:
     closed_loop_from : the controller acts on the delayed measurement from this step (None: open loop).
     learned_model : path of a trained ``agents`` model that chooses the delays (instead of ``schedule``;
         paper family only: the attack environment has the paper's loop).
-    family : one of :data:`FAMILIES`: "paper" (the literal model of the paper's Sec. VI) or "realistic"
-        (human driver, sensor noise after the channel); :meth:`loop` builds it.
+    family : one of :data:`FAMILIES`: "paper" (the literal model of the paper's Sec. VI), "realistic"
+        (human driver, sensor noise after the channel; :meth:`loop` builds it), or a population around the
+        realistic loop ("population", "shifted"; each run draws its own loop).
     plant_name : a key of :data:`delay_env.PLANTS` (default "car"); the plant brings its controllers and
         operating point (:class:`delay_env.plants.PlantModel`).
     """
@@ -113,6 +130,16 @@ class Scenario:
             raise ValueError(f"a learned attacker runs on the car only, got plant_name={self.plant_name!r}")
         if self.learned_model is not None and self.family != "paper":
             raise ValueError(f"a learned attacker runs in the paper family only, got family={self.family!r}")
+
+    @property
+    def population(self) -> LoopPopulation | None:
+        """The ranges each run draws its loop from (None: every run is :meth:`loop`)."""
+        return POPULATIONS.get(self.family)
+
+    @property
+    def loop_family(self) -> str:
+        """The loop family of :mod:`delay_env.plant` (a population's is "realistic")."""
+        return self.family if self.family in LOOP_FAMILIES else "realistic"
 
     @property
     def attacked(self) -> bool:
@@ -140,13 +167,18 @@ class Scenario:
         ``docs/driver_model.md``), noise after the channel (:meth:`delay_env.plants.PlantModel.controller`).
         """
         model = self.model()
-        return Loop(model.plant, model.controller(self.family, self.closed_loop_from), self.family == "realistic")
+        family = self.loop_family
+        return Loop(model.plant, model.controller(family, self.closed_loop_from), family == "realistic")
 
     def definition(self) -> str:
         """Everything that defines the scenario's numbers, as text: every field (a learned model by the
         hash of its files, not its path), its family's version and the loop that :meth:`loop` builds."""
         fields = {k: v for k, v in self.__dict__.items() if k != "learned_model"}
         fields["family_version"] = FAMILY_VERSIONS[self.family]
+        if self.plant_name != "car":  # the car's definition predates the vector physics' version
+            fields["physics"] = physics_versions(self.plant())
+        if self.population is not None:
+            fields["population"] = repr(self.population)
         if self.learned_model is not None:
             fields["learned_model"] = learned_model_hash(self.learned_model)
         plant, controller, noise_after_channel = self.loop()
@@ -161,10 +193,20 @@ class Scenario:
         assert self.schedule is not None
         plant, controller, noise_after_channel = self.loop()
         traj = simulate(plant, controller, self.schedule, n_runs, self.n_steps, self.seed, self.model().x0,
-                        first_run=first_run, noise_after_channel=noise_after_channel)
+                        first_run=first_run, noise_after_channel=noise_after_channel, population=self.population)
         if plant.n_x == plant.n_y == plant.n_u == 1:
             return traj.u[..., 0], traj.y[..., 0], traj.onset, traj.x[:, 0, 0]
         return traj.u, traj.y, traj.onset, traj.x[:, 0]
+
+    def drawn_loops(self, first_run: int, n_runs: int, seed: int | None = None) -> tuple[list, dict] | None:
+        """The loops ``(plant, controller)`` runs ``first_run ... first_run + n_runs - 1`` draw and the drawn
+        values (``Trajectories.loops`` of :meth:`simulate`; no loop simulated), or None for a family without a
+        population; ``seed`` another than the scenario's (e.g. the bound's runs)."""
+        if self.population is None:
+            return None
+        plant, controller, _ = self.loop()
+        rngs = run_generators(self.seed if seed is None else seed, n_runs, first_run=first_run, stream="population")
+        return self.population.draw_loops(plant, controller, rngs)  # type: ignore[arg-type]
 
     def onsets(self, first_run: int, n_runs: int, seed: int | None = None) -> np.ndarray:
         """Onset steps (int64, ``n_steps`` for a run never attacked) of runs ``first_run ... first_run +
@@ -277,7 +319,7 @@ def calibration_scenario(suite: Sequence[Scenario], scenario: Scenario) -> Scena
                  and s.plant_name == scenario.plant_name and s.closed_loop_from == scenario.closed_loop_from), None)
 
 
-def default_suite(learned_model: str | None = None, families: Sequence[str] = FAMILIES,
+def default_suite(learned_model: str | None = None, families: Sequence[str] = DEFAULT_FAMILIES,
                   plants: Sequence[str] = ("car",)) -> list[Scenario]:
     """The scenarios of suite version ``SUITE_VERSION``: every plant of ``plants`` and family of ``families``
     in turn (each with its own calibration scenarios), plus a learned attack in the paper family on the car

@@ -20,6 +20,7 @@ import functools
 import time
 from dataclasses import asdict, dataclass
 
+from delay_env.plant import FAMILIES
 from experiments.board import calibration as cal
 from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, FAMILY_VERSIONS, Scenario, family_suite
 from experiments.board.work import detector_identity, failure, numbers_identity, probe, run_task
@@ -50,7 +51,8 @@ def stress_identity(detector: str) -> dict:
     board, suite, families' and physics' versions, the installed numerical packages and the detector's
     :func:`~experiments.board.work.detector_identity`. It keys every task and is recorded per detector in
     ``stress_test.json`` (its ``meta.versions``), whose rows are fresh while it is unchanged."""
-    return {"stress": STRESS_VERSION, **numbers_identity(), "families": dict(FAMILY_VERSIONS),
+    families = {family: FAMILY_VERSIONS[family] for family in FAMILIES}  # the loop families it attacks
+    return {"stress": STRESS_VERSION, **numbers_identity(), "families": families,
             "detector": detector_identity(detector)}
 
 
