@@ -69,6 +69,8 @@ from experiments.board.report import (
     board_family,
     display_name,
     group_of,
+    oracle_lines,
+    oracle_ratios,
     plant_ranking,
     ranking_lines,
     write_reports,
@@ -243,13 +245,15 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             "plants": list(args.plants), "command": command,
             "task_timeout_s": args.task_timeout, "versions": versions(args.detectors),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
-            "failed": failed, "curves": curves, "ranking": plant_ranking(rows),
+            "failed": failed, "curves": curves, "ranking": plant_ranking(rows), "oracle_ratios": oracle_ratios(rows),
             "descriptions": {f"{board_family(s.family, s.plant_name)}/{s.name}": s.description for s in suite},
             "stress_test": stress_notes, "seconds": time.perf_counter() - start}
     outputs = write_reports(rows, args.out, meta)
     print(summary(rows))
     if len(args.plants) > 1:
         print("\n".join(ranking_lines(meta["ranking"])))
+    if meta["oracle_ratios"]:
+        print("\n".join(oracle_lines(meta["oracle_ratios"])))
     if any("INFEASIBLE" in (r["note"] or "") for r in rows):
         needed = math.ceil(math.log(1 - CONFIDENCE) / math.log(1 - args.fa_budget))
         print(f"WARNING: {args.calibration_runs} calibration runs cannot certify a false-alarm budget of "

@@ -30,6 +30,7 @@ from delay_env.core import PHYSICS_VERSION, physics_versions
 from delay_env.plant import FAMILIES
 from delay_env.versions import package_versions
 from detectors.registry import BUILTIN, load_detector
+from experiments.board.oracle import ORACLE_VERSION
 from experiments.board.suite import FAMILIES as SUITE_FAMILIES
 from experiments.board.suite import FAMILY_VERSIONS, SUITE_VERSION, family_suite
 
@@ -166,6 +167,18 @@ def family_numbers(family: str) -> list:
     return out
 
 
+def oracle_numbers() -> list:
+    """The calibrated oracle's statistic on the first three runs of ``population/table1`` with their paths."""
+    from delay_env import run_generators
+    from experiments.board.oracle import _models, oracle_statistic, relative_paths
+
+    scenario = next(s for s in family_suite("population") if s.name == "table1")
+    u, y, onset, x0 = scenario.simulate(0, 3)
+    process = scenario.schedule.process(run_generators(scenario.seed, 3, stream="attack"), scenario.n_steps)
+    path = relative_paths(process.take(scenario.n_steps), np.asarray(onset), scenario.n_steps)
+    return [oracle_statistic(_models(scenario, 0, 3), u, y, x0, path)]
+
+
 # -- the cases: name -> (versions it depends on, how to compute its numbers, which version to bump) ---------
 
 class Case:
@@ -207,6 +220,9 @@ def cases() -> dict[str, Case]:
             lambda f=family: family_numbers(f),
             f"FAMILY_VERSIONS[{family!r}] in experiments/board/suite.py (or PHYSICS_VERSION, if the simulator's "
             "cases fail too)")
+    found["oracle"] = Case(lambda: {"oracle": ORACLE_VERSION, "physics": PHYSICS_VERSION,
+                                    "family": FAMILY_VERSIONS["population"]}, oracle_numbers,
+                           "ORACLE_VERSION in experiments/board/oracle.py")
     return found
 
 

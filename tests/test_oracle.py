@@ -14,9 +14,10 @@ from experiments.board.bound import NO_INFORMATION, loop_model_of
 from experiments.board.oracle import oracle_statistic, relative_paths
 
 
-def full_matrix_cusum(model, u, y, x0, path) -> np.ndarray:
-    """One run, written out with explicit matrices: state [x_t .. x_{t-D+1}, b_t], F, Q, H, R; two Kalman filters
-    (delay 0 and the path since the last restart), S_t = max(0, S_{t-1} + log p_alt - log p_nom)."""
+def full_matrix_glr(model, u, y, x0, path, candidates, every) -> np.ndarray:
+    """One run, written out with explicit matrices: state [x_t .. x_{t-D+1}, b_t], F, Q, H, R; a nominal Kalman
+    filter and one per candidate onset nu (started every ``every`` steps from the nominal prediction, at most
+    ``candidates``, the lowest negative L(nu) replaced), S_t = max(0, max_nu L_t(nu))."""
     a, b, c, k = model.A[0, 0], model.B[0, 0], model.C[0, 0], model.driver_gain[0, 0]
     lag, rho = model.driver_lag, model.perception_bias_corr
     depth = max(int(path.max()), lag) + 1
@@ -30,34 +31,39 @@ def full_matrix_cusum(model, u, y, x0, path) -> np.ndarray:
     Q[depth, depth] = model.perception_bias_std[0] ** 2 * (1 - rho**2)
     G = np.zeros(size)
     G[0] = b
-    start_mean = np.r_[np.full(depth, x0), 0.0]
-    start_cov = np.zeros((size, size))
-    start_cov[depth, depth] = model.perception_bias_std[0] ** 2
-    filters = [[start_mean.copy(), start_cov.copy()], [start_mean.copy(), start_cov.copy()]]
-    total, since, out = 0.0, 0, []
+    nominal = {"m": np.r_[np.full(depth, x0), 0.0], "P": np.zeros((size, size))}
+    nominal["P"][depth, depth] = model.perception_bias_std[0] ** 2
+    kept: list[dict] = []  # candidates: onset nu, filter, L(nu)
+    out = []
     for t in range(len(y)):
+        if t % every == 0:
+            fresh = {"nu": t, "m": nominal["m"].copy(), "P": nominal["P"].copy(), "L": 0.0}
+            if len(kept) < candidates:
+                kept.append(fresh)
+            else:
+                lowest = min(range(len(kept)), key=lambda j: kept[j]["L"])
+                if kept[lowest]["L"] < 0:
+                    kept[lowest] = fresh
         informative = abs(u[t]) < model.u_max and (model.closed_loop_from is None or t < model.closed_loop_from)
         R = np.diag([model.R[0, 0], k**2 * model.perception_std[0] ** 2 if informative else NO_INFORMATION])
         obs = np.array([y[t], k * model.ref[0] - u[t]])
-        logliks = []
-        for f, d in zip(filters, (0, int(path[min(since, len(y) - 1)])), strict=True):
+
+        def step(f, d, R=R, obs=obs, u_t=u[t]):
             H = np.zeros((2, size))
             H[0, d] = c
             H[1, lag] += k * c
             H[1, depth] += k
-            m, P = f
-            S = H @ P @ H.T + R
-            e = obs - H @ m
-            logliks.append(-0.5 * (e @ np.linalg.solve(S, e) + np.log(np.linalg.det(2 * np.pi * S))))
-            K = P @ H.T @ np.linalg.inv(S)
-            m, P = m + K @ e, P - K @ H @ P
-            f[0], f[1] = F @ m + G * u[t], F @ P @ F.T + Q
-        total = max(0.0, total + logliks[1] - logliks[0])
-        out.append(total)
-        since += 1
-        if total == 0.0:
-            filters[1] = [filters[0][0].copy(), filters[0][1].copy()]
-            since = 0
+            S = H @ f["P"] @ H.T + R
+            e = obs - H @ f["m"]
+            K = f["P"] @ H.T @ np.linalg.inv(S)
+            m, P = f["m"] + K @ e, f["P"] - K @ H @ f["P"]
+            f["m"], f["P"] = F @ m + G * u_t, F @ P @ F.T + Q
+            return -0.5 * (e @ np.linalg.solve(S, e) + np.log(np.linalg.det(2 * np.pi * S)))
+
+        nominal_loglik = step(nominal, 0)
+        for f in kept:
+            f["L"] += step(f, int(path[min(t - f["nu"], len(y) - 1)])) - nominal_loglik
+        out.append(max(0.0, *(f["L"] for f in kept)))
     return np.array(out)
 
 
@@ -72,12 +78,13 @@ def population_runs(n_runs=3, n_steps=400, closed_loop_from=300):
     return models, traj.u[..., 0], traj.y[..., 0], traj.x[:, 0, 0], path
 
 
-def test_oracle_equals_the_written_out_full_matrix_filters():
+@pytest.mark.parametrize(("candidates", "every"), [(8, 1), (3, 2)])  # the default, and one that prunes often
+def test_oracle_equals_the_written_out_full_matrix_filters(candidates, every):
     models, u, y, x0, path = population_runs()
-    compiled = oracle_statistic(models, u, y, x0, path)
-    reference = oracle_statistic(models, u, y, x0, path, backend="numpy")
+    compiled = oracle_statistic(models, u, y, x0, path, candidates=candidates, every=every)
+    reference = oracle_statistic(models, u, y, x0, path, backend="numpy", candidates=candidates, every=every)
     for r, model in enumerate(models):
-        written = full_matrix_cusum(model, u[r], y[r], x0[r], path[r])
+        written = full_matrix_glr(model, u[r], y[r], x0[r], path[r], candidates, every)
         np.testing.assert_allclose(compiled[r], written, rtol=1e-8, atol=1e-8)
         np.testing.assert_allclose(reference[r], written, rtol=1e-8, atol=1e-8)
     assert (compiled[:, 150:300].max(axis=1) > 20).all()  # the 0.4 s delay from 15-20 s is seen at once
@@ -104,3 +111,24 @@ def test_bad_inputs_are_refused():
     vehicle = PLANTS["longitudinal_vehicle"]()
     with pytest.raises(ValueError, match="scalar plants"):
         oracle_statistic([loop_model_of(vehicle.plant, vehicle.controller("realistic"))] * 2, u, y, x0, path)
+
+
+def test_oracle_ratio_takes_the_fastest_ranked_detector_with_a_delta_method_interval():
+    from experiments.board.report import oracle_lines, oracle_ratios, row
+
+    where = {"family": "population", "plant": "car", "scenario": "table1", "status": "ok"}
+    rows = [row(detector="oracle", variant="reference", add_s=1.0, add_se_s=0.02, **where),
+            row(detector="glr", variant="calibrated", add_s=3.0, add_se_s=0.09, add_is_lower_bound=False, **where),
+            row(detector="cusum", variant="calibrated", add_s=4.0, add_se_s=0.01, add_is_lower_bound=False, **where),
+            row(detector="sentinel-repeat", variant="calibrated", add_s=0.1, add_se_s=0.0, **where),
+            row(detector="cusum", variant="default", add_s=0.5, add_se_s=0.0, **where),
+            row(detector="glr", variant="calibrated", add_s=0.2, add_se_s=0.0, add_is_lower_bound=False,
+                **{**where, "scenario": "ramp"})]  # another scenario, no oracle row there
+    (ratio,) = oracle_ratios(rows)
+    spread = 1.96 * np.hypot(0.09 / 3.0, 0.02 / 1.0)
+    assert ratio["detector"] == "glr" and ratio["ratio"] == pytest.approx(3.0)
+    assert ratio["ratio_low"] == pytest.approx(3.0 * np.exp(-spread))
+    assert ratio["ratio_high"] == pytest.approx(3.0 * np.exp(spread))
+    assert ratio["oracle_half_width"] == pytest.approx(0.0392)
+    assert "| population / table1 | glr | 3.00 | 1.00 | 3.00 [" in "\n".join(oracle_lines([ratio]))
+    assert oracle_ratios([r for r in rows if r["detector"] != "oracle"]) == []

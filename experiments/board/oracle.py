@@ -1,24 +1,26 @@
-"""The calibrated oracle: a CUSUM of the exact log-likelihood ratio that knows each run's true loop and the
+"""The calibrated oracle: a GLR of the exact log-likelihood ratio that knows each run's true loop and the
 attack's delay path relative to its onset, but not the onset (the board's ``oracle`` reference row).
 
-Per run two Kalman filters of the loop as a linear-Gaussian model (:class:`experiments.board.bound.LoopModel`,
+Per run Kalman filters of the loop as a linear-Gaussian model (:class:`experiments.board.bound.LoopModel`,
 scalar plants): the state ``s_t = [x_t, x_{t-1}, ..., x_{t-D+1}, b_t]`` holds the lagged speeds and the
 driver's slow estimation error; the measurements are ``y_t = c x_{t-d} + v_t`` and, while the operator drives
 and ``|u_t| < u_max``, ``k ref - u_t = k (c x_{t-L} + b_t + e_t)``. The nominal filter has ``d = 0``; the
-alternative reads ``y_t`` with ``d = path[t - nu]``, the attack's delay ``t - nu`` steps after a candidate
-onset ``nu``. With ``l_t`` the log-likelihood ratio of the two one-step predictive densities of step t,
+filter of a candidate onset ``nu`` reads ``y_t`` with ``d = path[t - nu]``, the attack's delay ``t - nu`` steps
+after ``nu``, and starts from the nominal filter's prediction at ``nu``. With ``l_t(nu)`` the log-likelihood
+ratio of the two one-step predictive densities of step t, the candidate's exact log-likelihood ratio of
+"onset nu" against "no attack" is ``L_t(nu) = sum_{s = nu}^{t} l_s(nu)``, and the statistic is the GLR over
+the candidates kept,
 
-    S_t = max(0, S_{t-1} + l_t),    S_{-1} = 0,
+    S_t = max(0, max_nu L_t(nu)).
 
-and whenever ``S_t = 0`` the alternative restarts from the nominal filter's posterior with ``nu = t + 1``
-(before an onset both models are the same law, so ``S_t`` is the exact log-likelihood ratio of onset ``nu``
-against no attack: the CUSUM's recursion with the onset at its last reset). Like every detector it is
-calibrated on the scenario's clean calibration runs to the board's budget (each calibration run gets the path
-the scenario's schedule draws for it), so its ADD is attainable by a detector that knows the loop and the
-attack law: a reference, not a bound.
-
-Not on the board yet (:data:`ORACLE_FAMILIES` is empty): restarting at the last zero loses the true onset
-when the statistic returns to 0 just after it, so detectors beat it (see :data:`ORACLE_FAMILIES`).
+A candidate onset starts every :data:`CANDIDATE_EVERY` steps; at most :data:`CANDIDATES` are kept, a new one
+replacing the candidate of lowest ``L_t`` if that is negative (a pruned, window-free variant of Lai's (1998)
+window-limited GLR: the candidates with the most evidence survive, so the true onset, once its evidence grows,
+is not dropped; the CUSUM recursion with restarts, one candidate, lost it: 1.6-3.1 s where this takes
+0.9 s). Like every detector it is calibrated
+on the scenario's clean calibration runs to the board's budget (each calibration run gets the path the
+scenario's schedule draws for it), so its ADD is attainable by a detector that knows the loop and the attack
+law: a reference, not a bound.
 """
 
 from __future__ import annotations
@@ -29,6 +31,13 @@ import numba
 import numpy as np
 
 from experiments.board.bound import DEPTH_CAP, NO_INFORMATION, LoopModel
+
+#: Candidate onsets kept at most per run, and the steps between two candidate onsets. Measured on population
+#: table1 / closed-loop (300 runs, 600 calibration runs): ADD 0.90 / 0.85 s with 4, 8, 16 or 32 candidates
+#: started every step, 1.6 / 0.85 s with 2, 1.6 / 3.1 s with 1 (the CUSUM restart), 2.1 / 1.05 s with 16
+#: started every 5 steps (a delay's evidence comes at its onset, which a grid misses).
+CANDIDATES = 8
+CANDIDATE_EVERY = 1
 
 
 def _stack(models: list[LoopModel]) -> dict[str, np.ndarray]:
@@ -53,14 +62,21 @@ def _stack(models: list[LoopModel]) -> dict[str, np.ndarray]:
 
 
 def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: np.ndarray,
-                     path: np.ndarray, backend: str = "auto") -> np.ndarray:
+                     path: np.ndarray, backend: str = "auto", candidates: int = CANDIDATES,
+                     every: int = CANDIDATE_EVERY, operator_channel: bool = True) -> np.ndarray:
     """``S_t`` (n, T) of every run: ``models`` one per run, ``u``, ``y`` (n, T), ``x0`` (n,) the known start,
     ``path`` (n, T) integers: the delay of the attack ``k`` steps after its onset (capped at
-    :data:`~experiments.board.bound.DEPTH_CAP`). ``backend``: "auto" (the compiled kernel) or "numpy" (the
-    readable reference, batched over runs; equal to rounding)."""
+    :data:`~experiments.board.bound.DEPTH_CAP`); ``candidates`` onsets kept at most, one started every ``every``
+    steps. ``operator_channel=False`` never reads ``k ref - u_t`` (an oracle of the sensor path alone, ``u``
+    an exogenous input). ``backend``: "auto" (the compiled kernel) or "numpy" (the readable reference, batched
+    over runs and candidates; equal to rounding)."""
     if backend not in ("auto", "numpy"):
         raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
+    if int(candidates) < 1 or int(every) < 1:
+        raise ValueError(f"candidates and every must be >= 1, got candidates={candidates}, every={every}")
     p = _stack(models)
+    if not operator_channel:
+        p["closed"] = np.zeros_like(p["closed"])  # "closed from step 0": the input never informs
     n, horizon = y.shape
     u, y = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(y, dtype=float)
     if u.shape != y.shape or np.shape(x0) != (n,) or np.shape(path) != (n, horizon) or len(models) != n:
@@ -68,54 +84,56 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
                          f"x0 {np.shape(x0)}, path {np.shape(path)}, {len(models)} models")
     path = np.ascontiguousarray(np.minimum(np.asarray(path, dtype=np.int64), DEPTH_CAP))
     depth = int(max(path.max(initial=0), p["lag"].max(initial=0))) + 1
-    if backend == "auto":
-        statistic = np.empty((n, horizon))
-        _oracle_kernel(u, y, np.asarray(x0, dtype=float), path, p["a"], p["b"], p["c"], p["q"], p["r"], p["k"],
-                       p["lag"], p["se2"], p["sb2"], p["rho"], p["ref"], p["u_max"], p["closed"], depth, statistic)
-        return statistic
-    size, bias, rows = depth + 1, depth, np.arange(n)
-    a, b, c, k, rho = p["a"], p["b"], p["c"], p["k"], p["rho"]
-    q_bias = p["sb2"] * (1.0 - rho**2)
-    mean = np.zeros((n, size))
-    mean[:, :depth] = np.asarray(x0, dtype=float)[:, None]
-    cov = np.zeros((n, size, size))
-    cov[:, bias, bias] = p["sb2"]
-    filters = [[mean, cov], [mean.copy(), cov.copy()]]  # [nominal, alternative]
-    since = np.zeros(n, dtype=np.int64)
+    x0 = np.asarray(x0, dtype=float)
     statistic = np.empty((n, horizon))
-    total = np.zeros(n)
+    if backend == "auto":
+        _oracle_kernel(u, y, x0, path, p["a"], p["b"], p["c"], p["q"], p["r"], p["k"], p["lag"], p["se2"],
+                       p["sb2"], p["rho"], p["ref"], p["u_max"], p["closed"], depth, int(candidates), int(every),
+                       statistic)
+        return statistic
+    # the reference: filter rows (run, slot), slot 0 the nominal filter, slots 1 ... K the candidates
+    n_f = 1 + int(candidates)
+    q = {name: np.repeat(value, n_f) for name, value in p.items()}
+    size, bias, rows = depth + 1, depth, np.arange(n * n_f)
+    a, b, c, k, rho, lag = q["a"], q["b"], q["c"], q["k"], q["rho"], q["lag"]
+    q_bias = q["sb2"] * (1.0 - rho**2)
+    mean = np.zeros((n * n_f, size))
+    mean[:, :depth] = np.repeat(x0, n_f)[:, None]
+    cov = np.zeros((n * n_f, size, size))
+    cov[:, bias, bias] = q["sb2"]
+    llr = np.full((n, n_f - 1), -np.inf)  # L_t(nu) of each slot, -inf while empty
+    since = np.zeros((n, n_f - 1), dtype=np.int64)
     for t in range(horizon):
-        u_t, y_t = u[:, t], y[:, t]
-        informative = (np.abs(u_t) < p["u_max"]) & ((p["closed"] < 0) | (t < p["closed"]))
-        r_u = np.where(informative, k**2 * p["se2"], NO_INFORMATION)
-        o_t = k * p["ref"] - u_t
-        loglik = []
-        for f, d in zip(filters, (np.zeros(n, dtype=np.int64), path[rows, np.minimum(since, horizon - 1)]),
-                        strict=True):
-            m, P = f
-            ph1 = c[:, None] * P[rows, :, d]
-            ph2 = k[:, None] * (c[:, None] * P[rows, :, p["lag"]] + P[:, :, bias])
-            s11 = c * ph1[rows, d] + p["r"]
-            s12 = k * (c * ph1[rows, p["lag"]] + ph1[:, bias])
-            s22 = k * (c * ph2[rows, p["lag"]] + ph2[:, bias]) + r_u
-            e1 = y_t - c * m[rows, d]
-            e2 = o_t - k * (c * m[rows, p["lag"]] + m[:, bias])
-            det = s11 * s22 - s12**2
-            loglik.append(-0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det
-                                  + np.log((2 * np.pi) ** 2 * det)))
-            k1 = (ph1 * s22[:, None] - ph2 * s12[:, None]) / det[:, None]
-            k2 = (ph2 * s11[:, None] - ph1 * s12[:, None]) / det[:, None]
-            m = m + k1 * e1[:, None] + k2 * e2[:, None]
-            P = P - k1[:, :, None] * ph1[:, None, :] - k2[:, :, None] * ph2[:, None, :]
-            f[0], f[1] = _predict(m, P, u_t, a, b, p["q"], rho, q_bias, depth)
-        total = np.maximum(0.0, total + loglik[1] - loglik[0])
-        statistic[:, t] = total
+        if t % every == 0:  # a candidate onset nu = t from the nominal prediction
+            slot = np.argmin(llr, axis=1)
+            take = np.flatnonzero(llr[np.arange(n), slot] < 0.0)
+            into = take * n_f + 1 + slot[take]
+            mean[into], cov[into] = mean[take * n_f], cov[take * n_f]
+            llr[take, slot[take]], since[take, slot[take]] = 0.0, 0
+        u_t, y_t = np.repeat(u[:, t], n_f), np.repeat(y[:, t], n_f)
+        d = np.concatenate([np.zeros((n, 1), dtype=np.int64), path[np.arange(n)[:, None],
+                                                                   np.minimum(since, horizon - 1)]], axis=1).ravel()
+        informative = (np.abs(u_t) < q["u_max"]) & ((q["closed"] < 0) | (t < q["closed"]))
+        r_u = np.where(informative, k**2 * q["se2"], NO_INFORMATION)
+        o_t = k * q["ref"] - u_t
+        ph1 = c[:, None] * cov[rows, :, d]
+        ph2 = k[:, None] * (c[:, None] * cov[rows, :, lag] + cov[:, :, bias])
+        s11 = c * ph1[rows, d] + q["r"]
+        s12 = k * (c * ph1[rows, lag] + ph1[:, bias])
+        s22 = k * (c * ph2[rows, lag] + ph2[:, bias]) + r_u
+        e1 = y_t - c * mean[rows, d]
+        e2 = o_t - k * (c * mean[rows, lag] + mean[:, bias])
+        det = s11 * s22 - s12**2
+        loglik = (-0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det
+                          + np.log((2 * np.pi) ** 2 * det))).reshape(n, n_f)
+        k1 = (ph1 * s22[:, None] - ph2 * s12[:, None]) / det[:, None]
+        k2 = (ph2 * s11[:, None] - ph1 * s12[:, None]) / det[:, None]
+        mean = mean + k1 * e1[:, None] + k2 * e2[:, None]
+        cov = cov - k1[:, :, None] * ph1[:, None, :] - k2[:, :, None] * ph2[:, None, :]
+        mean, cov = _predict(mean, cov, u_t, a, b, q["q"], rho, q_bias, depth)
+        llr = llr + (loglik[:, 1:] - loglik[:, :1])
+        statistic[:, t] = np.maximum(0.0, llr.max(axis=1))
         since += 1
-        restart = total == 0.0  # the alternative starts again from the nominal posterior, onset t + 1
-        if restart.any():
-            filters[1][0] = np.where(restart[:, None], filters[0][0], filters[1][0])
-            filters[1][1] = np.where(restart[:, None, None], filters[0][1], filters[1][1])
-            since[restart] = 0
     return statistic
 
 
@@ -140,88 +158,104 @@ def _predict(mean, cov, u, a, b, q, rho, q_bias, depth):
 
 
 @numba.njit(cache=True)
-def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_max, closed, depth, statistic):
-    """:func:`oracle_statistic` one run after the other (the same formulas, in plain loops)."""
+def _filter_step(m, P, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, depth, ph1, ph2, fresh):
+    """One filter's update with ``y_t`` read at delay ``d`` and the operator's channel, then its prediction,
+    in place; returns the step's log predictive density."""
+    size, bias = depth + 1, depth
+    for j in range(size):
+        ph1[j] = c * P[j, d]
+        ph2[j] = k * (c * P[j, L] + P[j, bias])
+    s11 = c * ph1[d] + r
+    s12 = k * (c * ph1[L] + ph1[bias])
+    s22 = k * (c * ph2[L] + ph2[bias]) + r_u
+    e1 = y_t - c * m[d]
+    e2 = o_t - k * (c * m[L] + m[bias])
+    det = s11 * s22 - s12**2
+    loglik = -0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det + np.log((2 * np.pi) ** 2 * det))
+    for j in range(size):
+        k1 = (ph1[j] * s22 - ph2[j] * s12) / det
+        k2 = (ph2[j] * s11 - ph1[j] * s12) / det
+        m[j] += k1 * e1 + k2 * e2
+        for col in range(size):
+            P[j, col] -= k1 * ph1[col] + k2 * ph2[col]
+    # predict: x_{t+1} = a x_t + b u_t + w, the lags shift, b decays
+    x_next = a * m[0] + b * u_t
+    for j in range(depth - 1, 0, -1):
+        m[j] = m[j - 1]
+    m[0] = x_next
+    m[bias] = rho * m[bias]
+    for j in range(depth - 1, 0, -1):  # the lagged block shifts down and right
+        for col in range(depth - 1, 0, -1):
+            P[j, col] = P[j - 1, col - 1]
+    for col in range(depth - 1, 0, -1):
+        fresh[col] = a * P[0, col - 1]
+    corner = rho * a * P[bias, 0]
+    for col in range(depth - 1, 0, -1):
+        P[bias, col] = rho * P[bias, col - 1]
+        P[col, bias] = P[bias, col]
+    P[0, 0] = a**2 * P[0, 0] + q
+    for col in range(1, depth):
+        P[0, col] = fresh[col]
+        P[col, 0] = fresh[col]
+    P[bias, 0], P[0, bias] = corner, corner
+    P[bias, bias] = rho**2 * P[bias, bias] + q_bias
+    return loglik
+
+
+@numba.njit(cache=True)
+def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_max, closed, depth, candidates,
+                   every, statistic):  # pragma: no cover - compiled
+    """:func:`oracle_statistic` one run after the other (the same formulas, in plain loops; empty slots
+    are skipped)."""
     n, horizon = y.shape
     size, bias = depth + 1, depth
-    means = np.empty((2, size))
-    covs = np.empty((2, size, size))
+    means = np.empty((1 + candidates, size))
+    covs = np.empty((1 + candidates, size, size))
+    llr = np.empty(candidates)
+    since = np.zeros(candidates, dtype=np.int64)
     ph1 = np.empty(size)
     ph2 = np.empty(size)
     fresh = np.empty(size)
     for i in range(n):
         q_bias = sb2[i] * (1.0 - rho[i] ** 2)
-        for f in range(2):
-            means[f, :depth] = x0[i]
-            means[f, bias] = 0.0
-            covs[f] = 0.0
-            covs[f, bias, bias] = sb2[i]
-        since, total, L = 0, 0.0, lag[i]
+        means[0, :depth] = x0[i]
+        means[0, bias] = 0.0
+        covs[0] = 0.0
+        covs[0, bias, bias] = sb2[i]
+        llr[:] = -np.inf
         for t in range(horizon):
+            if t % every == 0:  # a candidate onset nu = t from the nominal prediction
+                slot = 0
+                for j in range(1, candidates):
+                    if llr[j] < llr[slot]:
+                        slot = j
+                if llr[slot] < 0.0:
+                    means[1 + slot] = means[0]
+                    covs[1 + slot] = covs[0]
+                    llr[slot], since[slot] = 0.0, 0
             u_t = u[i, t]
             informative = abs(u_t) < u_max[i] and (closed[i] < 0 or t < closed[i])
             r_u = k[i] ** 2 * se2[i] if informative else NO_INFORMATION
             o_t = k[i] * ref[i] - u_t
-            step = 0.0
-            for f in range(2):
-                d = 0 if f == 0 else path[i, min(since, horizon - 1)]
-                m, P = means[f], covs[f]
-                for j in range(size):
-                    ph1[j] = c[i] * P[j, d]
-                    ph2[j] = k[i] * (c[i] * P[j, L] + P[j, bias])
-                s11 = c[i] * ph1[d] + r[i]
-                s12 = k[i] * (c[i] * ph1[L] + ph1[bias])
-                s22 = k[i] * (c[i] * ph2[L] + ph2[bias]) + r_u
-                e1 = y[i, t] - c[i] * m[d]
-                e2 = o_t - k[i] * (c[i] * m[L] + m[bias])
-                det = s11 * s22 - s12**2
-                loglik = -0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det
-                                 + np.log((2 * np.pi) ** 2 * det))
-                step += loglik if f == 1 else -loglik
-                for j in range(size):
-                    k1 = (ph1[j] * s22 - ph2[j] * s12) / det
-                    k2 = (ph2[j] * s11 - ph1[j] * s12) / det
-                    m[j] += k1 * e1 + k2 * e2
-                    for col in range(size):
-                        P[j, col] -= k1 * ph1[col] + k2 * ph2[col]
-                # predict: x_{t+1} = a x_t + b u_t + w, the lags shift, b decays
-                x_next = a[i] * m[0] + b[i] * u_t
-                for j in range(depth - 1, 0, -1):
-                    m[j] = m[j - 1]
-                m[0] = x_next
-                m[bias] = rho[i] * m[bias]
-                for j in range(depth - 1, 0, -1):  # the lagged block shifts down and right
-                    for col in range(depth - 1, 0, -1):
-                        P[j, col] = P[j - 1, col - 1]
-                for col in range(depth - 1, 0, -1):
-                    fresh[col] = a[i] * P[0, col - 1]
-                corner = rho[i] * a[i] * P[bias, 0]
-                for col in range(depth - 1, 0, -1):
-                    P[bias, col] = rho[i] * P[bias, col - 1]
-                    P[col, bias] = P[bias, col]
-                P[0, 0] = a[i] ** 2 * P[0, 0] + q[i]
-                for col in range(1, depth):
-                    P[0, col] = fresh[col]
-                    P[col, 0] = fresh[col]
-                P[bias, 0], P[0, bias] = corner, corner
-                P[bias, bias] = rho[i] ** 2 * P[bias, bias] + q_bias
-            total = max(0.0, total + step)
-            statistic[i, t] = total
-            since += 1
-            if total == 0.0:
-                means[1] = means[0]
-                covs[1] = covs[0]
-                since = 0
+            nominal = _filter_step(means[0], covs[0], 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i], q[i],
+                                   r[i], k[i], rho[i], q_bias, depth, ph1, ph2, fresh)
+            best = 0.0
+            for j in range(candidates):
+                if llr[j] == -np.inf:
+                    continue
+                d = path[i, min(since[j], horizon - 1)]
+                alternative = _filter_step(means[1 + j], covs[1 + j], d, lag[i], u_t, y[i, t], o_t, r_u, a[i],
+                                           b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, depth, ph1, ph2, fresh)
+                llr[j] += alternative - nominal
+                since[j] += 1
+                best = max(best, llr[j])
+            statistic[i, t] = best
 
 
 #: Version of the oracle's numbers (:func:`oracle_statistic`, :func:`run_oracle`); bump it when they change.
-ORACLE_VERSION = 1
-#: The families whose attacked scenarios get an oracle row: none yet. Measured on the default population board
-#: (1000 runs): the recursion loses the true onset when ``S_t`` returns to 0 just after it (a later candidate
-#: starts from the nominal posterior, whose lagged states are already wrong, and never recovers): on
-#: population/closed-loop it is 3.6 s against 0.87 s for ``shiryaev``, on table1 its ADD interval is +-47 %.
-#: It needs the window-limited GLR over candidate onsets (Lai 1998) before it is a reference.
-ORACLE_FAMILIES: tuple[str, ...] = ()
+ORACLE_VERSION = 2
+#: The families whose attacked scenarios get an oracle row (scalar plants whose runs each know their loop).
+ORACLE_FAMILIES: tuple[str, ...] = ("population", "shifted")
 
 
 def relative_paths(delay: np.ndarray, onset: np.ndarray, length: int) -> np.ndarray:
@@ -235,19 +269,22 @@ def relative_paths(delay: np.ndarray, onset: np.ndarray, length: int) -> np.ndar
 @dataclass(frozen=True)
 class OracleTask:
     """The calibrated oracle of ``scenario`` (attacked, a schedule) on ``runs`` runs, calibrated on
-    ``calibration_runs`` runs of ``calibration`` to ``budget`` (cached like the board's tasks)."""
+    ``calibration_runs`` runs of ``calibration`` to ``budget`` (cached like the board's tasks);
+    ``operator_channel=False``: the oracle of the sensor path alone (:func:`oracle_statistic`)."""
 
     scenario: object
     calibration: object
     runs: int
     calibration_runs: int
     budget: float
+    operator_channel: bool = True
 
     def key(self) -> dict:
         from experiments.board.work import numbers_identity
 
         return {**numbers_identity(), "kind": "oracle", "oracle": ORACLE_VERSION, "budget": self.budget,
                 "runs": self.runs, "calibration_runs": self.calibration_runs,
+                **({} if self.operator_channel else {"operator_channel": False}),
                 "scenario": self.scenario.definition(), "calibration": self.calibration.definition()}
 
 
@@ -275,7 +312,8 @@ def run_oracle(task: OracleTask) -> dict:
         u, y, _, x0 = c.simulate(0, task.calibration_runs)
         process = s.schedule.process(run_generators(c.seed, task.calibration_runs, stream="attack"), s.n_steps)
         path = relative_paths(process.take(s.n_steps), np.asarray(process.onset), y.shape[1])
-        clean = oracle_statistic(_models(c, 0, task.calibration_runs), u, y, x0, path)
+        clean = oracle_statistic(_models(c, 0, task.calibration_runs), u, y, x0, path,
+                                 operator_channel=task.operator_channel)
         horizon = clean.shape[1]
         records = reduce(clean, np.full(task.calibration_runs, horizon), (), False)["pre_records"]
         ends = np.minimum(s.onsets(0, task.calibration_runs, seed=c.seed), min(horizon, s.n_steps))
@@ -284,10 +322,56 @@ def run_oracle(task: OracleTask) -> dict:
         u, y, onset, x0 = s.simulate(0, task.runs)
         process = s.schedule.process(run_generators(s.seed, task.runs, stream="attack"), s.n_steps)
         path = relative_paths(process.take(s.n_steps), np.asarray(onset), s.n_steps)
-        statistic = oracle_statistic(_models(s, 0, task.runs), u, y, x0, path)
+        statistic = oracle_statistic(_models(s, 0, task.runs), u, y, x0, path, operator_channel=task.operator_channel)
     except Exception as err:  # noqa: BLE001 - a failed oracle is reported as a failed row
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
     tau = (np.maximum.accumulate(statistic, axis=1) < level.level).sum(axis=1)
     return {"status": "ok", "error": None, "onset": np.asarray(onset).tolist(), "n_steps": int(s.n_steps),
             "tau": tau.tolist(), "threshold": float(level.level), "calibration_runs": level.runs,
             "feasible": bool(level.feasible), "upper": float(level.upper)}
+
+
+def main(argv: list[str] | None = None, *, prog: str | None = None) -> int:
+    """Run the command with ``argv`` (default ``sys.argv[1:]``); ``prog`` names it in usage lines."""
+    import sys
+    import time
+
+    from delay_env.arguments import command_parser, open_unit_float, positive_int
+    from experiments.board.report import oracle_row
+    from experiments.board.suite import POPULATIONS, calibration_scenario, default_suite
+
+    parser = command_parser("The calibrated oracle's ADD on attacked scenarios of a population, with and without "
+                            "the operator channel: how much of its lead the operator's input carries.",
+                            prog=prog or "python -m experiments.board.oracle")
+    parser.add_argument("--family", choices=sorted(POPULATIONS), default="population", help="population family")
+    parser.add_argument("--scenario", action="append", help="attacked scenario, repeatable (default: table1)")
+    parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario")
+    parser.add_argument("--calibration-runs", type=positive_int, default=2000, help="no-attack calibration runs")
+    parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm budget")
+    args = parser.parse_args(argv)
+    suite = default_suite(families=(args.family,))
+    names = args.scenario or ["table1"]
+    unknown = sorted(set(names) - {s.name for s in suite if s.attacked})
+    if unknown:
+        parser.error(f"unknown attacked scenario(s) {unknown}; one of {[s.name for s in suite if s.attacked]}")
+    start = time.perf_counter()
+    print(f"{'scenario':<20} {'channel':<12} ADD [s] +- 95%   detected   PFA")
+    for channel in (True, False):
+        for s in suite:
+            if s.name in names:
+                task = OracleTask(s, calibration_scenario(suite, s), args.runs, args.calibration_runs,
+                                  args.fa_budget, operator_channel=channel)
+                r = oracle_row(s, run_oracle(task), s.plant().dt)
+                if r["status"] != "ok":
+                    print(f"{s.name:<20} FAILED: {r['error']}")
+                    continue
+                print(f"{s.name:<20} {'input+sensor' if channel else 'sensor only':<12} "
+                      f"{'>=' if r['add_is_lower_bound'] else ''}{r['add_s']:.3f} +- {1.96 * r['add_se_s']:.3f}"
+                      f"   {r['detection_rate']:.3f}   {r['pfa']:.3f}", flush=True)
+    argv_text = " ".join(sys.argv[1:] if argv is None else argv)
+    print(f"{time.perf_counter() - start:.0f} s; command: {parser.prog} {argv_text}".rstrip())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

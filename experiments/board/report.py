@@ -111,9 +111,9 @@ def oracle_row(scenario, result: dict, dt: float) -> dict:
     if result["status"] != "ok":
         return row(detector="oracle", variant="reference", **_where(scenario), status="failed", error=result["error"])
     tau, onset = np.asarray(result["tau"]), np.asarray(result["onset"])
-    note = (f"calibrated oracle: CUSUM of the exact log-likelihood ratio with each run's true loop and the attack's "
-            f"delay path from its onset, not the onset; calibrated on {result['calibration_runs']} no-attack runs "
-            f"to the budget (95% upper bound {result['upper']:.4f})"
+    note = (f"calibrated oracle: GLR over candidate onsets of the exact log-likelihood ratio with each run's true "
+            f"loop and the attack's delay path from its onset, not the onset; calibrated on "
+            f"{result['calibration_runs']} no-attack runs to the budget (95% upper bound {result['upper']:.4f})"
             + ("" if result["feasible"] else "; INFEASIBLE: too few calibration runs for the budget"))
     return row(detector="oracle", variant="reference", **_where(scenario), status="ok", error=None,
                threshold=result["threshold"], note=note, **outcome_metrics(tau, onset, result["n_steps"], dt))
@@ -282,6 +282,49 @@ def ranking_lines(ranking: dict) -> list[str]:
     return lines + [""]
 
 
+def oracle_ratios(rows: list[dict]) -> list[dict]:
+    """Per scenario with an ``oracle`` row: the fastest ranked detector's ADD over the calibrated oracle's,
+    with a 95 % interval (delta method on the log ratio, the two means taken as independent: conservative,
+    since they share the runs), and the oracle's own interval half-width relative to its ADD."""
+    out = []
+    for o in rows:
+        if o["detector"] != "oracle" or o["status"] != "ok" or not o.get("add_s"):
+            continue
+        where = (o["family"], o["plant"], o["scenario"])
+        rivals = [r for r in rows if (r["family"], r["plant"], r["scenario"]) == where
+                  and r["variant"] == "calibrated" and not is_sentinel(r) and r["status"] == "ok"
+                  and r["add_s"] is not None]
+        if not rivals:
+            continue
+        best = min(rivals, key=lambda r: r["add_s"])
+        ratio = best["add_s"] / o["add_s"]
+        spread = 1.96 * math.hypot((best["add_se_s"] or 0.0) / best["add_s"], (o["add_se_s"] or 0.0) / o["add_s"])
+        out.append({"family": o["family"], "plant": o["plant"], "scenario": o["scenario"],
+                    "detector": display_name(best), "add_s": best["add_s"], "oracle_add_s": o["add_s"],
+                    "ratio": ratio, "ratio_low": ratio * math.exp(-spread), "ratio_high": ratio * math.exp(spread),
+                    "ratio_is_lower_bound": bool(best["add_is_lower_bound"]),
+                    "oracle_half_width": 1.96 * (o["add_se_s"] or 0.0) / o["add_s"]})
+    return out
+
+
+def oracle_lines(ratios: list[dict]) -> list[str]:
+    """The oracle ratios as a Markdown table (empty without oracle rows)."""
+    if not ratios:
+        return []
+    lines = ["## Against the calibrated oracle", "",
+             "The fastest ranked detector per scenario, its ADD over the calibrated oracle's (a detector that knows "
+             "each run's loop and the attack's delay path, not its onset), with a 95 % interval; the oracle's own "
+             "interval half-width beside it.", "",
+             "| family / scenario | fastest detector | ADD [s] | oracle ADD [s] | ratio [95% interval] | oracle +- |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in ratios:
+        bound = ">= " if r["ratio_is_lower_bound"] else ""
+        lines.append(f"| {board_family(r['family'], r['plant'])} / {r['scenario']} | {r['detector']} | "
+                     f"{bound}{r['add_s']:.2f} | {r['oracle_add_s']:.2f} | {bound}{r['ratio']:.2f} "
+                     f"[{r['ratio_low']:.2f}, {r['ratio_high']:.2f}] | {r['oracle_half_width']:.1%} |")
+    return lines + [""]
+
+
 def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
     """Markdown + CSV + JSON + HTML (+ plots when matplotlib is there) of the leaderboard rows."""
     out.mkdir(parents=True, exist_ok=True)
@@ -344,7 +387,7 @@ def _summary_lines(meta: dict) -> list[str]:
 
 def _markdown(rows: list[dict], meta: dict, scenarios) -> str:
     lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *_summary_lines(meta), "",
-             *ranking_lines(meta.get("ranking", {}))]
+             *ranking_lines(meta.get("ranking", {})), *oracle_lines(meta.get("oracle_ratios", []))]
     for family, scenario in scenarios:
         lines += [f"## {family} / {scenario}", "", meta["descriptions"].get(f"{family}/{scenario}", ""), "",
                   "| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]

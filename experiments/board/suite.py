@@ -56,7 +56,7 @@ FAMILIES = (*LOOP_FAMILIES, *POPULATIONS)
 #: The families of the default board (``--family`` adds the populations).
 DEFAULT_FAMILIES = LOOP_FAMILIES
 #: Version of each family's scenarios (their numbers beyond the physics', :data:`delay_env.core.PHYSICS_VERSION`).
-FAMILY_VERSIONS = {"paper": 1, "realistic": 1, "population": 1, "shifted": 1}
+FAMILY_VERSIONS = {"paper": 1, "realistic": 1, "population": 2, "shifted": 2}
 ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
 #: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100, and so on.
@@ -306,6 +306,9 @@ def family_suite(family: str, plant: str = "car") -> list[Scenario]:
         scenario("beyond-N", f"step delay {span(15)} or {span(20)}, beyond the IMM's N = 10",
                  MixtureSchedule((StepDelay(15, ONSETS), StepDelay(20, ONSETS)), (1.0, 1.0)), HORIZON, 8),
         scenario("closed-loop", closed, StepDelay(2, ONSETS), HORIZON, 9, closed_loop_from=closed_from),
+        *([scenario("closed-loop-stable", closed.replace(span(2), span(1), 1) + ", a delay the loop stays "
+                    "stable under", StepDelay(1, ONSETS), HORIZON, 12, closed_loop_from=closed_from)]
+          if family in POPULATIONS else []),
         # seed + 10 is the paper family's learned attack on the car (110)
         scenario(CLOSED_CALIBRATION, f"no attack, {span(HORIZON)}, the loop closed as in closed-loop: sets its "
                  "calibrated thresholds", NoAttack(), HORIZON, 11, closed_loop_from=closed_from),
