@@ -6,7 +6,9 @@
    on [150, 400] (500-step runs; their steps a = 0 ... A - 1 after the onset, and older ones, train
    "delay d, age a").
    The same with the cruise controller engaged from step :data:`CLOSING_STEP` (clean runs for "no attack",
-   the step attacks for the delays; seed groups of their own) trains the closed-loop part.
+   the step attacks for the delays; seed groups of their own) trains the closed-loop part. With
+   ``--population population`` every run draws its own loop from the population's ranges, from its
+   ``train`` seeds (:data:`delay_env.population.TRAIN_SEEDS`).
 2. Least squares per hypothesis: each predictor ``o_t ~ N(W_h^T x_t, S_h)`` on its steps; in the closed
    loop one input predictor ``u_{t-1} ~ N(clip(c^T x_t, u_lo, u_hi), s)`` on the clean closed-loop steps
    (``u_lo``, ``u_hi``: the input's smallest and largest training value) and per hypothesis
@@ -49,6 +51,7 @@ from delay_env.arguments import (
 )
 from delay_env.attacks import NoAttack, StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
+from delay_env.population import POPULATIONS, TRAIN_SEEDS
 from detectors.learned_bank import CLOSED_WEIGHT, LearnedBankModel, closed_log_densities, observations, regressors
 
 DEFAULTS = {"window": 24, "taus": [30, 150], "max_delay": 20, "ages": 40, "y_scale": 3.0, "u_scale": 2.0,
@@ -67,16 +70,22 @@ PREDICTORS = ("linear", "mlp")
 
 def _steps(seed_group: int, schedule, runs: int, n_steps: int, config: dict, closed_loop_from: int | None = None):
     controller, noise_after_channel = family_loop("realistic", closed_loop_from=closed_loop_from)
+    population = POPULATIONS[config["population"]] if config.get("population") else None
     traj = simulate(cruise_control(), controller, schedule, runs, n_steps, seed_group,
-                    noise_after_channel=noise_after_channel)
+                    noise_after_channel=noise_after_channel, population=population)
     obs = observations(traj.y[..., 0], traj.u[..., 0], config)
     return obs, regressors(obs, config), traj.onset
 
 
 def seed_groups(config: dict, seed: int) -> list[int]:
     """The data seeds: the open loop's groups first (nominal, then delay d at index d), the closed loop's from
-    index ``21 + max_delay`` on."""
-    return training_seeds(seed, 2 * (21 + config["max_delay"]))
+    index ``21 + max_delay`` on; a population's from :data:`delay_env.population.TRAIN_SEEDS`."""
+    groups = 2 * (21 + config["max_delay"])
+    if config.get("population"):
+        if not 0 <= seed < len(TRAIN_SEEDS) // 1000:
+            raise ValueError(f"seed must be in [0, {len(TRAIN_SEEDS) // 1000}) with a population, got {seed}")
+        return [TRAIN_SEEDS.start + 1000 * seed + group for group in range(groups)]
+    return training_seeds(seed, groups)
 
 
 def hypothesis_steps(config: dict, seed: int, runs: int, older: int, rng: np.random.Generator,
@@ -252,7 +261,8 @@ def train(config: dict, *, seed: int = 0, runs: int = 4000, older: int = 40, hid
     chol = np.zeros((n_hyp, 2, 2))
     chol[:, 0, 0], chol[:, 1, 1], chol[:, 1, 0] = np.exp(ld[:, 0]), np.exp(ld[:, 1]), lo
     cov = chol @ chol.transpose(0, 2, 1)
-    full_config = {**config, "plant": repr(cruise_control()), "family": "realistic", "command": command,
+    family = "realistic" if not config.get("population") else config["population"]
+    full_config = {**config, "plant": repr(cruise_control()), "family": family, "command": command,
                    "seed": seed, "data_seeds": seed_groups(config, seed), "closing_step": CLOSING_STEP,
                    "closed_weight": CLOSED_WEIGHT, "input_variance_floor": INPUT_VARIANCE_FLOOR,
                    "runs_per_delay": runs, "older_steps_per_run": older, "hidden": hidden, "features": features,
@@ -283,9 +293,13 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
     parser.add_argument("--hidden", type=positive_int, default=32, help="units per hidden layer of the MLP")
     parser.add_argument("--features", type=positive_int, default=4, help="outputs of the MLP")
     parser.add_argument("--lr", type=positive_float, default=1e-3, help="Adam's learning rate")
+    parser.add_argument("--population", choices=("population",),
+                        help="draw every training run's loop from this population (its train seeds, "
+                             "delay_env.population.TRAIN_SEEDS); default: the nominal realistic loop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    model = train(dict(DEFAULTS), seed=args.seed, runs=args.runs, hidden=args.hidden, features=args.features,
+    config = {**DEFAULTS, **({"population": args.population} if args.population else {})}
+    model = train(config, seed=args.seed, runs=args.runs, hidden=args.hidden, features=args.features,
                   iterations=args.iterations, lr=args.lr, predictors=args.predictors, progress=not args.no_progress,
                   command=provenance("agents.train_learned_bank", argv))
     path = model.save(args.out)

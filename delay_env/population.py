@@ -125,6 +125,9 @@ def operator_loop_radius(plant: LinearPlant, operator: HumanDriver) -> float:
     return float(np.abs(np.linalg.eigvals(big)).max())
 
 
+#: Seeds of the ``train`` population (:data:`POPULATIONS` ``["population"]``'s ranges): for fitting learned
+#: detectors and any tuning, never ranked (:func:`experiments.seeds.check_disjoint`).
+TRAIN_SEEDS = range(200_000_000, 210_000_000)
 #: The ranges of benchmark v4: ``population`` (its ``train`` and ``test`` seeds draw from it) and ``shifted``
 #: (beyond every range of ``population``: longer lags, lower gains, more noise, more drag, more input gain).
 POPULATIONS = {

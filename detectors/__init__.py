@@ -23,6 +23,7 @@ from detectors.markov import (
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
+from detectors.population_bank import PopulationBankDetector
 from detectors.registry import BUILTIN, load_detector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
@@ -40,6 +41,7 @@ __all__ = [
     "MultipleHypothesisDetector",
     "NeuralBankDetector",
     "NeuralDelayDetector",
+    "PopulationBankDetector",
     "SB3PolicyDetector",
     "ShippedPPODetector",
     "ShiryaevDelayDetector",

@@ -215,11 +215,12 @@ def arl_exposure(tau: np.ndarray, onset: np.ndarray, horizon: int, dt: float,
 
 
 def binned_rates(events: np.ndarray, values: dict[str, np.ndarray], ranges: dict[str, tuple[float, float]],
-                 bins: int = 3) -> list[dict]:
+                 bins: int = 3, confidence: float = 0.95) -> list[dict]:
     """The rate of ``events`` (bool per run, e.g. :func:`false_alarms`) in equal-width bins of each drawn
     parameter's range: per parameter and bin ``{"parameter", "bin", "low", "high", "runs", "rate", "rate_low",
-    "rate_high"}`` (Wilson 95 % interval; empty bins are left out). With values drawn uniformly from
-    ``ranges`` the equal-width bins are terciles for ``bins = 3``; the top bin includes its upper end."""
+    "rate_high"}`` (Wilson interval at ``confidence`` per bin; empty bins are left out). With values drawn
+    uniformly from ``ranges`` the equal-width bins are terciles for ``bins = 3``; the top bin includes its
+    upper end."""
     events = np.asarray(events, dtype=bool)
     integer("bins", bins, minimum=1)
     out = []
@@ -233,7 +234,7 @@ def binned_rates(events: np.ndarray, values: dict[str, np.ndarray], ranges: dict
             inside = which == k
             n, hits = int(inside.sum()), int(events[inside].sum())
             if n:
-                rate_low, rate_high = wilson_interval(hits, n)
+                rate_low, rate_high = wilson_interval(hits, n, confidence)
                 out.append({"parameter": name, "bin": k, "low": float(edges[k]), "high": float(edges[k + 1]),
                             "runs": n, "rate": hits / n, "rate_low": rate_low, "rate_high": rate_high})
     return out

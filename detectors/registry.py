@@ -26,6 +26,7 @@ from detectors.learned_bank import LearnedBankDetector
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
+from detectors.population_bank import PopulationBankDetector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
@@ -39,13 +40,15 @@ BUILTIN = {
     # no delay hypothesis: the redundancy between the operator's input and the delivered measurement
     "consistency": InputConsistencyDetector,
     # learned: the shipped GRU (detectors/models/neural_gru.npz), PPO policy (needs stable-baselines3),
-    # likelihood-ratio bank (detectors/models/learned_bank.npz), the GRU and bank together, and the bank with
+    # likelihood-ratio bank (detectors/models/learned_bank.npz), the GRU and bank together, the bank with
     # MLP predictors trained from scratch (detectors/models/mlp_bank.npz)
     "neural": NeuralDelayDetector,
     "ppo-detector": ShippedPPODetector,
     "learned-bank": LearnedBankDetector,
     "neural-bank": NeuralBankDetector,
     "mlp-bank": MLPBankDetector,
+    # the learned bank fitted on the population's train seeds (detectors/models/learned_bank_population.npz)
+    "learned-bank-population": PopulationBankDetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,

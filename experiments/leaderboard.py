@@ -97,9 +97,10 @@ from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
 #: Built-ins that are not default rows, since each costs more inference than the board's time budget has room
-#: for: ``neural-bank`` (the GRU and the learned bank, rows already) and ``mlp-bank`` (an MLP every step);
-#: ``--detector NAME`` adds one.
-OPT_IN_DETECTORS = ("neural-bank", "mlp-bank")
+#: for: ``neural-bank`` (the GRU and the learned bank, rows already), ``mlp-bank`` (an MLP every step) and
+#: ``learned-bank-population`` (a second learned bank, for the population families); ``--detector NAME`` adds
+#: one.
+OPT_IN_DETECTORS = ("neural-bank", "mlp-bank", "learned-bank-population")
 DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
 
 def versions(detectors: list[tuple[str, str]]) -> dict:
@@ -202,7 +203,7 @@ def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Name
         parser.error(f"--detector-kwargs: given {len(kwargs)} times for {len(specs)} --detector")
     if args.learned is not None and not args.learned.is_file():
         parser.error(f"--learned: {args.learned} is not a file")
-    names = list(dict.fromkeys(s.name for s in default_suite() if not s.is_calibration)) + ["learned"]
+    names = list(dict.fromkeys(s.name for s in default_suite(families=FAMILIES) if not s.is_calibration)) + ["learned"]
     for name in args.scenario or []:
         if name not in names:
             parser.error(f"--scenario: unknown scenario {name!r}; choose from {', '.join(names)}")

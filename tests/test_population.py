@@ -192,7 +192,8 @@ def test_population_families_draw_each_run_and_the_default_suite_is_unchanged():
 
 
 def test_ranking_and_shifted_seeds_are_refused_as_training_seeds():
-    from experiments.board.suite import FAMILIES, TRAIN_SEEDS, default_suite
+    from delay_env.population import TRAIN_SEEDS
+    from experiments.board.suite import FAMILIES, default_suite
     from experiments.seeds import check_disjoint
 
     board = {s.seed for s in default_suite(families=FAMILIES)}
@@ -202,6 +203,19 @@ def test_ranking_and_shifted_seeds_are_refused_as_training_seeds():
             check_disjoint([seed])
     assert not board & set(range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + 1000))
     check_disjoint([TRAIN_SEEDS.start, TRAIN_SEEDS.stop - 1])
+
+
+def test_a_learned_bank_trained_on_the_population_draws_from_its_train_seeds():
+    from agents.train_learned_bank import DEFAULTS, seed_groups
+    from delay_env.population import TRAIN_SEEDS
+    from experiments.seeds import check_disjoint
+
+    groups = seed_groups({**DEFAULTS, "population": "population"}, 3)
+    assert all(s in TRAIN_SEEDS for s in groups) and len(set(groups)) == len(groups)
+    assert not set(groups) & set(seed_groups(dict(DEFAULTS), 3))  # the nominal fit's seeds are others
+    check_disjoint(groups)
+    with pytest.raises(ValueError, match="seed must be in"):
+        seed_groups({**DEFAULTS, "population": "population"}, len(TRAIN_SEEDS) // 1000)
 
 
 def test_the_bound_of_a_population_gives_each_run_its_own_loop():
@@ -233,12 +247,16 @@ def test_binned_rates_count_each_bin_with_its_interval():
     assert [(b["bin"], b["runs"], b["rate"]) for b in bins] == [(0, 2, 0.5), (1, 1, 0.0), (2, 3, 2 / 3)]
     assert (bins[2]["rate_low"], bins[2]["rate_high"]) == wilson_interval(2, 3)
     assert bins[0]["low"] == pytest.approx(2 / 3) and bins[2]["high"] == pytest.approx(4 / 3)
+    wide = binned_rates(events, values, {"gain": (2 / 3, 4 / 3)}, confidence=0.99)
+    assert (wide[2]["rate_low"], wide[2]["rate_high"]) == wilson_interval(2, 3, 0.99)
+    assert wide[2]["rate_low"] < bins[2]["rate_low"] and wide[2]["rate_high"] > bins[2]["rate_high"]
     with pytest.raises(ValueError, match="values\\['gain'\\] has shape"):
         binned_rates(events[:3], values, {"gain": (2 / 3, 4 / 3)})
 
 
 @pytest.mark.slow
 def test_population_rows_carry_worst_bin_and_shifted_pfa():
+    from detectors.metrics import wilson_interval
     from experiments.board.suite import default_suite
     from experiments.leaderboard import in_process, leaderboard
 
@@ -255,11 +273,16 @@ def test_population_rows_carry_worst_bin_and_shifted_pfa():
     worst = max(b["rate"] for b in bins)
     assert row["pfa_worst_bin"] == worst >= row["pfa"] and row["worst_bin"].split()[0] in PARAMETERS
     assert row["deployment_flag"] == (row["pfa_worst_bin_low"] > 0.05)
+    for b in bins:  # simultaneous 95 % intervals over the bins (Bonferroni)
+        assert (b["rate_low"], b["rate_high"]) == wilson_interval(round(b["rate"] * b["runs"]), b["runs"],
+                                                                  1 - 0.05 / len(bins))
     assert 0.0 <= row["pfa_shifted_low"] <= row["pfa_shifted"] <= row["pfa_shifted_high"] <= 1.0
     shifted = by[("shifted", "no-attack", "calibrated")]
     assert len(shifted["pfa_bins"]) == 3 * len(PARAMETERS) and shifted["pfa_shifted"] is None  # its own bins
     assert by[("population", "ramp", "calibrated")]["pfa_bins"] is None
-    assert not any(r["detector"] == "oracle" for r in rows)  # not a reference yet (experiments/board/oracle.py)
+    oracles = [r for r in rows if r["detector"] == "oracle"]  # every attacked scenario of both populations
+    assert {(r["family"], r["scenario"]) for r in oracles} == {("population", "ramp"), ("shifted", "ramp")}
+    assert all(r["status"] == "ok" and r["add_s"] > 0 and 0 <= r["pfa"] <= 1 for r in oracles)
 
 
 @pytest.mark.slow

@@ -185,17 +185,24 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
     return rows, curves
 
 
+#: Bins of each drawn parameter's range in the deployment PFA (thirds).
+BINS = 3
+
+
 def binned_pfa(scenario: Scenario, result: dict, fa_budget: float) -> dict:
     """The deployment false-alarm fields of a population's calibrated no-attack row (``result``'s threshold 1):
-    the PFA in thirds of every drawn parameter's range (:func:`detectors.metrics.binned_rates`), the worst bin
-    and whether its 95 % lower bound exceeds ``fa_budget``."""
+    the PFA in thirds of every drawn parameter's range (:func:`detectors.metrics.binned_rates`) with
+    simultaneous 95 % intervals over the bins (Bonferroni: the worst of many bins is the largest of noisy
+    rates, so a per-bin interval would flag a detector at the budget by chance), the worst bin and whether
+    its lower bound exceeds ``fa_budget``."""
     assert scenario.population is not None
     onset = np.asarray(result["onset"])
     drawn = scenario.drawn_loops(0, len(onset))
     assert drawn is not None
     values = drawn[1]
     events = m.false_alarms(np.asarray(result["tau"][1]), onset, result["n_steps"])
-    bins = m.binned_rates(events, values, scenario.population.ranges())
+    ranges = scenario.population.ranges()
+    bins = m.binned_rates(events, values, ranges, bins=BINS, confidence=1 - 0.05 / (BINS * len(ranges)))
     worst = max(bins, key=lambda b: (b["rate"], -b["runs"]))
     return {"pfa_bins": bins, "pfa_worst_bin": worst["rate"], "pfa_worst_bin_low": worst["rate_low"],
             "pfa_worst_bin_high": worst["rate_high"],

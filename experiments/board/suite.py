@@ -11,7 +11,7 @@
 - ``population``: the realistic family's scenarios, but each run draws its own operator and true plant from
   the ranges of :data:`delay_env.population.POPULATIONS` ``["population"]`` around the nominal loop (the
   detectors are given the nominal plant); its seeds are the population's ``test`` seeds (the ``train`` seeds
-  of :data:`TRAIN_SEEDS` are for fitting and tuning).
+  of :data:`delay_env.population.TRAIN_SEEDS` are for fitting and tuning).
 - ``shifted``: the same with the ``shifted`` ranges, beyond every range of ``population`` (longer lags,
   lower gains, more noise, another plant).
 
@@ -61,9 +61,6 @@ ONSETS = (200, 1200)  # 20 ... 120 s
 HORIZON = 2000  # 200 s
 #: Seed offset of each family: the realistic family's scenario seeds are the paper's plus 100, and so on.
 FAMILY_SEED_OFFSET = {"paper": 0, "realistic": 100, "population": 200, "shifted": 300}
-#: Seeds of the ``train`` population (the ``population`` family's ranges): for fitting learned detectors and
-#: any tuning, never ranked (:func:`experiments.seeds.check_disjoint`).
-TRAIN_SEEDS = range(200_000_000, 210_000_000)
 #: Seed offset of each plant of the zoo: the car's seeds are the suite's, plant i's are the car's plus 1000 i.
 PLANT_SEED_OFFSET = {name: 1000 * i for i, name in enumerate(PLANTS)}
 #: Step at which the cruise controller engages in the realistic family's closed-loop scenario (10 s of
