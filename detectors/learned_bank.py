@@ -299,7 +299,7 @@ class LearnedBankDetector(Detector):
 
     Parameters
     ----------
-    model : path of a model file (default :data:`SHIPPED_MODEL`).
+    model : path of a model file (default the class's shipped model, :data:`SHIPPED_MODEL` here).
     threshold : alarm when the statistic >= threshold, > 0 (a log likelihood ratio; calibrate it).
     plant : the plant of the runs (default: the model's training plant); any other is refused, since the
         bank learned its training plant's loop.
@@ -312,7 +312,7 @@ class LearnedBankDetector(Detector):
 
     def __init__(self, model: str | Path | None = None, threshold: float = 15.0,
                  plant: LinearPlant | None = None) -> None:
-        self.model_path = Path(model) if model is not None else SHIPPED_MODEL
+        self.model_path = Path(model) if model is not None else self.shipped_models[0]
         self.model = LearnedBankModel.load(self.model_path)
         if plant is not None:
             check_training_plant(self.model.config, plant, self.model_path)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from delay_env.plant import LinearPlant
 from detectors.learned_bank import LearnedBankDetector
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "mlp_bank.npz"
@@ -22,11 +21,8 @@ TRAINING_COMMAND = ("python -m agents.train_learned_bank --predictors mlp --hidd
 
 class MLPBankDetector(LearnedBankDetector):
     """``learned-bank``'s detector on the shipped MLP-predictor model (module docstring); the parameters are
-    :class:`~detectors.learned_bank.LearnedBankDetector`'s, ``model`` defaulting to :data:`SHIPPED_MODEL`."""
+    :class:`~detectors.learned_bank.LearnedBankDetector`'s, ``model`` defaulting to :data:`SHIPPED_MODEL`
+    (its ``shipped_models``)."""
 
     version = 1
     shipped_models = (SHIPPED_MODEL,)
-
-    def __init__(self, model: str | Path | None = None, threshold: float = 15.0,
-                 plant: LinearPlant | None = None) -> None:
-        super().__init__(SHIPPED_MODEL if model is None else model, threshold, plant)
