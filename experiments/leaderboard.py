@@ -26,8 +26,9 @@ exits with status 1 once its report is written (usage errors: 2). Finished chunk
 ``<out>/cache`` (content-addressed: the key holds the declared versions of the detector, physics, scenarios
 and board, the installed numerical packages, a plug-in's module file, the scenario and every parameter), so a
 rerun or an interrupted run (Ctrl-C) only computes what is missing. Writes ``leaderboard.md``, ``.csv``,
-``.json``, ``.html``, ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png`` into ``--out``, replacing the
-previous board there (use one ``--out`` per configuration to keep several).
+``.json``, ``.html`` (one self-contained page: figures embedded, sortable tables, a section per family that
+opens with its ranking across scenarios), ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png`` into
+``--out``, replacing the previous board there (use one ``--out`` per configuration to keep several).
 
 Plants: the car by default; ``--plant NAME`` (repeatable) or ``--all-plants`` (the full board) runs the same
 scenarios, in steps of each plant's sampling time, on other plants of the zoo (``delay_env.PLANTS``; each
@@ -68,6 +69,7 @@ from experiments.board.report import (
     attach_adaptive,
     board_family,
     display_name,
+    family_rankings,
     group_of,
     oracle_lines,
     oracle_ratios,
@@ -246,13 +248,15 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             "plants": list(args.plants), "command": command,
             "task_timeout_s": args.task_timeout, "versions": versions(args.detectors),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
-            "failed": failed, "curves": curves, "ranking": plant_ranking(rows), "oracle_ratios": oracle_ratios(rows),
+            "failed": failed, "curves": curves, "ranking": plant_ranking(rows),
+            "rankings": family_rankings(rows), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "oracle_ratios": oracle_ratios(rows),
             "descriptions": {f"{board_family(s.family, s.plant_name)}/{s.name}": s.description for s in suite},
             "stress_test": stress_notes, "seconds": time.perf_counter() - start}
     outputs = write_reports(rows, args.out, meta)
     print(summary(rows))
-    if len(args.plants) > 1:
-        print("\n".join(ranking_lines(meta["ranking"])))
+    for ranking in meta["rankings"].values():
+        print("\n".join(ranking_lines(ranking, min_plants=1)))
     if meta["oracle_ratios"]:
         print("\n".join(oracle_lines(meta["oracle_ratios"])))
     if any("INFEASIBLE" in (r["note"] or "") for r in rows):

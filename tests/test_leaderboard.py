@@ -214,8 +214,20 @@ def test_command_writes_the_board(tmp_path, capsys):
     for name in ("leaderboard.csv", "leaderboard.json", "leaderboard.html", "add_vs_arl_paper.png",
                  "add_bars_realistic.png"):
         assert (tmp_path / name).stat().st_size > 100
+    pictures = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pictures == ["add_bars_paper.png", "add_bars_realistic.png", "add_vs_arl_paper.png",
+                        "add_vs_arl_realistic.png"]
+    assert all(f"]({name})" in text for name in pictures)  # the Markdown shows them
+    page = (tmp_path / "leaderboard.html").read_text()
+    assert page.count("src='data:image/png;base64,") == len(pictures)  # self-contained
+    for section in ("<section id='paper'>", "<section id='realistic'>", "<tbody class='reference'>",
+                    "<details><summary>Default thresholds", "<table class='sortable'>", "<h2>Provenance</h2>"):
+        assert section in page, section
+    assert page.index("<section id='paper'>") < page.index("paper / table1") < page.index("<section id='realistic'>")
+    assert "<td data-v='" in page and "perfect (alarms exactly at the onset" in page
     board_json = strict_json(tmp_path / "leaderboard.json")
     assert {"suite_version", "runs", "calibration_runs", "fa_budget", "families", "command"} <= set(board_json["meta"])
+    assert set(board_json["meta"]["rankings"]) == {"paper", "realistic"}
     assert all(set(r) == set(ROW_FIELDS) for r in board_json["rows"])
     out = capsys.readouterr().out
     assert "command: python -m experiments.leaderboard --runs 20 --calibration-runs 20 --chunk-runs 20" in out
@@ -430,6 +442,13 @@ def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
     assert ranked["cusum"]["mean_rank"] + ranked["glr"]["mean_rank"] == pytest.approx(3.0)  # ranks 1 and 2 per cell
     assert all(1.0 <= r["low"] <= r["mean_rank"] <= r["high"] <= 2.0 for r in ranked.values())
     assert "## Across plants (realistic family)" in "\n".join(ranking_lines(ranking))
+    from experiments.board.page import html_page
+
+    html = html_page(rows, {"suite_version": "4", "runs": 30, "calibration_runs": 30, "fa_budget": 0.05,
+                            "command": "c", "rankings": {"realistic": ranking}, "succeeded": 3}, {})
+    assert "<h3>Ranking across plants and scenarios</h3>" in html and "misses 2 of 4" in html
+    assert html.index("Ranking across") < html.index("<h3 id='realistic/step'>") < html.index(
+        "<h3 id='quadruple_tank/realistic/step'>")  # the zoo's order
     from experiments.plants import board_page
 
     meta = {"command": "c", "runs": 30, "calibration_runs": 30, "fa_budget": 0.05, "suite_version": "3",

@@ -8,7 +8,6 @@ strict (missing or non-finite values are ``null``).
 from __future__ import annotations
 
 import csv
-import html
 import io
 import json
 import math
@@ -266,11 +265,17 @@ def plant_ranking(rows: list[dict], family: str = "realistic") -> dict:
     return result
 
 
-def ranking_lines(ranking: dict) -> list[str]:
-    """The cross-plant ranking as a Markdown table (empty when the board has one plant)."""
-    if len(ranking.get("plants", [])) < 2:
+def family_rankings(rows: list[dict]) -> dict[str, dict]:
+    """:func:`plant_ranking` of every family of the board (across its plants and attacked scenarios)."""
+    return {family: plant_ranking(rows, family) for family in dict.fromkeys(r["family"] for r in rows)}
+
+
+def ranking_lines(ranking: dict, *, min_plants: int = 2) -> list[str]:
+    """A family's ranking as a Markdown table (empty with fewer than ``min_plants`` plants or two cells)."""
+    if len(ranking.get("plants", [])) < min_plants or ranking.get("cells", 0) < 2 or not ranking["ranked"]:
         return []
-    lines = [f"## Across plants ({ranking['family']} family)", "",
+    across = "plants" if len(ranking["plants"]) > 1 else "scenarios"
+    lines = [f"## Across {across} ({ranking['family']} family)", "",
              f"Mean rank by calibrated ADD over {ranking['cells']} cells (plants {', '.join(ranking['plants'])} x "
              "attacked scenarios; 1 = fastest), with a 95 % bootstrap interval over the cells.", "",
              "| detector | mean rank [95% interval] |", "| --- | --- |"]
@@ -327,16 +332,17 @@ def oracle_lines(ratios: list[dict]) -> list[str]:
 
 def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
     """Markdown + CSV + JSON + HTML (+ plots when matplotlib is there) of the leaderboard rows."""
+    from experiments.board.page import html_page  # it imports this module
+
     out.mkdir(parents=True, exist_ok=True)
     scenarios = list(dict.fromkeys((group_of(r), r["scenario"]) for r in rows))
-    outputs = [write_atomic(out / "leaderboard.json", strict_json({"meta": meta, "rows": rows})),
-               write_atomic(out / "leaderboard.csv", _csv(rows)),
-               write_atomic(out / "leaderboard.md", _markdown(rows, meta, scenarios)),
-               write_atomic(out / "leaderboard.html", _html(rows, meta, scenarios))]
     plt = pyplot()
-    if plt is not None:
-        outputs += _plots(plt, rows, meta.get("curves", {}), out)
-    return outputs
+    pictures = figures(plt, rows, meta.get("curves", {})) if plt is not None else {}
+    return [write_atomic(out / "leaderboard.json", strict_json({"meta": meta, "rows": rows})),
+            write_atomic(out / "leaderboard.csv", _csv(rows)),
+            write_atomic(out / "leaderboard.md", _markdown(rows, meta, scenarios, pictures)),
+            write_atomic(out / "leaderboard.html", html_page(rows, meta, pictures)),
+            *(write_atomic(out / name, data) for name, data in pictures.items())]
 
 
 def group_of(r: dict) -> str:
@@ -365,7 +371,7 @@ def attach_adaptive(rows: list[dict], found: dict) -> None:
                      adaptive_attacker=s["strongest"])
 
 
-def _summary_lines(meta: dict) -> list[str]:
+def summary_lines(meta: dict) -> list[str]:
     lines = [f"{meta['runs']} runs per scenario, {meta['calibration_runs']} no-attack calibration runs per family; "
              f"seeds fixed per scenario. calibrated = per scenario, the threshold whose false-alarm probability "
              f"over that scenario's own pre-onset exposure is at most {meta['fa_budget']:.2%} with 95 % "
@@ -385,9 +391,12 @@ def _summary_lines(meta: dict) -> list[str]:
     return lines
 
 
-def _markdown(rows: list[dict], meta: dict, scenarios) -> str:
-    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *_summary_lines(meta), "",
-             *ranking_lines(meta.get("ranking", {})), *oracle_lines(meta.get("oracle_ratios", []))]
+def _markdown(rows: list[dict], meta: dict, scenarios, pictures: dict[str, bytes]) -> str:
+    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *summary_lines(meta), ""]
+    for ranking in meta.get("rankings", {}).values():
+        lines += ranking_lines(ranking, min_plants=1)
+    lines += oracle_lines(meta.get("oracle_ratios", []))
+    lines += [f"![{name.removesuffix('.png')}]({name})" for name in pictures]
     for family, scenario in scenarios:
         lines += [f"## {family} / {scenario}", "", meta["descriptions"].get(f"{family}/{scenario}", ""), "",
                   "| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
@@ -397,78 +406,84 @@ def _markdown(rows: list[dict], meta: dict, scenarios) -> str:
     return "\n".join(lines)
 
 
-def _html(rows: list[dict], meta: dict, scenarios) -> str:
-    parts = ["<!doctype html><meta charset='utf-8'><title>Delay-attack detector leaderboard</title>",
-             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}td,th{border:1px solid "
-             "#ccc;padding:2px 6px}tr.failed{background:#fdd}</style>",
-             f"<h1>Delay-attack detector leaderboard (suite v{html.escape(str(meta['suite_version']))})</h1>"]
-    parts += [f"<p>{html.escape(line)}</p>" for line in _summary_lines(meta)]
-    for family, scenario in scenarios:
-        parts.append(f"<h2>{html.escape(family)} / {html.escape(scenario)}</h2>"
-                     f"<p>{html.escape(meta['descriptions'].get(f'{family}/{scenario}', ''))}</p><table><tr>"
-                     + "".join(f"<th>{html.escape(t)}</th>" for _, t in COLUMNS) + "</tr>")
-        for r in ranked([r for r in rows if (group_of(r), r["scenario"]) == (family, scenario)]):
-            parts.append(f"<tr class='{'ok' if r['status'] == 'ok' else 'failed'}'>"
-                         + "".join(f"<td>{html.escape(c)}</td>" for c in table_cells(r)) + "</tr>")
-        parts.append("</table>")
-    return "\n".join(parts) + "\n"
+def figure_name(kind: str, family: str) -> str:
+    """File name of a board figure: ``add_vs_arl_<family>.png`` or ``add_bars_<family>.png``."""
+    return f"{kind}_{family.replace('/', '-')}.png"
 
 
-def _plots(plt, rows: list[dict], curves: dict, out: Path) -> list[Path]:
-    """Per family: ADD-vs-ARL curves of every detector on every attacked scenario, and the calibrated ADDs."""
-    outputs = []
+def figures(plt, rows: list[dict], curves: dict) -> dict[str, bytes]:
+    """Per board family: the ADD-vs-ARL curves of every detector on every attacked scenario and the calibrated
+    ADDs as bars, as PNG bytes by :func:`figure_name` (legends beside the axes, never over the data)."""
+    out = {}
     for family in dict.fromkeys(group_of(r) for r in rows):
         panels = [key for key in curves if key.rsplit("/", 1)[0] == family and curves[key]]
         if panels:
-            cols = min(len(panels), 4)
-            n_rows = -(-len(panels) // cols)
-            fig, axes = plt.subplots(n_rows, cols, figsize=(4 * cols, 3.3 * n_rows), squeeze=False)
-            for ax, key in zip(axes.flat, panels, strict=False):
-                for k, (name, points) in enumerate(curves[key].items()):
-                    good = [p for p in points if p["add_s"] is not None and p["arl_s"] is not None]
-                    if not good:
-                        continue
-                    arl = np.array([p["arl_s"] for p in good], dtype=float)
-                    add = np.array([p["add_s"] for p in good], dtype=float)
-                    err = 1.96 * np.array([p["add_se_s"] or 0.0 for p in good], dtype=float)
-                    ax.errorbar(arl, add, yerr=err, marker="o", ms=3, lw=1, capsize=2, color=f"C{k % 10}",
-                                label=name, ls="--" if name.startswith("sentinel-") else "-")
-                ax.set(title=key, xscale="log", yscale="log", xlabel="ARL to false alarm [s] (no attack)",
-                       ylabel="ADD (Def. 2) [s]")
-                ax.grid(alpha=0.3, which="both")
-            for ax in list(axes.flat)[len(panels):]:
-                ax.axis("off")
-            axes.flat[0].legend(fontsize=6)
-            outputs.append(_save_png(plt, fig, out / f"add_vs_arl_{family.replace('/', '-')}.png"))
+            out[figure_name("add_vs_arl", family)] = _curves_figure(plt, family, panels, curves)
         calibrated = [r for r in rows if group_of(r) == family and r["variant"] == "calibrated"
                       and r["status"] == "ok" and r["add_s"] is not None]
-        attacked = list(dict.fromkeys(r["scenario"] for r in calibrated))
-        names = list(dict.fromkeys(display_name(r) for r in calibrated))
-        if not names:
-            continue
-        fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(attacked)), 3.8))
-        width = 0.8 / len(names)
-        for k, name in enumerate(names):
-            values = [next((r["add_s"] for r in calibrated if display_name(r) == name and r["scenario"] == s), np.nan)
-                      for s in attacked]
-            ax.bar(np.arange(len(attacked)) + k * width, values, width, label=name,
-                   hatch="//" if name.startswith("sentinel-") else None)
-        bounds = [next((r["add_s"] for r in rows if group_of(r) == family and r["scenario"] == s
-                        and r["detector"] == "bound"), None) for s in attacked]
-        for k, b in enumerate(bounds):
-            if b is not None and b > 0:
-                ax.hlines(b, k - 0.1, k + 0.9, color="k", lw=1.5, label="bound" if k == 0 else None)
-        ax.set_xticks(np.arange(len(attacked)) + 0.4 - width / 2, attacked, rotation=20)
-        ax.set(ylabel="ADD (Def. 2) [s]", yscale="log",
-               title=f"{family}: calibrated detectors (common false-alarm budget); hatched: sentinels")
-        ax.legend(fontsize=6)
-        outputs.append(_save_png(plt, fig, out / f"add_bars_{family.replace('/', '-')}.png"))
-    return outputs
+        if calibrated:
+            out[figure_name("add_bars", family)] = _bars_figure(plt, family, rows, calibrated)
+    return out
 
 
-def _save_png(plt, fig, path: Path) -> Path:
+def _curves_figure(plt, family: str, panels: list[str], curves: dict) -> bytes:
+    from matplotlib.ticker import NullFormatter
+
+    cols = min(len(panels), 4)
+    n_rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(3.6 * cols + 2.2, 3.0 * n_rows + 0.5), squeeze=False,
+                             layout="constrained")
+    handles = {}
+    for ax, key in zip(axes.flat, panels, strict=False):
+        for k, (name, points) in enumerate(curves[key].items()):
+            good = [p for p in points if p["add_s"] is not None and p["arl_s"] is not None]
+            if not good:
+                continue
+            arl = np.array([p["arl_s"] for p in good], dtype=float)
+            add = np.array([p["add_s"] for p in good], dtype=float)
+            err = 1.96 * np.array([p["add_se_s"] or 0.0 for p in good], dtype=float)
+            drawn = ax.errorbar(arl, add, yerr=err, marker="o", ms=3, lw=1, capsize=2, color=f"C{k % 10}",
+                                ls="--" if name.startswith("sentinel-") else "-")
+            handles.setdefault(name, drawn)
+        ax.set(title=key.rsplit("/", 1)[1], xscale="log", yscale="log", xlabel="ARL to false alarm [s]",
+               ylabel="ADD [s]")
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_minor_formatter(NullFormatter())  # decades only: minor labels overlap
+        ax.grid(alpha=0.3, which="both")
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.suptitle(f"{family}: detection delay against false-alarm rate (95 % intervals)")
+    fig.legend(handles.values(), handles.keys(), loc="outside right upper", fontsize=7)
+    return _png(fig, plt)
+
+
+def _bars_figure(plt, family: str, rows: list[dict], calibrated: list[dict]) -> bytes:
+    attacked = list(dict.fromkeys(r["scenario"] for r in calibrated))
+    names = list(dict.fromkeys(display_name(r) for r in calibrated))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(attacked)) + 2.5, 4.0), layout="constrained")
+    width = 0.8 / len(names)
+    for k, name in enumerate(names):
+        values = [next((r["add_s"] for r in calibrated if display_name(r) == name and r["scenario"] == s), np.nan)
+                  for s in attacked]
+        ax.bar(np.arange(len(attacked)) + k * width, values, width, label=name,
+               hatch="//" if name.startswith("sentinel-") else None)
+    for detector, style, label in (("oracle", "k-", "calibrated oracle"), ("bound", "k:", "asymptotic reference")):
+        for k, s in enumerate(attacked):
+            value = next((r["add_s"] for r in rows if group_of(r) == family and r["scenario"] == s
+                          and r["detector"] == detector and r["status"] == "ok"), None)
+            if value is not None and value > 0:
+                ax.plot([k - width / 2, k + 0.8 - width / 2], [value, value], style, lw=1.5, label=label)
+                label = None  # once in the legend
+    ax.set_xticks(np.arange(len(attacked)) + 0.4 - width / 2, attacked, rotation=20)
+    ax.set(ylabel="ADD [s] (log scale)", yscale="log")
+    sentinels = "\n(hatched: sentinels, never ranked)" if any(n.startswith("sentinel-") for n in names) else ""
+    ax.set_title(f"{family}: calibrated detectors at one false-alarm budget{sentinels}", fontsize=10)
+    fig.legend(loc="outside right upper", fontsize=7)
+    return _png(fig, plt)
+
+
+def _png(fig, plt) -> bytes:
     buffer = io.BytesIO()
-    fig.tight_layout()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    return write_atomic(path, buffer.getvalue())
+    return buffer.getvalue()
