@@ -12,9 +12,11 @@ theme:
     - search.highlight
 nav:
   - Home: index.md
+  - User guide: guide.md
+  - The default board: leaderboard.md
   - Design and time conventions: design.md
   - Benchmark definitions: benchmark.md
-  - Driver and channel model (realistic family): driver_model.md
+  - Driver model and loop populations: driver_model.md
   - Plant zoo:
       - plants/index.md
       - The detectors on every plant: plants/board.md

@@ -58,6 +58,7 @@ from delay_env.arguments import (
 )
 from delay_env.attacks import DelaySchedule
 from delay_env.plant import PAPER_SPEED, family_loop
+from delay_env.population import POPULATIONS, train_seeds
 from delay_env.validation import integer, probability
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import GRUModel, detector_features
@@ -173,9 +174,10 @@ def check_onset_weight(objective: str, onset_weight: float) -> None:
 
 def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out: Sequence[str] = (),
                   closed_loop_share: float = 0.15, lags: int = 0, loop_bank: int = 0, mean=None, std=None,
-                  distill: bool = False) -> Data:
+                  distill: bool = False, population: str | None = None) -> Data:
     """Simulate ``episodes`` runs split over ``seeds`` (one group each; the last groups with the cruise
-    controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own)."""
+    controller engaged at :data:`CLOSING_STEPS`); features standardised by ``mean``/``std`` (default: their own);
+    with ``population`` every run draws its own loop from :data:`delay_env.population.POPULATIONS` of it."""
     plant = cruise_control()
     schedule = training_mixture(n_steps, hold_out)
     sizes = np.diff(np.linspace(0, episodes, len(seeds) + 1).round().astype(int))
@@ -187,7 +189,8 @@ def simulate_data(seeds: Sequence[int], episodes: int, n_steps: int, *, hold_out
             continue
         closing = None if group < len(seeds) - closed_groups else CLOSING_STEPS[group % len(CLOSING_STEPS)]
         controller, noise_after_channel = family_loop("realistic", closed_loop_from=closing)
-        traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel)
+        traj = simulate(plant, controller, schedule, int(size), n_steps, seed, noise_after_channel=noise_after_channel,
+                        population=POPULATIONS[population] if population else None)
         features.append(detector_features(plant, traj.u, traj.y, PAPER_SPEED, lags, loop_bank))
         if bank is None:
             labels.append(np.arange(n_steps)[None, :] >= traj.onset[:, None])
@@ -245,7 +248,7 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
           batch: int = 64, learning_rate: float = 3e-3, hold_out: Sequence[str] = (), closed_loop_share: float = 0.15,
           window: int = WINDOW, lags: int = 0, loop_bank: int = 0, onset_weight: float = 1.0, onset_steps: int = 20,
           objective: str = "posterior", segment_steps: int = 64, command: str = "",
-          progress: bool = True) -> GRUModel:
+          progress: bool = True, population: str | None = None) -> GRUModel:
     """Simulate the training data, train the GRU, return the model (its ``config`` records how)."""
     import torch
     from tqdm import tqdm
@@ -267,12 +270,16 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
     check_onset_weight(objective, onset_weight)
     distill = objective == "distill"
     integer("segment_steps", segment_steps, minimum=1)
-    seeds = training_seeds(seed, 21)  # 20 training groups, one validation group
+    if population is not None and population not in POPULATIONS:
+        raise ValueError(f"population must be one of {sorted(POPULATIONS)}, got {population!r}")
+    # 20 training groups, one validation group
+    seeds = train_seeds(seed, 21) if population else training_seeds(seed, 21)
     start = time.perf_counter()
     data = simulate_data(seeds[:20], episodes, n_steps, hold_out=hold_out, closed_loop_share=closed_loop_share,
-                         lags=lags, loop_bank=loop_bank, distill=distill)
+                         lags=lags, loop_bank=loop_bank, distill=distill, population=population)
     validation = simulate_data(seeds[20:], VALIDATION_EPISODES, n_steps, hold_out=hold_out, closed_loop_share=0.0,
-                               lags=lags, loop_bank=loop_bank, mean=data.mean, std=data.std, distill=distill)
+                               lags=lags, loop_bank=loop_bank, mean=data.mean, std=data.std, distill=distill,
+                               population=population)
     windowed = data.features.shape[2] - lags - loop_bank  # the car: n_y = 1
     simulated = time.perf_counter() - start
 
@@ -327,7 +334,8 @@ def train(*, seed: int = 0, episodes: int = 8000, n_steps: int = 1000, iteration
               "objective": objective, "segment_steps": segment_steps,
               "batch": batch, "learning_rate": learning_rate,
               "families": sorted(attack_schedules(n_steps, hold_out)), "hold_out": sorted(hold_out),
-              "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share, "family": "realistic",
+              "no_attack_share": NO_ATTACK_SHARE, "closed_loop_share": closed_loop_share,
+              "family": population or "realistic", **({"population": population} if population else {}),
               "ref": PAPER_SPEED,
               "features": ["innovation", "y - ref", "u_prev", *(f"|y - y(t-{d})|" for d in range(1, lags + 1)),
                            *(f"log(1 + S_{d})" for d in range(1, loop_bank + 1))],
@@ -361,6 +369,9 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
                         help="longest segment of the cusum objective")
     parser.add_argument("--hold-out", action="append", default=[], choices=ATTACK_FAMILIES,
                         help="attack family left out of training (repeatable), for generalisation tests")
+    parser.add_argument("--population", choices=("population",),
+                        help="draw every training run's loop from this population (its train seeds, "
+                             "delay_env.population.TRAIN_SEEDS); default: the nominal realistic loop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if args.steps < 60:
@@ -374,7 +385,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
                   loop_bank=args.loop_bank,
                   onset_weight=args.onset_weight, onset_steps=args.onset_steps,
                   hold_out=args.hold_out, objective=args.objective, segment_steps=args.segment_steps,
-                  command=provenance("agents.train_detector", argv), progress=not args.no_progress)
+                  command=provenance("agents.train_detector", argv), progress=not args.no_progress,
+                  population=args.population)
     path = model.save(args.out)
     c = model.config
     steps = c["iterations"] * c["batch"] * c["steps"]

@@ -51,7 +51,7 @@ from delay_env.arguments import (
 )
 from delay_env.attacks import NoAttack, StepDelay
 from delay_env.plant import PAPER_SPEED, family_loop
-from delay_env.population import POPULATIONS, TRAIN_SEEDS
+from delay_env.population import POPULATIONS, train_seeds
 from detectors.learned_bank import CLOSED_WEIGHT, LearnedBankModel, closed_log_densities, observations, regressors
 
 DEFAULTS = {"window": 24, "taus": [30, 150], "max_delay": 20, "ages": 40, "y_scale": 3.0, "u_scale": 2.0,
@@ -81,11 +81,7 @@ def seed_groups(config: dict, seed: int) -> list[int]:
     """The data seeds: the open loop's groups first (nominal, then delay d at index d), the closed loop's from
     index ``21 + max_delay`` on; a population's from :data:`delay_env.population.TRAIN_SEEDS`."""
     groups = 2 * (21 + config["max_delay"])
-    if config.get("population"):
-        if not 0 <= seed < len(TRAIN_SEEDS) // 1000:
-            raise ValueError(f"seed must be in [0, {len(TRAIN_SEEDS) // 1000}) with a population, got {seed}")
-        return [TRAIN_SEEDS.start + 1000 * seed + group for group in range(groups)]
-    return training_seeds(seed, groups)
+    return train_seeds(seed, groups) if config.get("population") else training_seeds(seed, groups)
 
 
 def hypothesis_steps(config: dict, seed: int, runs: int, older: int, rng: np.random.Generator,

@@ -22,8 +22,10 @@ def pyplot():
 
 
 def save_figure(plt, fig, path: Path, dpi: int = 120) -> Path:
-    """Lay out, write and close a matplotlib figure; returns its path."""
-    fig.tight_layout()
+    """Lay out (unless the figure has its own layout engine), write and close a matplotlib figure; returns its
+    path."""
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path

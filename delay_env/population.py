@@ -128,6 +128,16 @@ def operator_loop_radius(plant: LinearPlant, operator: HumanDriver) -> float:
 #: Seeds of the ``train`` population (:data:`POPULATIONS` ``["population"]``'s ranges): for fitting learned
 #: detectors and any tuning, never ranked (:func:`experiments.seeds.check_disjoint`).
 TRAIN_SEEDS = range(200_000_000, 210_000_000)
+
+
+def train_seeds(seed: int, groups: int) -> list[int]:
+    """The data seeds of training seed ``seed`` on the ``train`` population: one per simulation group, from
+    :data:`TRAIN_SEEDS` (1000 groups per training seed)."""
+    if not 0 <= seed < len(TRAIN_SEEDS) // 1000:
+        raise ValueError(f"seed must be in [0, {len(TRAIN_SEEDS) // 1000}) with a population, got {seed}")
+    if not 0 < groups <= 1000:
+        raise ValueError(f"groups must be in [1, 1000], got {groups}")
+    return [TRAIN_SEEDS.start + 1000 * seed + group for group in range(groups)]
 #: The ranges of benchmark v4: ``population`` (its ``train`` and ``test`` seeds draw from it) and ``shifted``
 #: (beyond every range of ``population``: longer lags, lower gains, more noise, more drag, more input gain).
 POPULATIONS = {

@@ -179,7 +179,8 @@ class NeuralDelayDetector(_PlantDetector):
     Parameters
     ----------
     plant : the known plant (default the paper's car); its stationary Kalman filter gives ``e_t``.
-    model : path of an ``.npz`` model file (default :data:`SHIPPED_MODEL`, trained on the realistic family).
+    model : path of an ``.npz`` model file (default the class's shipped model: :data:`SHIPPED_MODEL` here,
+        trained on the realistic family).
     threshold : alarm when the probability >= threshold, in (0, 1).
     ref : the operating point subtracted from ``y_t`` (default the model's, the car's 60 km/h).
     backend : "auto" or "numba" (the compiled GRU, :mod:`detectors.neural_numba`) or "numpy" (the readable
@@ -195,7 +196,7 @@ class NeuralDelayDetector(_PlantDetector):
     def __init__(self, plant: LinearPlant | None = None, model: str | Path | None = None, threshold: float = 0.5,
                  ref: float | None = None, backend: str = "auto") -> None:
         plant = self._set_plant(cruise_control() if plant is None else plant)
-        self.model_path = Path(SHIPPED_MODEL if model is None else model)
+        self.model_path = Path(self.shipped_models[0] if model is None else model)
         self.model = GRUModel.load(self.model_path)
         base = 2 * plant.n_y + plant.n_u
         expected = base + self.model.lag_differences * plant.n_y + self.model.loop_bank

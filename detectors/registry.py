@@ -26,7 +26,7 @@ from detectors.learned_bank import LearnedBankDetector
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
-from detectors.population_bank import PopulationBankDetector
+from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
@@ -47,8 +47,9 @@ BUILTIN = {
     "learned-bank": LearnedBankDetector,
     "neural-bank": NeuralBankDetector,
     "mlp-bank": MLPBankDetector,
-    # the learned bank fitted on the population's train seeds (detectors/models/learned_bank_population.npz)
+    # the learned bank and the GRU fitted on the population's train seeds (detectors/models/*_population.npz)
     "learned-bank-population": PopulationBankDetector,
+    "neural-population": PopulationNeuralDetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,

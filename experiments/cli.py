@@ -13,6 +13,7 @@ from delay_env.arguments import command_parser, run_command
 COMMANDS = {
     "leaderboard": ("experiments.leaderboard", "detector benchmark leaderboard (the main job)"),
     "demo": ("experiments.demo", "simulate clean and attacked runs and summarise the IMM detector"),
+    "publish-board": ("experiments.board.publish", "copy a finished board into docs/ (the site's board page)"),
     "oracle": ("experiments.board.oracle", "the calibrated oracle with and without the operator's input"),
     "bench-detector": ("experiments.bench_detector", "IMM detector throughput benchmark"),
     "bench-envs": ("experiments.bench_envs", "environment throughput benchmark"),

@@ -1,5 +1,5 @@
-"""Detector benchmark leaderboard: every detector on every scenario of both scenario families, at its
-defaults and calibrated to a common false-alarm budget, beside sentinel cheats and null, perfect, asymptotic
+"""Detector benchmark leaderboard: every detector on every scenario of the default families (or those asked for), at
+its defaults and calibrated to a common false-alarm budget, beside sentinel cheats and null, perfect, asymptotic
 (``bound``) and, on the populations, calibrated-oracle reference rows.
 
     python -m experiments.leaderboard [--runs 1000] [--calibration-runs 2000] [--detector SPEC ...]
@@ -7,28 +7,28 @@ defaults and calibrated to a common false-alarm budget, beside sentinel cheats a
                                       [--workers 2] [--task-timeout 600]
                                       [--scheduler tcp://HOST:PORT] [--learned MODEL.zip] [--out results/leaderboard]
 
-Families: ``realistic`` (the ranking family: a human driver with reaction lag and noisy perception, sensor
-noise after the channel) and ``paper`` (the literal model of the paper, kept for reproduction; its artefacts
-let the sentinel detectors win); ``--family population`` and ``--family shifted`` add the populations of
-benchmark v4, whose runs each draw their own operator and true plant around the realistic loop
-(``delay_env.population``; the detectors are given the nominal plant). Calibrated = per scenario, the
-threshold whose false-alarm probability over the scenario's own pre-onset exposure is within ``--fa-budget``
-with 95 % confidence (Clopper-Pearson, from ``--calibration-runs`` no-attack runs); the held-out PFA is
-measured on the scenario's own runs. Columns: ADD (Def. 2; censored runs counted at the horizon, marked ">="
-when more than 5 % are censored), the delay of true detections, detection rate, per-episode PFA with a Wilson
-95 % interval, ARL (mean time to the first false alarm, exposure / false alarms, with an exact interval),
-per-step false-alarm rate, censored runs, microseconds per run-step. The work is split into chunks of runs
-(``--chunk-runs``), run on isolated local worker processes or, with ``--scheduler``, on a Dask cluster. A
-detector that cannot be imported or built, raises, hangs past ``--task-timeout``, kills its process or breaks
-the detector protocol (NaN/inf, wrong shapes) becomes a FAILED row; the others go on. After a detector's first
-timeout or worker death its remaining tasks fail at once with the same cause. A board with any FAILED row
-exits with status 1 once its report is written (usage errors: 2). Finished chunks are cached under
-``<out>/cache`` (content-addressed: the key holds the declared versions of the detector, physics, scenarios
-and board, the installed numerical packages, a plug-in's module file, the scenario and every parameter), so a
-rerun or an interrupted run (Ctrl-C) only computes what is missing. Writes ``leaderboard.md``, ``.csv``,
-``.json``, ``.html`` (one self-contained page: figures embedded, sortable tables, a section per family that
-opens with its ranking across scenarios), ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png`` into
-``--out``, replacing the previous board there (use one ``--out`` per configuration to keep several).
+Families (suite v4): ``population`` (the ranking family: every run draws its own human driver, with reaction lag
+and noisy perception, and its own true plant from ranges around the nominal loop, ``delay_env.population``; the
+detectors are given the nominal plant), ``shifted`` (loops beyond those ranges, reported beside it: what a
+deployment meets) and ``paper`` (the literal model of the paper, kept for reproduction; its artefacts let the
+sentinel detectors win); ``--family realistic`` adds the nominal loop alone (suite v3's ranking family).
+Calibrated = per scenario, the threshold whose false-alarm probability over the scenario's own pre-onset exposure
+is within ``--fa-budget`` with 95 % confidence (Clopper-Pearson, from ``--calibration-runs`` no-attack runs); the
+held-out PFA is measured on the scenario's own runs. Columns: ADD (Def. 2; censored runs counted at the horizon,
+marked ">=" when more than 5 % are censored), the delay of true detections, detection rate, per-episode PFA with
+a Wilson 95 % interval, ARL (mean time to the first false alarm, exposure / false alarms, with an exact
+interval), per-step false-alarm rate, censored runs, microseconds per run-step. The work is split into chunks of
+runs (``--chunk-runs``), run on isolated local worker processes or, with ``--scheduler``, on a Dask cluster. A
+detector that cannot be imported or built, raises, hangs past ``--task-timeout``, kills its process or breaks the
+detector protocol (NaN/inf, wrong shapes) becomes a FAILED row; the others go on. After a detector's first
+timeout or worker death its remaining tasks fail at once with the same cause. A board with any FAILED row exits
+with status 1 once its report is written (usage errors: 2). Finished chunks are cached under ``<out>/cache``
+(content-addressed: the key holds the declared versions of the detector, physics, scenarios and board, the
+installed numerical packages, a plug-in's module file, the scenario and every parameter), so a rerun or an
+interrupted run (Ctrl-C) only computes what is missing. Writes ``leaderboard.md``, ``.csv``, ``.json``, ``.html``
+(one self-contained page: figures embedded, sortable tables, a section per family that opens with its ranking
+across scenarios), ``add_vs_arl_<family>.png`` and ``add_bars_<family>.png`` into ``--out``, replacing the
+previous board there (use one ``--out`` per configuration to keep several).
 
 Plants: the car by default; ``--plant NAME`` (repeatable) or ``--all-plants`` (the full board) runs the same
 scenarios, in steps of each plant's sampling time, on other plants of the zoo (``delay_env.PLANTS``; each
@@ -99,11 +99,13 @@ from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
 #: Built-ins that are not default rows, since each costs more inference than the board's time budget has room
-#: for: ``neural-bank`` (the GRU and the learned bank, rows already), ``mlp-bank`` (an MLP every step) and
-#: ``learned-bank-population`` (a second learned bank, for the population families); ``--detector NAME`` adds
-#: one.
-OPT_IN_DETECTORS = ("neural-bank", "mlp-bank", "learned-bank-population")
+#: for: ``learned-bank`` and ``neural`` (fitted to the nominal loop only; the default rows are their fits on
+#: the population's train seeds, ``learned-bank-population`` and ``neural-population``), ``neural-bank`` (the
+#: GRU and the learned bank together) and ``mlp-bank`` (an MLP every step); ``--detector NAME`` adds one.
+OPT_IN_DETECTORS = ("learned-bank", "neural", "neural-bank", "mlp-bank")
 DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
+#: The family whose scenarios rank the detectors (``meta.ranking``, across plants with several).
+RANKING_FAMILY = "population"
 
 def versions(detectors: list[tuple[str, str]]) -> dict:
     """The declared versions and packages behind the board's numbers (its ``meta.versions``)."""
@@ -173,9 +175,10 @@ def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Name
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786 "
                                                           "(default: local worker processes)")
     parser.add_argument("--family", action="append", default=None, choices=FAMILIES,
-                        help="scenario family, repeatable (default: paper and realistic; 'realistic' is the "
-                             "ranking family, 'paper' the literal model of the paper, kept for reproduction; "
-                             "'population' and 'shifted' draw each run's loop from ranges around the realistic one)")
+                        help="scenario family, repeatable (default: paper, population and shifted; 'population' "
+                             "is the ranking family, whose runs each draw their loop from ranges around the "
+                             "realistic one, 'shifted' loops beyond those ranges, 'paper' the literal model of the "
+                             "paper, kept for reproduction, 'realistic' the nominal loop alone)")
     parser.add_argument("--plant", action="append", default=None, choices=list(PLANTS),
                         help="plant of the zoo, repeatable (default: the car; delay_env.PLANTS)")
     parser.add_argument("--all-plants", action="store_true",
@@ -243,12 +246,13 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
                                            {f: args.fa_budget for f in families})
     attach_adaptive(rows, found)
     failed = sorted({display_name(r) for r in rows if r["status"] != "ok"})
+    ranking_family = RANKING_FAMILY if RANKING_FAMILY in families else "realistic"
     meta = {"suite_version": SUITE_VERSION, "runs": args.runs, "calibration_runs": args.calibration_runs,
             "fa_budget": args.fa_budget, "families": sorted({s.family for s in suite}),
             "plants": list(args.plants), "command": command,
             "task_timeout_s": args.task_timeout, "versions": versions(args.detectors),
             "succeeded": len({display_name(r) for r in rows if r["status"] == "ok" and r["variant"] != "reference"}),
-            "failed": failed, "curves": curves, "ranking": plant_ranking(rows),
+            "failed": failed, "curves": curves, "ranking": plant_ranking(rows, ranking_family),
             "rankings": family_rankings(rows), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "oracle_ratios": oracle_ratios(rows),
             "descriptions": {f"{board_family(s.family, s.plant_name)}/{s.name}": s.description for s in suite},

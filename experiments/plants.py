@@ -167,7 +167,8 @@ def board_page(board: dict, source: Path) -> str:
              f"({meta['runs']} runs per scenario, {meta['calibration_runs']} calibration runs, false-alarm budget "
              f"{meta['fa_budget']:.0%}, suite v{meta['suite_version']}). ADD (Def. 2) in seconds at the calibrated "
              "threshold, '>=' where more than 5 % of the attacked runs are censored (never detected within the "
-             "horizon); the bound is the oracle's delay (no detector within the budget can be faster); "
+             "horizon); the bound is the asymptotic reference log(gamma)/I of an oracle that knows the onset (not a "
+             "lower bound: finite-threshold detectors can beat it); "
              "'best / bound' is the fastest ranked detector's ADD over the bound.", "",
              *ranking_lines(meta.get("ranking", {}))]
     order = {name: k for k, name in enumerate(PLANTS)}

@@ -51,7 +51,7 @@ from experiments.board.cache import ResultCache
 from experiments.board.scheduling import FailFast, backend, execute, stop_interrupted
 from experiments.common import write_csv
 from experiments.stress.learned import LEARNED
-from experiments.stress.report import markdown, plot_curves, summarise
+from experiments.stress.report import markdown, plot_curves, plot_summary, summarise
 from experiments.stress.setting import HORIZON, OBJECTIVES, Setting
 from experiments.stress.tasks import SUITE, AttackTask, CalibrationTask, run_attack, run_calibration, stress_identity
 
@@ -205,6 +205,9 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     figure = plot_curves([c for c in curves if c["max_attack_delay"] == args.max_attack_delay],
                          args.out / "learning_curves.png", f"stress test, {args.family} family: learning curves",
                          summary)
+    outputs += [figure] if figure is not None else []
+    figure = plot_summary(summary, args.out / "summary.png",
+                          f"stress test, {args.family} family: the strongest attack per detector")
     outputs += [figure] if figure is not None else []
     for s in summary:
         print(f"{s['detector']:>9} {s['objective']:<6} max {s['max_attack_delay'] / 10:.1f} s: strongest "

@@ -32,7 +32,7 @@ from delay_env.versions import package_versions
 from detectors.registry import BUILTIN, load_detector
 from experiments.board.oracle import ORACLE_VERSION
 from experiments.board.suite import FAMILIES as SUITE_FAMILIES
-from experiments.board.suite import FAMILY_VERSIONS, SUITE_VERSION, family_suite
+from experiments.board.suite import FAMILY_VERSIONS, SCENARIOS_VERSION, family_suite
 
 GOLDEN_FILE = Path(__file__).with_name("golden_digests.json")
 #: Significant digits of a float in a digest.
@@ -216,7 +216,7 @@ def cases() -> dict[str, Case]:
                                                lambda f=family: environment_numbers(f), physics)
     for family in SUITE_FAMILIES:
         found[f"family:{family}"] = Case(
-            lambda f=family: {"physics": PHYSICS_VERSION, "suite": SUITE_VERSION, "family": FAMILY_VERSIONS[f]},
+            lambda f=family: {"physics": PHYSICS_VERSION, "suite": SCENARIOS_VERSION, "family": FAMILY_VERSIONS[f]},
             lambda f=family: family_numbers(f),
             f"FAMILY_VERSIONS[{family!r}] in experiments/board/suite.py (or PHYSICS_VERSION, if the simulator's "
             "cases fail too)")

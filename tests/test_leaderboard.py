@@ -4,6 +4,7 @@ pool == Dask, and the command survives misbehaving detectors end to end."""
 import functools
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -212,22 +213,31 @@ def test_command_writes_the_board(tmp_path, capsys):
     text = (tmp_path / "leaderboard.md").read_text()
     assert "## paper / table1" in text and "| cusum {\"threshold\": 15.0} | calibrated" in text
     for name in ("leaderboard.csv", "leaderboard.json", "leaderboard.html", "add_vs_arl_paper.png",
-                 "add_bars_realistic.png"):
+                 "add_bars_population.png"):
         assert (tmp_path / name).stat().st_size > 100
     pictures = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert pictures == ["add_bars_paper.png", "add_bars_realistic.png", "add_vs_arl_paper.png",
-                        "add_vs_arl_realistic.png"]
+    assert pictures == [f"{kind}_{family}.png" for kind in ("add_bars", "add_vs_arl")
+                        for family in ("paper", "population", "shifted")]
     assert all(f"]({name})" in text for name in pictures)  # the Markdown shows them
     page = (tmp_path / "leaderboard.html").read_text()
     assert page.count("src='data:image/png;base64,") == len(pictures)  # self-contained
-    for section in ("<section id='paper'>", "<section id='realistic'>", "<tbody class='reference'>",
+    for section in ("<section id='paper'>", "<section id='population'>", "<tbody class='reference'>",
                     "<details><summary>Default thresholds", "<table class='sortable'>", "<h2>Provenance</h2>"):
         assert section in page, section
-    assert page.index("<section id='paper'>") < page.index("paper / table1") < page.index("<section id='realistic'>")
+    # the ranking family first, the paper's model (reproduction) last
+    assert page.index("<section id='population'>") < page.index("<section id='shifted'>") < page.index(
+        "<section id='paper'>") < page.index("paper / table1")
     assert "<td data-v='" in page and "perfect (alarms exactly at the onset" in page
     board_json = strict_json(tmp_path / "leaderboard.json")
     assert {"suite_version", "runs", "calibration_runs", "fa_budget", "families", "command"} <= set(board_json["meta"])
-    assert set(board_json["meta"]["rankings"]) == {"paper", "realistic"}
+    assert set(board_json["meta"]["rankings"]) == {"paper", "population", "shifted"}
+    from experiments.board.publish import publish
+
+    docs = tmp_path / "docs"
+    publish(tmp_path, docs)  # the site's board page: every figure it shows is there, the rows are the board's
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", (docs / "leaderboard.md").read_text())
+    assert len(links) == len(pictures) and all((docs / link).is_file() for link in links)
+    assert json.loads((docs / "data" / "leaderboard.json").read_text())["rows"] == board_json["rows"]
     assert all(set(r) == set(ROW_FIELDS) for r in board_json["rows"])
     out = capsys.readouterr().out
     assert "command: python -m experiments.leaderboard --runs 20 --calibration-runs 20 --chunk-runs 20" in out

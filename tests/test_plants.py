@@ -247,13 +247,13 @@ def test_plant_pages_state_the_destabilising_delay(tmp_path):
 
 
 def test_every_plant_has_the_board_suite_with_its_own_seeds_and_loops():
-    from experiments.board.suite import Scenario, calibration_scenario, default_suite, family_suite
+    from experiments.board.suite import FAMILIES, Scenario, calibration_scenario, default_suite, family_suite
     from experiments.board.work import Task, probe, run_task
 
     car = [s.name for s in family_suite("realistic")]
-    suite = default_suite(plants=tuple(PLANTS))
-    assert len({s.seed for s in suite}) == len(suite)  # every scenario of every plant has its own seed
-    assert [s for s in suite if s.plant_name == "car"] == default_suite()  # the default board: the car
+    suite = default_suite(plants=tuple(PLANTS), families=FAMILIES)
+    assert len({s.seed for s in suite}) == len(suite)  # every scenario of every plant and family has its own seed
+    assert [s for s in suite if s.plant_name == "car"] == default_suite(families=FAMILIES)  # the default: the car
     for name in NAMES:
         model = plant_model(name)
         for family in ("paper", "realistic"):

@@ -175,11 +175,11 @@ def test_bad_loops_and_populations_are_refused_naming_the_field():
 
 # -- the population families of the scenario suite ---------------------------------------------------------
 
-def test_population_families_draw_each_run_and_the_default_suite_is_unchanged():
+def test_population_families_draw_each_run_and_rank_by_default():
     from experiments.board.suite import DEFAULT_FAMILIES, FAMILIES, default_suite, family_suite
 
-    assert DEFAULT_FAMILIES == ("paper", "realistic") and FAMILIES[2:] == ("population", "shifted")
-    assert {s.family for s in default_suite()} == {"paper", "realistic"}
+    assert DEFAULT_FAMILIES == ("paper", "population", "shifted") and FAMILIES[2:] == ("population", "shifted")
+    assert {s.family for s in default_suite()} == {"paper", "population", "shifted"}
     nominal, drawn = (next(s for s in family_suite(f) if s.name == "table1") for f in ("realistic", "population"))
     assert repr(drawn.loop()) == repr(nominal.loop()) and drawn.population is POPULATION and nominal.population is None
     assert "population" in drawn.definition() and "population" not in nominal.definition()

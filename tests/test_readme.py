@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_command(fragment: str) -> list[str]:
+    """The README's quickstart command line that contains ``fragment``, split as the shell would (its comment
+    dropped), with ``python`` the test's interpreter."""
+    line = next(line for block in re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+                for line in block.splitlines() if fragment in line)
+    words = shlex.split(line, comments=True)
+    assert words[0] == "python", line
+    return [sys.executable, *words[1:]]
 
 
 def test_readme_commands_are_make_targets():
@@ -22,20 +33,28 @@ def test_readme_commands_are_make_targets():
     assert "make test-all" in (ROOT / ".ci" / "run").read_text()  # CI runs the slow tier too
 
 
-def test_readme_python_blocks_run():
-    """Each block runs on its own (a fresh namespace), as a reader copies one."""
-    readme = (ROOT / "README.md").read_text()
+def test_readme_is_short():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150  # the details live in docs/guide.md
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/guide.md"])
+def test_python_blocks_run(page):
+    """Each block of the README and the user guide runs on its own (a fresh namespace), as a reader copies
+    one."""
+    text = (ROOT / page).read_text()
     ran = {}
-    for block in re.findall(r"```python\n(.*?)```", readme, re.S):
+    for block in re.findall(r"```python\n(.*?)```", text, re.S):
         if block.startswith("# my_detector.py"):  # a plug-in's file, run by the board test below
             continue
         code = "\n".join(line for line in block.splitlines() if "mypackage" not in line)
         namespace: dict = {}
         exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own examples
         ran.update(namespace)
-    assert ran["res"].statistic.shape == (100, 3500)
     assert ran["sb3_venv"].num_envs == 8 and ran["sb3_venv"].reset().shape == (8, 5)
-    assert ran["det"].threshold == 20.0
+    if page == "README.md":
+        assert ran["model"].num_timesteps >= 512 and ran["env"].spec.kwargs["family"] == "realistic"
+    else:
+        assert ran["res"].statistic.shape == (100, 3500) and ran["det"].threshold == 20.0
 
 
 @pytest.mark.slow
@@ -52,3 +71,12 @@ def test_readme_put_your_detector_on_the_board_runs_as_written(tmp_path):
     board = json.loads((tmp_path / "results" / "my_board" / "leaderboard.json").read_text())
     mine = [r for r in board["rows"] if r["detector"] == "my_detector:MyDetector"]
     assert mine and all(r["status"] == "ok" for r in mine) and "FAILED" not in done.stdout
+
+
+@pytest.mark.slow
+def test_readme_table1_quickstart_runs_as_written(tmp_path):
+    done = subprocess.run(readme_command("experiments.table1"), cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = (tmp_path / "results" / "table1_literal.csv").read_text().splitlines()
+    assert len(rows) == 13 and "5000" in done.stdout

@@ -75,7 +75,7 @@ def test_closed_loop_calibration_runs_the_closed_loop_without_attack():
 
     from experiments.board.suite import CLOSED_CALIBRATION, calibration_scenario, default_suite
 
-    suite = default_suite()
+    suite = default_suite(families=("paper", "realistic"))
     for family in ("paper", "realistic"):
         closed = next(s for s in suite if s.family == family and s.name == "closed-loop")
         calibration = calibration_scenario(suite, closed)
@@ -224,9 +224,9 @@ def test_suite_has_both_families_with_the_same_scenarios():
     from experiments.board.suite import DEFAULT_FAMILIES as FAMILIES
     from experiments.board.suite import SUITE_VERSION, Scenario, default_suite
 
-    assert SUITE_VERSION == "3" and FAMILIES == ("paper", "realistic")
-    suite = default_suite()
-    names = {family: [s.name for s in suite if s.family == family] for family in FAMILIES}
+    assert SUITE_VERSION == "4" and FAMILIES == ("paper", "population", "shifted")
+    suite = default_suite(families=("paper", "realistic"))
+    names = {family: [s.name for s in suite if s.family == family] for family in ("paper", "realistic")}
     assert names["paper"] == names["realistic"]
     assert names["paper"][0] == "calibration" and "closed-loop" in names["paper"] and len(names["paper"]) == 10
     assert names["paper"][-1] == "calibration-closed-loop"

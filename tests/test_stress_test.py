@@ -3,7 +3,6 @@ verdicts, the CLI's strict JSON and the leaderboard's adaptive-stealth column.""
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -170,7 +169,11 @@ def _refuse(constant: str):
 
 @pytest.mark.slow
 def test_quick_command_writes_strict_json_and_resumes(tmp_path):
-    command = [sys.executable, "-m", "experiments.stress_test", "--quick", "--out", str(tmp_path), "--no-progress"]
+    from tests.test_readme import readme_command
+
+    command = readme_command("experiments.stress_test --quick")  # the README's quickstart, in a temporary folder
+    command[command.index("--out") + 1] = str(tmp_path)
+    command.append("--no-progress")
     # a hang guard, not a speed target: 71 s on a fast day, 357 s on 2026-12-22's slow 2-core machine
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -11,6 +11,8 @@ import math
 from delay_env.plants import PLANTS
 from experiments.board.report import (
     COLUMNS,
+    FAMILY_NOTES,
+    family_order,
     figure_name,
     group_of,
     is_sentinel,
@@ -137,7 +139,7 @@ def _scenario(meta: dict, group: str, scenario: str, rows: list[dict]) -> str:
 
 def html_page(rows: list[dict], meta: dict, pictures: dict[str, bytes]) -> str:
     """The whole page (a string); ``pictures`` from :func:`experiments.board.report.figures`."""
-    families = list(dict.fromkeys(r["family"] for r in rows))
+    families = family_order(r["family"] for r in rows)
     parts = ["<!doctype html><html lang='en'><head><meta charset='utf-8'>",
              "<meta name='viewport' content='width=device-width, initial-scale=1'>",
              f"<title>Delay-attack detector leaderboard (suite v{_e(meta['suite_version'])})</title>",
@@ -148,7 +150,7 @@ def html_page(rows: list[dict], meta: dict, pictures: dict[str, bytes]) -> str:
     parts += [f"<p><strong>{_e(line.strip('*'))}</strong></p>" if line.startswith("**") else "" for line in summary]
     parts.append(f"<p>{_e(summary[0])}</p>")
     for family in families:
-        parts.append(f"<section id='{_e(family)}'><h2>{_e(family)}</h2>")
+        parts.append(f"<section id='{_e(family)}'><h2>{_e(family)}</h2><p>{_e(FAMILY_NOTES.get(family, ''))}</p>")
         parts.append(_ranking(meta.get("rankings", {}).get(family, {})))
         parts.append(_oracle([r for r in meta.get("oracle_ratios", []) if r["family"] == family]))
         groups = sorted(dict.fromkeys(group_of(r) for r in rows if r["family"] == family),
@@ -168,7 +170,8 @@ def html_page(rows: list[dict], meta: dict, pictures: dict[str, bytes]) -> str:
     parts.append("<h2>Provenance</h2><div class='box'>"
                  + "".join(f"<p>{_e(line)}</p>" for line in summary[1:] if not line.startswith("**"))
                  + f"<p>Suite v{_e(meta['suite_version'])}; families {_e(', '.join(families))}; "
-                 f"{_e(meta.get('date', ''))}; {meta.get('seconds', 0):.0f} s.</p>"
+                 f"{_e(meta.get('date', ''))}; this run {meta.get('seconds', 0):.0f} s (a rerun serves finished chunks "
+                 "from its cache).</p>"
                  + (f"<p>Packages: {versions}.</p>" if versions else "") + "</div>")
     parts.append(f"<script>{SCRIPT}</script></body></html>")
     return "\n".join(p for p in parts if p) + "\n"

@@ -124,7 +124,7 @@ def bound_row(scenario, result: dict) -> dict:
         return row(detector="bound", variant="reference", **_where(scenario), status="failed",
                    error=result["error"])
     if result.get("degenerate"):
-        note = ("information bound: degenerate (0) in this family, whose exact repeats and input inversion "
+        note = ("asymptotic reference: degenerate (0) in this family, whose exact repeats and input inversion "
                 "give infinite information; the sentinels come close to it")
     else:
         note = (f"asymptotic reference log(gamma)/I (log gamma = {result['log_gamma']:.1f}): the mean first "
@@ -153,7 +153,7 @@ def _cell(value, digits: int = 3) -> str:
 
 COLUMNS = (("detector", "detector"), ("variant", "variant"), ("threshold", "threshold"),
            ("add", "ADD (Def. 2) +- 95% [s]"), ("delay_true_detections_s", "delay of true detections [s]"),
-           ("detection_rate", "detection rate"), ("pfa", "PFA [95% CI]"), ("arl", "ARL [95% CI] [s]"),
+           ("detection_rate", "detection rate"), ("pfa", "PFA [95% CI]"), ("arl", "ARL (s) [95% CI]"),
            ("fa_per_step", "FA/step"), ("censored", "censored"), ("us_per_step", "us per run-step"),
            ("adaptive", "adaptive stealth [s^2] (attacker)"),
            ("deployment", "deployment PFA: worst bin, shifted loops [95% CI]"))
@@ -265,9 +265,28 @@ def plant_ranking(rows: list[dict], family: str = "realistic") -> dict:
     return result
 
 
+#: The order of the families in the reports (the ranking family first) and a line on how to read each.
+FAMILY_NOTES = {
+    "population": "The ranking family: every run draws its own driver and plant from the documented ranges "
+                  "(the population's test seeds); the detectors are given the nominal plant.",
+    "shifted": "Loops beyond the population's ranges: what a deployment meets. Read it beside the ranking; the "
+               "population's no-attack rows also give the PFA of these loops at the population's thresholds.",
+    "realistic": "The nominal loop alone (suite v3's ranking family): one driver and plant, a reference.",
+    "paper": "The paper's literal model, kept for reproduction, not a ranking: its input inverts to the undelayed "
+             "measurement, so detectors that read the input (the sentinels, consistency, the learned bank's "
+             "closed-loop predictors) exploit an artefact here.",
+}
+
+
+def family_order(families) -> list[str]:
+    """``families`` in report order: those of :data:`FAMILY_NOTES` first, in its order."""
+    order = list(FAMILY_NOTES)
+    return sorted(dict.fromkeys(families), key=lambda f: order.index(f) if f in order else len(order))
+
+
 def family_rankings(rows: list[dict]) -> dict[str, dict]:
     """:func:`plant_ranking` of every family of the board (across its plants and attacked scenarios)."""
-    return {family: plant_ranking(rows, family) for family in dict.fromkeys(r["family"] for r in rows)}
+    return {family: plant_ranking(rows, family) for family in family_order(r["family"] for r in rows)}
 
 
 def ranking_lines(ranking: dict, *, min_plants: int = 2) -> list[str]:
@@ -335,12 +354,11 @@ def write_reports(rows: list[dict], out: Path, meta: dict) -> list[Path]:
     from experiments.board.page import html_page  # it imports this module
 
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = list(dict.fromkeys((group_of(r), r["scenario"]) for r in rows))
     plt = pyplot()
     pictures = figures(plt, rows, meta.get("curves", {})) if plt is not None else {}
     return [write_atomic(out / "leaderboard.json", strict_json({"meta": meta, "rows": rows})),
             write_atomic(out / "leaderboard.csv", _csv(rows)),
-            write_atomic(out / "leaderboard.md", _markdown(rows, meta, scenarios, pictures)),
+            write_atomic(out / "leaderboard.md", markdown_page(rows, meta, pictures)),
             write_atomic(out / "leaderboard.html", html_page(rows, meta, pictures)),
             *(write_atomic(out / name, data) for name, data in pictures.items())]
 
@@ -391,19 +409,34 @@ def summary_lines(meta: dict) -> list[str]:
     return lines
 
 
-def _markdown(rows: list[dict], meta: dict, scenarios, pictures: dict[str, bytes]) -> str:
-    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", *summary_lines(meta), ""]
-    for ranking in meta.get("rankings", {}).values():
-        lines += ranking_lines(ranking, min_plants=1)
+def markdown_page(rows: list[dict], meta: dict, figure_names, figure_dir: str = "") -> str:
+    """The board as Markdown: how to read it, the rankings across scenarios, the oracle's ratios, the figures
+    (``figure_dir`` + name), one table per scenario, provenance last."""
+    summary = summary_lines(meta)
+    lines = [f"# Delay-attack detector leaderboard (suite v{meta['suite_version']})", "", summary[0], "",
+             *(line + "\n" for line in summary[1:] if line.startswith("**"))]
+    for family, ranking in meta.get("rankings", {}).items():
+        table = ranking_lines(ranking, min_plants=1)
+        lines += table[:2] + [FAMILY_NOTES.get(family, ""), ""] + table[2:] if table else []
     lines += oracle_lines(meta.get("oracle_ratios", []))
-    lines += [f"![{name.removesuffix('.png')}]({name})" for name in pictures]
+    families = family_order(r["family"] for r in rows)
+    lines += [f"![{name.removesuffix('.png')}]({figure_dir}{name})\n" for family in families for name in figure_names
+              if name.removesuffix(".png").endswith(f"_{family}")]
+    lines += [f"![{name.removesuffix('.png')}]({figure_dir}{name})\n" for name in figure_names
+              if not any(name.removesuffix(".png").endswith(f"_{family}") for family in families)]  # other plants
+    scenarios = sorted(dict.fromkeys((group_of(r), r["scenario"]) for r in rows),
+                       key=lambda gs: families.index(next(r["family"] for r in rows if group_of(r) == gs[0])))
     for family, scenario in scenarios:
         lines += [f"## {family} / {scenario}", "", meta["descriptions"].get(f"{family}/{scenario}", ""), "",
                   "| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
         for r in ranked([r for r in rows if (group_of(r), r["scenario"]) == (family, scenario)]):
             lines.append("| " + " | ".join(c.replace("|", "\\|") for c in table_cells(r)) + " |")
         lines.append("")
-    return "\n".join(lines)
+    lines += ["## Provenance", "", *(line + "\n" for line in summary[1:] if not line.startswith("**")),
+              f"Suite v{meta['suite_version']}; {meta.get('date', '')}; this run {meta.get('seconds', 0):.0f} s "
+              "(a rerun serves finished chunks from its cache); packages: "
+              + ", ".join(f"{k} {v}" for k, v in (meta.get("versions", {}).get("packages") or {}).items()) + "."]
+    return "\n".join(lines) + "\n"
 
 
 def figure_name(kind: str, family: str) -> str:

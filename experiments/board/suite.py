@@ -4,19 +4,20 @@
   measurement, sensor noise drawn before the channel), kept for reproduction. It contains two artefacts
   that a detector can exploit without any dynamics: ``60 - u_{t-1}`` is the undelayed measurement
   ``y_true_{t-1}``, and a delay re-delivers earlier samples bit for bit.
-- ``realistic`` (the ranking family): the same scenarios with a :class:`~delay_env.plant.HumanDriver`
+- ``realistic``: the same scenarios with a :class:`~delay_env.plant.HumanDriver`
   (lagged, noisy perception of the true speed) and the sensor noise drawn after the channel
   (``y_t = C x_{t - delta_t} + v_t``), which removes both artefacts (``docs/driver_model.md``); one loop,
-  the nominal reference.
-- ``population``: the realistic family's scenarios, but each run draws its own operator and true plant from
-  the ranges of :data:`delay_env.population.POPULATIONS` ``["population"]`` around the nominal loop (the
-  detectors are given the nominal plant); its seeds are the population's ``test`` seeds (the ``train`` seeds
-  of :data:`delay_env.population.TRAIN_SEEDS` are for fitting and tuning).
+  the nominal reference (suite v3's ranking family).
+- ``population`` (the ranking family of suite v4): the realistic family's scenarios, but each run draws its own
+  operator and true plant from the ranges of :data:`delay_env.population.POPULATIONS` ``["population"]`` around
+  the nominal loop (the detectors are given the nominal plant); its seeds are the population's ``test`` seeds
+  (the ``train`` seeds of :data:`delay_env.population.TRAIN_SEEDS` are for fitting and tuning).
 - ``shifted``: the same with the ``shifted`` ranges, beyond every range of ``population`` (longer lags,
   lower gains, more noise, another plant).
 
 Changing a family's scenarios changes its numbers: bump its entry of ``FAMILY_VERSIONS`` (adding or removing
-scenarios: ``SUITE_VERSION``); both key the results cache, with every scenario's full definition.
+scenarios shared by every family: ``SCENARIOS_VERSION``); both key the results cache, with every scenario's full
+definition.
 Every scenario has its own seed; run ``r`` of a scenario is the same whatever the chunking.
 """
 
@@ -50,11 +51,18 @@ from delay_env.plant import FAMILIES as LOOP_FAMILIES
 from delay_env.plants import PLANTS, PlantModel
 from delay_env.population import POPULATIONS, LoopPopulation
 
-SUITE_VERSION = "3"
+#: Version of the benchmark: which families the default board runs and ranks (v4: the populations). A label of
+#: the reports, not of numbers: every result is keyed by its scenario's definition, its family's version and
+#: :data:`SCENARIOS_VERSION`.
+SUITE_VERSION = "4"
+#: Version of the scenario code every family shares (onsets, horizon, seeds, calibration episodes); part of
+#: every cache key, and the ``"suite"`` entry of those keys (unchanged since suite v3).
+SCENARIOS_VERSION = "3"
 #: The suite's families: the two loop families of :mod:`delay_env.plant` and the two populations.
 FAMILIES = (*LOOP_FAMILIES, *POPULATIONS)
-#: The families of the default board (``--family`` adds the populations).
-DEFAULT_FAMILIES = LOOP_FAMILIES
+#: The families of the default board: ``paper`` (reproduction), ``population`` (the ranking family) and
+#: ``shifted`` (reported beside it); ``--family realistic`` adds the nominal loop alone.
+DEFAULT_FAMILIES = ("paper", *POPULATIONS)
 #: Version of each family's scenarios (their numbers beyond the physics', :data:`delay_env.core.PHYSICS_VERSION`).
 FAMILY_VERSIONS = {"paper": 1, "realistic": 1, "population": 2, "shifted": 2}
 ONSETS = (200, 1200)  # 20 ... 120 s

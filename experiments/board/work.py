@@ -26,7 +26,7 @@ from detectors.protocol import check_statistics
 from detectors.registry import BUILTIN, MODEL_CLASSES, load_detector, model_file
 from detectors.sb3 import CONFIG_NAME
 from experiments.board.cache import digest
-from experiments.board.suite import SUITE_VERSION, Scenario
+from experiments.board.suite import SCENARIOS_VERSION, Scenario
 
 #: Version of a cached chunk's numbers and layout (:func:`reduce`); bump it when either changes.
 BOARD_VERSION = 4
@@ -73,7 +73,7 @@ def kwargs_files(kwargs_json: str) -> dict[str, str]:
 
 def numbers_identity() -> dict:
     """The declared versions and packages every board number depends on, besides the detector's own."""
-    return {"board": BOARD_VERSION, "suite": SUITE_VERSION, "physics": PHYSICS_VERSION,
+    return {"board": BOARD_VERSION, "suite": SCENARIOS_VERSION, "physics": PHYSICS_VERSION,
             "packages": package_versions()}
 
 

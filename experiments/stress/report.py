@@ -150,6 +150,35 @@ def plot_curves(curves: list[dict], path: Path, title: str, summary: list[dict] 
     return save_figure(plt, fig, path)
 
 
+def plot_summary(summary: list[dict], path: Path, title: str) -> Path | None:
+    """Per objective, each detector's strongest attack (stealth with its 95 % interval, log scale) beside the best
+    scripted schedule, detectors ordered from the most robust; the largest delay of ``summary`` only."""
+    plt = pyplot()
+    top = max((s["max_attack_delay"] for s in summary), default=None)
+    chosen = [s for s in summary if s["max_attack_delay"] == top]
+    objectives = list(dict.fromkeys(s["objective"] for s in chosen))
+    if plt is None or not objectives:
+        return None
+    fig, axes = plt.subplots(1, len(objectives), figsize=(5.5 * len(objectives), 3.8), squeeze=False,
+                             layout="constrained")
+    for ax, objective in zip(axes[0], objectives, strict=True):
+        mine = sorted((s for s in chosen if s["objective"] == objective), key=lambda s: s["stealth"])
+        y = np.arange(len(mine))
+        ax.barh(y, [s["stealth"] for s in mine], xerr=[Z95 * s["stealth_se"] for s in mine], color="C3",
+                label="strongest adaptive attack")
+        ax.scatter([s["best_scripted_stealth"] or np.nan for s in mine], y, color="k", marker="|", s=200, zorder=3,
+                   label="best scripted schedule")
+        ax.set_yticks(y, [s["detector"] for s in mine], fontsize=8)
+        ax.invert_yaxis()  # the most robust on top
+        ax.set_xscale("log")
+        ax.set_xlabel(f"stealth [{UNITS[objective]}] (lower: more robust)")
+        ax.set_title(f"{objective} objective", fontsize=10)
+        ax.grid(axis="x", alpha=0.3, which="both")
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    return save_figure(plt, fig, path)
+
+
 #: Where the leaderboard looks for stress-test results: the default output first, then the committed run.
 STRESS_RESULTS = (Path("results/stress_test/stress_test.json"), Path("docs/data/stress_test.json"))
 
