@@ -400,14 +400,14 @@ def test_two_boards_on_one_folder_do_not_corrupt_each_other(tmp_path):
 
 
 @pytest.mark.slow
-def test_sentinels_win_on_the_paper_family_and_lose_on_the_realistic_one():
+def test_sentinels_win_on_the_paper_family_and_lose_on_the_ranking_one():
     from experiments.board.suite import default_suite
 
-    suite = [s for s in default_suite() if s.name in ("calibration", "table1")]
+    suite = [s for s in default_suite(families=("paper", "population")) if s.name in ("calibration", "table1")]
     detectors = [("sentinel-input", "{}"), ("sentinel-repeat", "{}"), ("cusum", "{}"), ("glr", "{}")]
     rows, _ = leaderboard(detectors, suite, runs=200, chunk_runs=100, calibration_runs=600, fa_budget=0.01,
                           submit=process_pool(2), cache=None, progress=False)
-    for family in ("paper", "realistic"):
+    for family in ("paper", "population"):
         board = {r["detector"]: r["add_s"] for r in rows if r["family"] == family and r["variant"] == "calibrated"}
         assert all(r["status"] == "ok" for r in rows if r["family"] == family)
         honest = min(board["cusum"], board["glr"])

@@ -459,13 +459,18 @@ def figures(plt, rows: list[dict], curves: dict) -> dict[str, bytes]:
     return out
 
 
+def _label(name: str, width: int = 40) -> str:
+    """A legend label of at most ``width`` characters (a long plug-in path keeps its end)."""
+    return name if len(name) <= width else "..." + name[-(width - 3):]
+
+
 def _curves_figure(plt, family: str, panels: list[str], curves: dict) -> bytes:
     from matplotlib.ticker import NullFormatter
 
     cols = min(len(panels), 4)
     n_rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(n_rows, cols, figsize=(3.6 * cols + 2.2, 3.0 * n_rows + 0.5), squeeze=False,
-                             layout="constrained")
+    height = max(3.0 * n_rows + 0.5, 0.17 * len({n for key in panels for n in curves[key]}) + 1.0)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(3.6 * cols + 2.2, height), squeeze=False, layout="constrained")
     handles = {}
     for ax, key in zip(axes.flat, panels, strict=False):
         for k, (name, points) in enumerate(curves[key].items()):
@@ -486,19 +491,20 @@ def _curves_figure(plt, family: str, panels: list[str], curves: dict) -> bytes:
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     fig.suptitle(f"{family}: detection delay against false-alarm rate (95 % intervals)")
-    fig.legend(handles.values(), handles.keys(), loc="outside right upper", fontsize=7)
+    fig.legend(handles.values(), [_label(n) for n in handles], loc="outside right upper", fontsize=7)
     return _png(fig, plt)
 
 
 def _bars_figure(plt, family: str, rows: list[dict], calibrated: list[dict]) -> bytes:
     attacked = list(dict.fromkeys(r["scenario"] for r in calibrated))
     names = list(dict.fromkeys(display_name(r) for r in calibrated))
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(attacked)) + 2.5, 4.0), layout="constrained")
+    height = max(4.0, 0.2 * len(names) + 1.5)  # room for the legend beside the axes
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(attacked)) + 2.5, height), layout="constrained")
     width = 0.8 / len(names)
     for k, name in enumerate(names):
         values = [next((r["add_s"] for r in calibrated if display_name(r) == name and r["scenario"] == s), np.nan)
                   for s in attacked]
-        ax.bar(np.arange(len(attacked)) + k * width, values, width, label=name,
+        ax.bar(np.arange(len(attacked)) + k * width, values, width, label=_label(name),
                hatch="//" if name.startswith("sentinel-") else None)
     for detector, style, label in (("oracle", "k-", "calibrated oracle"), ("bound", "k:", "asymptotic reference")):
         for k, s in enumerate(attacked):
