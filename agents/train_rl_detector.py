@@ -1,6 +1,8 @@
-"""Train an RL detector: PPO on DelayDetect-v0 (the agent raises the alarm) in the realistic family.
+"""Train an RL detector: PPO on DelayDetect-v0 (the agent raises the alarm) in the realistic family, or with
+``--population population`` on the population of loops (every episode its own driver and plant).
 
     python -m agents.train_rl_detector [--out results/rl_detector] [--timesteps 2000000] [--seed 0]
+                                       [--population population]
 
 The hidden adversary draws from the training mixture of the neural detector (``agents.train_detector``:
 every attack family of the leaderboard and the stress test's strongest ramps, a quarter of the episodes
@@ -29,6 +31,7 @@ from delay_env.arguments import (
     run_command,
 )
 from delay_env.plant import PAPER_SPEED
+from delay_env.population import POPULATIONS, train_seeds
 from delay_env.validation import integer
 from detectors.sb3 import CONFIG_NAME
 
@@ -42,15 +45,19 @@ HYPERPARAMS = {"n_steps": 256, "batch_size": 512, "n_epochs": 4, "learning_rate"
                "gae_lambda": 0.95, "ent_coef": 0.01, "clip_range": 0.2, "policy_kwargs": {"net_arch": [64, 64]}}
 
 
-def environment_seeds(seed: int) -> list[int]:
-    """The first-reset seeds of the ``N_ENVS`` sub-environments for training seed ``seed``."""
+def environment_seeds(seed: int, population: str | None = None) -> list[int]:
+    """The first-reset seeds of the ``N_ENVS`` sub-environments for training seed ``seed`` (with ``population``
+    from the population's train seeds, :func:`delay_env.population.train_seeds`)."""
     integer("seed", seed, minimum=0)
+    if population is not None:
+        return train_seeds(seed, SEED_OFFSET + N_ENVS)[SEED_OFFSET:]
     return [TRAIN_SEED + 1000 * seed + SEED_OFFSET + i for i in range(N_ENVS)]
 
 
 def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horizon: int = 1000,
-          false_alarm_cost: float = 10.0, command: str = "", progress: bool = True):
-    """Train PPO on the native DelayDetect vector env; returns ``(model, config)``."""
+          false_alarm_cost: float = 10.0, command: str = "", progress: bool = True, population: str | None = None):
+    """Train PPO on the native DelayDetect vector env (every episode the nominal realistic loop, or with
+    ``population`` its own loop drawn from that population's ranges); returns ``(model, config)``."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor
@@ -59,9 +66,12 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     from delay_env.envs.sb3 import SB3VecEnv
 
     integer("timesteps", timesteps, minimum=1)
-    seeds = environment_seeds(seed)
+    if population is not None and population not in POPULATIONS:
+        raise ValueError(f"population must be one of {sorted(POPULATIONS)}, got {population!r}")
+    seeds = environment_seeds(seed, population)
+    family = population or "realistic"
     venv = DelayDetectVectorEnv(num_envs=N_ENVS, scenario=training_mixture(horizon + 1), horizon=horizon,
-                                history=history, false_alarm_cost=false_alarm_cost, family="realistic",
+                                history=history, false_alarm_cost=false_alarm_cost, family=family,
                                 closed_loop_from=CLOSING_RANGE, autoreset_mode="same_step")
     env = VecMonitor(SB3VecEnv(venv))
     env.seed(seeds[0])  # sub-env i gets seeds[0] + i = seeds[i]
@@ -75,7 +85,7 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     finally:
         torch.set_num_threads(threads)
     config = {"command": command, "algo": "ppo", "seed": seed, "env_seeds": seeds, "timesteps": timesteps,
-              "history": history, "horizon": horizon, "false_alarm_cost": false_alarm_cost, "family": "realistic",
+              "history": history, "horizon": horizon, "false_alarm_cost": false_alarm_cost, "family": family,
               "closed_loop_from": list(CLOSING_RANGE), "ref": PAPER_SPEED, "n_envs": N_ENVS, "hyperparams": HYPERPARAMS,
               "training_seconds": round(seconds, 1)}
     return model, config
@@ -88,12 +98,16 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     parser.add_argument("--timesteps", type=positive_int, default=2_000_000, help="environment steps")
     parser.add_argument("--history", type=positive_int, default=20, help="(u, y) pairs the policy observes")
     parser.add_argument("--horizon", type=positive_int, default=1000, help="decisions per training episode (>= 60)")
+    parser.add_argument("--population", choices=("population",),
+                        help="every training episode draws its own loop from this population (its train seeds, "
+                             "delay_env.population.TRAIN_SEEDS); default: the nominal realistic loop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if args.horizon < 60:
         parser.error(f"--horizon: must be >= 60 (onsets start at step 50), got {args.horizon}")
     model, config = train(seed=args.seed, timesteps=args.timesteps, history=args.history, horizon=args.horizon,
-                          command=provenance("agents.train_rl_detector", argv), progress=not args.no_progress)
+                          command=provenance("agents.train_rl_detector", argv), progress=not args.no_progress,
+                          population=args.population)
     args.out.mkdir(parents=True, exist_ok=True)
     model.save(args.out / "model.zip")
     (args.out / CONFIG_NAME).write_text(json.dumps(config, indent=1) + "\n")

@@ -352,14 +352,42 @@ def plant_model(name: str) -> PlantModel:
 Loop = tuple[LinearPlant, ProportionalController, bool, "PlantModel | None"]
 
 
+#: The environments' families: the two loop families and the populations of :mod:`delay_env.population`,
+#: whose episodes each draw their own driver and plant around the realistic loop.
+ENV_FAMILIES = (*FAMILIES, "population", "shifted")
+
+
+def episode_loops(family: str, plant: LinearPlant, operator, rngs) -> tuple[list | None, dict | None]:
+    """Each episode's true loop for the runs of generators ``rngs``: for a population family ``(plant,
+    operator)`` pairs drawn around ``plant`` and ``operator`` (one generator each, which the draw advances) and
+    the drawn values (:meth:`delay_env.population.LoopPopulation.draw_loops`); ``(None, None)`` otherwise."""
+    from delay_env.population import POPULATIONS
+
+    if family not in POPULATIONS:
+        return None, None
+    return POPULATIONS[family].draw_loops(plant, operator, rngs)
+
+
+def loop_info(values: dict | None) -> dict:
+    """A single env's reset info about its episode's drawn loop: ``{"loop": {name: value}}`` for a population
+    family (the factors of :data:`delay_env.population.PARAMETERS` and ``lag_steps``), ``{}`` otherwise."""
+    return {} if values is None else {"loop": {k: v[0].item() for k, v in values.items()}}
+
+
 def env_loop(plant, family: str, controller: ProportionalController | None = None,
              closed_loop_from: int | None = None) -> Loop:
     """``(plant, controller, noise_after_channel, model)`` of an environment.
 
     ``plant``: None (the paper's car), a zoo name or :class:`PlantModel` (its controller for ``family``), or a
     :class:`~delay_env.plant.LinearPlant` (a custom plant with the family's car controllers; give
-    ``controller`` for other shapes). ``model`` is the zoo entry (None for a custom plant).
+    ``controller`` for other shapes). ``model`` is the zoo entry (None for a custom plant). A population family
+    (``"population"``, ``"shifted"``) gives the realistic loop, the nominal one around which
+    :func:`episode_loops` draws each episode's.
     """
+    if family in ENV_FAMILIES[len(FAMILIES):]:
+        family = "realistic"
+    elif family not in FAMILIES:
+        raise ValueError(f"family must be one of {ENV_FAMILIES}, got {family!r}")
     model = plant_model(plant) if isinstance(plant, str) else plant if isinstance(plant, PlantModel) else None
     if model is None:
         if plant is not None and not isinstance(plant, LinearPlant):
@@ -376,5 +404,5 @@ def env_loop(plant, family: str, controller: ProportionalController | None = Non
     return model.plant, controller, family == "realistic", model
 
 
-__all__ = ["PLANTS", "PlantModel", "car", "dc_motor", "discretize", "env_loop", "inverted_pendulum",
-           "longitudinal_vehicle", "lqr_gain", "plant_model", "quadruple_tank"]
+__all__ = ["ENV_FAMILIES", "PLANTS", "PlantModel", "car", "dc_motor", "discretize", "env_loop", "episode_loops",
+           "inverted_pendulum", "longitudinal_vehicle", "loop_info", "lqr_gain", "plant_model", "quadruple_tank"]

@@ -23,7 +23,7 @@ from detectors.markov import (
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
-from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector
+from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector, PopulationPPODetector
 from detectors.registry import BUILTIN, load_detector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
@@ -43,6 +43,7 @@ __all__ = [
     "NeuralDelayDetector",
     "PopulationBankDetector",
     "PopulationNeuralDetector",
+    "PopulationPPODetector",
     "SB3PolicyDetector",
     "ShippedPPODetector",
     "ShiryaevDelayDetector",

@@ -26,7 +26,7 @@ from detectors.learned_bank import LearnedBankDetector
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
-from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector
+from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector, PopulationPPODetector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
@@ -47,9 +47,10 @@ BUILTIN = {
     "learned-bank": LearnedBankDetector,
     "neural-bank": NeuralBankDetector,
     "mlp-bank": MLPBankDetector,
-    # the learned bank and the GRU fitted on the population's train seeds (detectors/models/*_population.npz)
+    # the learned bank, the GRU and the PPO policy fitted on the population's train seeds (models/*_population*)
     "learned-bank-population": PopulationBankDetector,
     "neural-population": PopulationNeuralDetector,
+    "ppo-detector-population": PopulationPPODetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,

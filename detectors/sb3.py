@@ -143,4 +143,4 @@ class ShippedPPODetector(SB3PolicyDetector):
     shipped_models = (SHIPPED_POLICY.parent,)
 
     def __init__(self, plant: LinearPlant | None = None, threshold: float = 0.5, ref: float = PAPER_SPEED) -> None:
-        super().__init__(SHIPPED_POLICY, plant=plant, threshold=threshold, ref=ref)
+        super().__init__(Path(self.shipped_models[0]) / SHIPPED_POLICY.name, plant=plant, threshold=threshold, ref=ref)

@@ -99,10 +99,10 @@ from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
 #: Built-ins that are not default rows, since each costs more inference than the board's time budget has room
-#: for: ``learned-bank`` and ``neural`` (fitted to the nominal loop only; the default rows are their fits on
-#: the population's train seeds, ``learned-bank-population`` and ``neural-population``), ``neural-bank`` (the
-#: GRU and the learned bank together) and ``mlp-bank`` (an MLP every step); ``--detector NAME`` adds one.
-OPT_IN_DETECTORS = ("learned-bank", "neural", "neural-bank", "mlp-bank")
+#: for: ``learned-bank``, ``neural`` and ``ppo-detector`` (fitted to the nominal loop only; the default rows are
+#: their fits on the population's train seeds, ``*-population``), ``neural-bank`` (the GRU and the learned bank
+#: together) and ``mlp-bank`` (an MLP every step); ``--detector NAME`` adds one.
+OPT_IN_DETECTORS = ("learned-bank", "neural", "ppo-detector", "neural-bank", "mlp-bank")
 DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
 #: The family whose scenarios rank the detectors (``meta.ranking``, across plants with several).
 RANKING_FAMILY = "population"

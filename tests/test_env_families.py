@@ -72,3 +72,47 @@ def test_realistic_envs_pass_the_checkers():
         env = gym.make(env_id, family="realistic")
         check_env(env.unwrapped, skip_render_check=True)
         sb3_check_env(env, warn=False)
+
+
+# -- population families: every episode its own driver and plant ---------------------------------------------
+
+@pytest.mark.parametrize("env_id", ["DelayAttack-v0", "DelayDetect-v0"])
+@pytest.mark.parametrize("family", ["population", "shifted"])
+def test_population_envs_draw_each_episode_its_own_loop_from_the_ranges(env_id, family):
+    from delay_env.population import PARAMETERS, POPULATIONS
+
+    env = gym.make(env_id, family=family)
+    loops = [env.reset(seed=seed)[1]["loop"] for seed in (0, 1, 0)]
+    assert loops[0] == loops[2] and loops[0] != loops[1]  # a seed's loop, another seed's another
+    again = env.reset()[1]["loop"]  # the next episode of the same stream: a new draw
+    assert again != loops[0]
+    for name in PARAMETERS:
+        low, high = getattr(POPULATIONS[family], name)
+        assert all(low <= loop[name] <= high for loop in (*loops, again)), name
+    core = env.unwrapped.logic.core  # the drawn loop is the one that runs, the detectors see the nominal plant
+    assert repr(env.unwrapped.logic.plant) == repr(gym.make(env_id, family="realistic").unwrapped.logic.plant)
+    assert core.loops.own.all() and not np.allclose(core.loops.gain, core.loops.nominal["gain"])
+
+
+def test_population_vector_env_matches_single_envs_step_for_step():
+    from delay_env.envs import DelayAttackEnv, DelayAttackVectorEnv
+    from delay_env.envs.detection import DetectorWrapper
+    from tests.test_envs import compare_vector_with_scalars
+
+    venv = DelayAttackVectorEnv(num_envs=3, horizon=60, family="population", observe_statistic=True)
+
+    def scalar():
+        return DetectorWrapper(DelayAttackEnv(horizon=60, family="population"), "imm", observe_statistic=True)
+
+    episodes = compare_vector_with_scalars(venv, scalar, lambda k, i: (k * (i + 1)) % 4, 240, seed=4)
+    assert episodes >= 3
+    assert venv.logic.loop_values["gain"].shape == (3,)
+
+
+@pytest.mark.parametrize("env_id", ["DelayAttack-v0", "DelayDetect-v0"])
+def test_population_envs_pass_the_checkers(env_id):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(gym.make(env_id, family="population").unwrapped, skip_render_check=True)
+    sb3_check_env(gym.make(env_id, family="shifted"), warn=True)

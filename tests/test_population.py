@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,6 +218,26 @@ def test_a_learned_bank_trained_on_the_population_draws_from_its_train_seeds():
     check_disjoint(groups)
     with pytest.raises(ValueError, match="seed must be in"):
         seed_groups({**DEFAULTS, "population": "population"}, len(TRAIN_SEEDS) // 1000)
+
+
+def test_the_shipped_population_models_were_fitted_on_the_population_s_train_seeds():
+    """Each ``*-population`` built-in loads offline by name, and its recorded training saw the population's
+    train seeds only (the GRU's data groups, the PPO detector's episode seeds, the bank's groups)."""
+    from agents.train_rl_detector import environment_seeds
+    from delay_env.population import TRAIN_SEEDS
+    from detectors import load_detector
+    from detectors.neural import GRUModel
+    from experiments.seeds import check_disjoint
+
+    gru = GRUModel.load(load_detector("neural-population").model_path).config
+    ppo = json.loads((Path(load_detector("ppo-detector-population").shipped_models[0])
+                      / "detector_config.json").read_text())
+    assert gru["population"] == "population" and ppo["family"] == "population"
+    for seeds in (gru["data_seeds"], ppo["env_seeds"]):
+        assert seeds and all(s in TRAIN_SEEDS for s in seeds)
+        check_disjoint(seeds)
+    assert ppo["env_seeds"] == environment_seeds(0, "population") != environment_seeds(0)
+    assert load_detector("learned-bank-population").model.config["population"] == "population"
 
 
 def test_the_bound_of_a_population_gives_each_run_its_own_loop():

@@ -13,7 +13,7 @@ from delay_env.core import LoopCore
 from delay_env.envs.detection import DetectionTracker, boolean, detector_kwargs_of, detector_name
 from delay_env.envs.rendering import RENDER_MODES, EpisodePlot, StepLog, check_render_mode
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
-from delay_env.plants import PlantModel, env_loop
+from delay_env.plants import PlantModel, env_loop, episode_loops, loop_info
 from delay_env.validation import finite_float, integer
 from detectors.registry import load_detector
 
@@ -70,6 +70,8 @@ class _AttackLogic:
         fixed = None if self.closing_range is not None else closed_loop_from
         self.plant, controller, noise_after_channel, model = env_loop(plant, family, controller, fixed)
         self.controller, self.family = controller, family
+        #: each run's drawn loop values, (n_runs,) arrays by name (population families; None otherwise)
+        self.loop_values: dict | None = None
         self.max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
         self.horizon = integer("horizon", horizon, minimum=1)
         if reward not in REWARDS:
@@ -101,7 +103,13 @@ class _AttackLogic:
     def reset_runs(self, runs: np.ndarray, rngs) -> None:
         """Restart ``runs`` with their generators; with a ``closing_range``, each then draws its closing
         step (after the core's noise block of a reseed, so the first block is that of a fixed closing step)."""
-        self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
+        loops, drawn = episode_loops(self.family, self.plant, self.controller, rngs)
+        if drawn is not None:  # each run's drawn loop, for evaluators (the single env's reset info has it)
+            if self.loop_values is None:
+                self.loop_values = {k: np.zeros(self.core.n_runs, dtype=v.dtype) for k, v in drawn.items()}
+            for k, v in drawn.items():
+                self.loop_values[k][runs] = v
+        self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)), loops=loops)
         if self.closing_range is not None:
             first, last = self.closing_range
             self.core.closes_at[runs] = [int(rng.integers(first, last + 1)) for rng in rngs]
@@ -371,7 +379,8 @@ class DelayAttackEnv(LogicEnv):
         self._restart(seed)
         obs = self.logic.observation()[0]
         self._shown()
-        return obs, {"delay": 0, "onset": -1, "closes_at": int(self.logic.closes_at[0])}
+        return obs, {"delay": 0, "onset": -1, "closes_at": int(self.logic.closes_at[0]),
+                     **loop_info(self.logic.loop_values)}
 
     def step(self, action):
         actions = self.logic.check_actions(action)

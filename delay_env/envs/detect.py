@@ -24,7 +24,7 @@ from delay_env.envs.attack import (
 )
 from delay_env.envs.detection import DetectionTracker, detector_kwargs_of, detector_name
 from delay_env.plant import LinearPlant, ProportionalController
-from delay_env.plants import PlantModel, env_loop
+from delay_env.plants import PlantModel, env_loop, episode_loops, loop_info
 from delay_env.validation import finite_float, integer, probability
 from detectors.registry import load_detector
 
@@ -52,6 +52,8 @@ class _DetectLogic:
         fixed = None if self.closing_range is not None else closed_loop_from
         self.plant, self.controller, noise_after_channel, self.model = env_loop(plant, family, controller, fixed)
         self.family = family
+        #: each run's drawn loop values, (n_runs,) arrays by name (population families; None otherwise)
+        self.loop_values: dict | None = None
         self.scenario = paper_scenario(no_attack_share) if scenario is None else scenario
         if not isinstance(self.scenario, DelaySchedule):
             raise ValueError(f"scenario must be a DelaySchedule, got {scenario!r}")
@@ -84,7 +86,13 @@ class _DetectLogic:
             process = self.scenario.process([rng], self.horizon + 1)
             self.delays[r] = process.take(self.horizon + 1)[0]
             self.onset[r] = process.onset[0]
-        self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)))
+        loops, drawn = episode_loops(self.family, self.plant, self.controller, rngs)
+        if drawn is not None:  # each run's drawn loop, for evaluators (the single env's reset info has it)
+            if self.loop_values is None:
+                self.loop_values = {k: np.zeros(self.core.n_runs, dtype=v.dtype) for k, v in drawn.items()}
+            for k, v in drawn.items():
+                self.loop_values[k][runs] = v
+        self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)), loops=loops)
         if self.closing_range is not None:  # drawn after the noise block, as in DelayAttack
             first, last = self.closing_range
             self.core.closes_at[runs] = [int(rng.integers(first, last + 1)) for rng in rngs]
@@ -222,7 +230,7 @@ class DelayDetectEnv(LogicEnv):
         self._restart(seed)
         obs = self.logic.observation()[0]
         self._shown()
-        return obs, {"onset": int(self.logic.onset[0])}
+        return obs, {"onset": int(self.logic.onset[0]), **loop_info(self.logic.loop_values)}
 
     def step(self, action):
         actions = self.logic.check_actions(action)
