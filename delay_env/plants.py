@@ -357,15 +357,23 @@ Loop = tuple[LinearPlant, ProportionalController, bool, "PlantModel | None"]
 ENV_FAMILIES = (*FAMILIES, "population", "shifted")
 
 
-def episode_loops(family: str, plant: LinearPlant, operator, rngs) -> tuple[list | None, dict | None]:
-    """Each episode's true loop for the runs of generators ``rngs``: for a population family ``(plant,
-    operator)`` pairs drawn around ``plant`` and ``operator`` (one generator each, which the draw advances) and
-    the drawn values (:meth:`delay_env.population.LoopPopulation.draw_loops`); ``(None, None)`` otherwise."""
+def episode_loops(family: str, plant: LinearPlant, operator, runs, rngs, values: dict | None, n_runs: int
+                  ) -> tuple[list | None, dict | None]:
+    """The true loops of ``runs`` (indices) for this episode, from their generators ``rngs`` (which the draw
+    advances): for a population family ``(plant, operator)`` pairs drawn around ``plant`` and ``operator``
+    (:meth:`delay_env.population.LoopPopulation.draw_loops`), for the others None. Also returns every run's
+    drawn values, ``values`` ((n_runs,) arrays by name, created at the first draw) with ``runs`` updated: what
+    evaluators read as ground truth (None outside a population)."""
     from delay_env.population import POPULATIONS
 
     if family not in POPULATIONS:
-        return None, None
-    return POPULATIONS[family].draw_loops(plant, operator, rngs)
+        return None, values
+    loops, drawn = POPULATIONS[family].draw_loops(plant, operator, rngs)
+    if values is None:
+        values = {name: np.zeros(n_runs, dtype=value.dtype) for name, value in drawn.items()}
+    for name, value in drawn.items():
+        values[name][runs] = value
+    return loops, values
 
 
 def loop_info(values: dict | None) -> dict:

@@ -103,12 +103,8 @@ class _AttackLogic:
     def reset_runs(self, runs: np.ndarray, rngs) -> None:
         """Restart ``runs`` with their generators; with a ``closing_range``, each then draws its closing
         step (after the core's noise block of a reseed, so the first block is that of a fixed closing step)."""
-        loops, drawn = episode_loops(self.family, self.plant, self.controller, rngs)
-        if drawn is not None:  # each run's drawn loop, for evaluators (the single env's reset info has it)
-            if self.loop_values is None:
-                self.loop_values = {k: np.zeros(self.core.n_runs, dtype=v.dtype) for k, v in drawn.items()}
-            for k, v in drawn.items():
-                self.loop_values[k][runs] = v
+        loops, self.loop_values = episode_loops(self.family, self.plant, self.controller, runs, rngs,
+                                                self.loop_values, self.core.n_runs)
         self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)), loops=loops)
         if self.closing_range is not None:
             first, last = self.closing_range

@@ -86,12 +86,8 @@ class _DetectLogic:
             process = self.scenario.process([rng], self.horizon + 1)
             self.delays[r] = process.take(self.horizon + 1)[0]
             self.onset[r] = process.onset[0]
-        loops, drawn = episode_loops(self.family, self.plant, self.controller, rngs)
-        if drawn is not None:  # each run's drawn loop, for evaluators (the single env's reset info has it)
-            if self.loop_values is None:
-                self.loop_values = {k: np.zeros(self.core.n_runs, dtype=v.dtype) for k, v in drawn.items()}
-            for k, v in drawn.items():
-                self.loop_values[k][runs] = v
+        loops, self.loop_values = episode_loops(self.family, self.plant, self.controller, runs, rngs,
+                                                self.loop_values, self.core.n_runs)
         self.core.reset_runs(runs, rngs, np.broadcast_to(self.x0, (runs.size, self.plant.n_x)), loops=loops)
         if self.closing_range is not None:  # drawn after the noise block, as in DelayAttack
             first, last = self.closing_range
