@@ -44,7 +44,7 @@ from delay_env.arguments import (
     provenance,
     run_command,
 )
-from delay_env.plant import FAMILIES
+from delay_env.plants import ENV_FAMILIES
 from delay_env.results import strict_json, write_atomic
 from detectors.registry import BUILTIN
 from experiments.board.cache import ResultCache
@@ -74,7 +74,8 @@ def parse_args(argv, prog: str | None = None):
                              f"{' '.join(QUICK_DETECTORS)})")
     parser.add_argument("--detectors", nargs="+", default=None, metavar="DETECTOR",
                         help="deprecated spelling of repeated --detector (still accepted)")
-    parser.add_argument("--family", choices=FAMILIES, default="realistic", help="scenario family")
+    parser.add_argument("--family", choices=ENV_FAMILIES, default="realistic",
+                        help="scenario family (population: every episode its own driver and plant, as the board ranks)")
     parser.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=list(OBJECTIVES),
                         help="what the attacker maximises (see above)")
     parser.add_argument("--attackers", nargs="+", choices=SUITE, default=list(SUITE), help="members of the suite")
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             "episodes": args.episodes, "seeds": args.seeds, "timesteps": args.timesteps,
             "recurrent_timesteps": args.recurrent_timesteps, "generations": args.generations,
             "calibration_runs": args.calibration_runs, "quick": args.quick,
-            "versions": {d: stress_identity(d) for d in args.detectors},
+            "versions": {d: stress_identity(d, args.family) for d in args.detectors},
             "calibration": by_detector, "failed": failed, "seconds": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     outputs = [args.out / "stress_test.json", args.out / "stress_test.csv", args.out / "stress_test.md"]

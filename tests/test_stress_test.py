@@ -280,3 +280,15 @@ def test_detector_is_repeated_as_on_the_board_and_the_old_spelling_still_works(c
     old = parse_args(["--detectors", "imm", "cusum"])
     assert new.detectors == old.detectors == ["imm", "cusum"]
     assert "--detectors A B is deprecated; use --detector A --detector B" in capsys.readouterr().err
+
+
+def test_a_population_stress_setting_is_keyed_by_its_population_s_version():
+    from experiments.board.suite import FAMILY_VERSIONS
+
+    assert Setting(family="population").family == "population"
+    with pytest.raises(ValueError, match="family must be one of"):
+        Setting(family="lab")
+    nominal, drawn = stress_identity("cusum"), stress_identity("cusum", "population")
+    assert drawn["families"] == {**nominal["families"], "population": FAMILY_VERSIONS["population"]}
+    assert {k: v for k, v in drawn.items() if k != "families"} == {k: v for k, v in nominal.items() if k != "families"}
+    assert stress_identity("cusum", "paper") == nominal  # the loop families' keys are unchanged

@@ -211,7 +211,8 @@ def usable_stress_results(paths, family_budget: dict[str, float]) -> tuple[tuple
             notes.append(f"stress test {path} not used: family {meta.get('family')} at budget "
                          f"{meta.get('fa_budget')}, not one of the board's {family_budget}")
             continue
-        changes = {d: identity_changes(versions.get(d), stress_identity(d)) for d in detectors}
+        changes = {d: identity_changes(versions.get(d), stress_identity(d, meta.get("family", "realistic")))
+                   for d in detectors}
         stale = [d for d in detectors if changes[d]]
         if stale:
             notes.append(f"stress test {path}: " + "; ".join(f"{d} stale ({changes[d]})" for d in stale)

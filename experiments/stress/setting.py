@@ -17,7 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from delay_env.envs import DelayAttackVectorEnv
-from delay_env.plant import FAMILIES, cruise_control
+from delay_env.plant import cruise_control
+from delay_env.plants import ENV_FAMILIES
 
 OBJECTIVES = ("delay", "damage")
 #: Episode length in steps (100 s of the car).
@@ -34,7 +35,8 @@ class Setting:
 
     Parameters
     ----------
-    family : scenario family of the board ("realistic" ranks; "paper" is the literal model).
+    family : scenario family of the board ("population" ranks, every episode its own loop; "shifted" beyond
+        it; "realistic" the nominal loop; "paper" the literal model).
     objective : one of :data:`OBJECTIVES`.
     max_attack_delay : largest delay the attacker may inject, in steps (0.1 s), >= 1.
     horizon : episode length in steps.
@@ -46,8 +48,8 @@ class Setting:
     horizon: int = HORIZON
 
     def __post_init__(self) -> None:
-        if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        if self.family not in ENV_FAMILIES:
+            raise ValueError(f"family must be one of {ENV_FAMILIES}, got {self.family!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
 

@@ -21,6 +21,7 @@ import time
 from dataclasses import asdict, dataclass
 
 from delay_env.plant import FAMILIES
+from delay_env.population import POPULATIONS
 from experiments.board import calibration as cal
 from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, FAMILY_VERSIONS, Scenario, family_suite
 from experiments.board.work import detector_identity, failure, numbers_identity, probe, run_task
@@ -46,12 +47,15 @@ STRESS_VERSION = 1
 
 
 @functools.cache
-def stress_identity(detector: str) -> dict:
+def stress_identity(detector: str, family: str = "realistic") -> dict:
     """Everything besides a task's own fields that decides a detector's stress numbers, declared: the stress,
     board, suite, families' and physics' versions, the installed numerical packages and the detector's
     :func:`~experiments.board.work.detector_identity`. It keys every task and is recorded per detector in
-    ``stress_test.json`` (its ``meta.versions``), whose rows are fresh while it is unchanged."""
+    ``stress_test.json`` (its ``meta.versions``), whose rows are fresh while it is unchanged. An attacked
+    population (``family``) adds its own version to the loop families'."""
     families = {family: FAMILY_VERSIONS[family] for family in FAMILIES}  # the loop families it attacks
+    if family in POPULATIONS:
+        families[family] = FAMILY_VERSIONS[family]
     return {"stress": STRESS_VERSION, **numbers_identity(), "families": families,
             "detector": detector_identity(detector)}
 
@@ -66,7 +70,7 @@ class CalibrationTask:
     runs: int
 
     def key(self) -> dict:
-        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector), **asdict(self)}
+        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector, self.family), **asdict(self)}
 
     @property
     def cache_name(self) -> str:
@@ -131,7 +135,7 @@ class AttackTask:
     def key(self) -> dict:
         fields = asdict(self)
         fields["setting"] = asdict(self.setting)
-        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector), **fields}
+        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector, self.setting.family), **fields}
 
     @property
     def cache_name(self) -> str:
