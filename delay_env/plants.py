@@ -47,6 +47,7 @@ from delay_env.plant import (
     cruise_control,
     family_loop,
 )
+from delay_env.population import POPULATIONS
 from delay_env.validation import as_matrix, integer, positive_float
 
 
@@ -354,7 +355,7 @@ Loop = tuple[LinearPlant, ProportionalController, bool, "PlantModel | None"]
 
 #: The environments' families: the two loop families and the populations of :mod:`delay_env.population`,
 #: whose episodes each draw their own driver and plant around the realistic loop.
-ENV_FAMILIES = (*FAMILIES, "population", "shifted")
+ENV_FAMILIES = (*FAMILIES, *POPULATIONS)
 
 
 def episode_loops(family: str, plant: LinearPlant, operator, runs, rngs, values: dict | None, n_runs: int
@@ -364,8 +365,6 @@ def episode_loops(family: str, plant: LinearPlant, operator, runs, rngs, values:
     (:meth:`delay_env.population.LoopPopulation.draw_loops`), for the others None. Also returns every run's
     drawn values, ``values`` ((n_runs,) arrays by name, created at the first draw) with ``runs`` updated: what
     evaluators read as ground truth (None outside a population)."""
-    from delay_env.population import POPULATIONS
-
     if family not in POPULATIONS:
         return None, values
     loops, drawn = POPULATIONS[family].draw_loops(plant, operator, rngs)
@@ -392,7 +391,7 @@ def env_loop(plant, family: str, controller: ProportionalController | None = Non
     (``"population"``, ``"shifted"``) gives the realistic loop, the nominal one around which
     :func:`episode_loops` draws each episode's.
     """
-    if family in ENV_FAMILIES[len(FAMILIES):]:
+    if family in POPULATIONS:
         family = "realistic"
     elif family not in FAMILIES:
         raise ValueError(f"family must be one of {ENV_FAMILIES}, got {family!r}")

@@ -420,10 +420,12 @@ def markdown_page(rows: list[dict], meta: dict, figure_names, figure_dir: str = 
         lines += table[:2] + [FAMILY_NOTES.get(family, ""), ""] + table[2:] if table else []
     lines += oracle_lines(meta.get("oracle_ratios", []))
     families = family_order(r["family"] for r in rows)
-    lines += [f"![{name.removesuffix('.png')}]({figure_dir}{name})\n" for family in families for name in figure_names
-              if name.removesuffix(".png").endswith(f"_{family}")]
-    lines += [f"![{name.removesuffix('.png')}]({figure_dir}{name})\n" for name in figure_names
-              if not any(name.removesuffix(".png").endswith(f"_{family}") for family in families)]  # other plants
+
+    def family_of(name: str) -> int:  # a figure's family in report order (another plant's after the car's)
+        stem = name.removesuffix(".png")
+        return next((k for k, f in enumerate(families) if stem.endswith(f"_{f}")), len(families))
+
+    lines += [f"![{name.removesuffix('.png')}]({figure_dir}{name})\n" for name in sorted(figure_names, key=family_of)]
     scenarios = sorted(dict.fromkeys((group_of(r), r["scenario"]) for r in rows),
                        key=lambda gs: families.index(next(r["family"] for r in rows if group_of(r) == gs[0])))
     for family, scenario in scenarios:
