@@ -31,6 +31,7 @@ nav:
       - Reproduction of the paper: reproduction.md
       - Adversarial stress test: stress_test.md
       - Learned detectors: learned_detectors.md
+      - "Learned detectors: what was tried": learned_detectors_tried.md
   - API reference:
       - delay_env: api/delay_env.md
       - delay_env.envs: api/envs.md

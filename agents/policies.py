@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from delay_env.attacks import DelaySchedule
-from delay_env.validation import integer
+from delay_env.validation import integer, renamed
 
 
 class ScriptedAttacker:
@@ -20,22 +20,23 @@ class ScriptedAttacker:
     ----------
     schedule : the delay schedule.
     horizon : the env's horizon in steps, >= 1 (to read the step from the observation).
-    max_attack_delay : the env's largest action, >= 1; larger scheduled delays raise ValueError.
+    max_delay : the env's largest action, >= 1; larger scheduled delays raise ValueError
+        (``max_attack_delay``: its deprecated spelling).
     seed : seed of the schedule draws, >= 0.
     time_index : position of ``t / horizon`` in the observation (-2 when the statistic is appended).
     """
 
-    def __init__(self, schedule: DelaySchedule, horizon: int, max_attack_delay: int = 20, seed: int = 0,
-                 time_index: int = -1) -> None:
+    def __init__(self, schedule: DelaySchedule, horizon: int, max_delay: int = 20, seed: int = 0,
+                 time_index: int = -1, *, max_attack_delay: int | None = None) -> None:
         if not isinstance(schedule, DelaySchedule):
             raise ValueError(f"schedule must be a DelaySchedule, got {schedule!r}")
         horizon = integer("horizon", horizon, minimum=1)
-        max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
+        max_delay = integer("max_delay", renamed("max_delay", max_delay, "max_attack_delay", max_attack_delay, 20),
+                            minimum=1)
         seed = integer("seed", seed, minimum=0)
         time_index = integer("time_index", time_index)
-        if schedule.max_delay(horizon) > max_attack_delay:
-            raise ValueError(f"schedule delays up to {schedule.max_delay(horizon)} exceed max_attack_delay="
-                             f"{max_attack_delay}")
+        if schedule.max_delay(horizon) > max_delay:
+            raise ValueError(f"schedule delays up to {schedule.max_delay(horizon)} exceed max_delay={max_delay}")
         self.schedule, self.horizon = schedule, horizon
         self.rng = np.random.default_rng(seed)
         self.time_index = time_index
@@ -56,20 +57,21 @@ class ScriptedAttacker:
 
 
 class RandomAttacker:
-    """Uniformly random delays 0 ... ``max_attack_delay`` every step: the floor.
+    """Uniformly random delays 0 ... ``max_delay`` every step: the floor.
 
     Parameters
     ----------
-    max_attack_delay : the env's largest action, >= 1.
+    max_delay : the env's largest action, >= 1 (``max_attack_delay``: its deprecated spelling).
     seed : seed of the draws, >= 0.
     """
 
-    def __init__(self, max_attack_delay: int = 20, seed: int = 0) -> None:
-        self.max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
+    def __init__(self, max_delay: int = 20, seed: int = 0, *, max_attack_delay: int | None = None) -> None:
+        self.max_delay = integer("max_delay", renamed("max_delay", max_delay, "max_attack_delay", max_attack_delay, 20),
+                                 minimum=1)
         seed = integer("seed", seed, minimum=0)
         self.rng = np.random.default_rng(seed)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         n = np.atleast_2d(observation).shape[0]
-        action = self.rng.integers(0, self.max_attack_delay + 1, size=n)
+        action = self.rng.integers(0, self.max_delay + 1, size=n)
         return (action if np.ndim(observation) > 1 else action[0]), state

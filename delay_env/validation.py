@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import numbers
 import os
+import warnings
 
 import numpy as np
 
@@ -85,6 +86,17 @@ def integer(name: str, value, *, minimum: int | None = None) -> int:
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return value
+
+
+def renamed(name: str, value, old_name: str, old_value, default):
+    """The value of parameter ``name`` (``default`` unless given), or, with a :class:`DeprecationWarning`,
+    that of its old spelling ``old_name`` when that is given (not None). Both given: ``TypeError``."""
+    if old_value is None:
+        return value
+    if value != default:
+        raise TypeError(f"{old_name} is the deprecated spelling of {name}; give {name} only")
+    warnings.warn(f"{old_name} is deprecated; use {name}", DeprecationWarning, stacklevel=3)
+    return old_value
 
 
 def check_finite(name: str, array: np.ndarray) -> None:

@@ -23,7 +23,13 @@ from detectors.markov import (
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
-from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector, PopulationPPODetector
+from detectors.population_bank import (
+    PopulationBankDetector,
+    PopulationMLPBankDetector,
+    PopulationNeuralBankDetector,
+    PopulationNeuralDetector,
+    PopulationPPODetector,
+)
 from detectors.registry import BUILTIN, load_detector
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
@@ -42,6 +48,8 @@ __all__ = [
     "NeuralBankDetector",
     "NeuralDelayDetector",
     "PopulationBankDetector",
+    "PopulationMLPBankDetector",
+    "PopulationNeuralBankDetector",
     "PopulationNeuralDetector",
     "PopulationPPODetector",
     "SB3PolicyDetector",

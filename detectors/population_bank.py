@@ -1,8 +1,10 @@
 """Learned detectors fitted on a population of loops: the learned bank
 (:class:`~detectors.learned_bank.LearnedBankDetector` on :data:`SHIPPED_MODEL`, trained by
 :data:`TRAINING_COMMAND`), the GRU (:class:`~detectors.neural.NeuralDelayDetector` on :data:`SHIPPED_GRU`,
-trained by :data:`GRU_TRAINING_COMMAND`) and the PPO policy (:class:`~detectors.sb3.ShippedPPODetector` on
-:data:`SHIPPED_PPO`, trained by :data:`PPO_TRAINING_COMMAND`).
+trained by :data:`GRU_TRAINING_COMMAND`), the two together (:class:`~detectors.neural_bank.NeuralBankDetector`
+with the offset of :data:`OFFSET_COMMAND`), the bank with MLP predictors trained from scratch
+(:data:`SHIPPED_MLP_BANK`, :data:`MLP_BANK_TRAINING_COMMAND`) and the PPO policy
+(:class:`~detectors.sb3.ShippedPPODetector` on :data:`SHIPPED_PPO`, trained by :data:`PPO_TRAINING_COMMAND`).
 
 The same model classes and training as ``learned-bank``, ``neural`` and ``ppo-detector``, whose shipped fits saw
 one loop (the nominal realistic driver and car); every training run of these draws its own driver and plant from
@@ -17,6 +19,7 @@ from pathlib import Path
 
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import NeuralDelayDetector
+from detectors.neural_bank import SHIPPED_OFFSETS, NeuralBankDetector
 from detectors.sb3 import ShippedPPODetector
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "learned_bank_population.npz"
@@ -25,6 +28,11 @@ TRAINING_COMMAND = ("python -m agents.train_learned_bank --population population
 SHIPPED_GRU = Path(__file__).with_name("models") / "neural_gru_population.npz"
 GRU_TRAINING_COMMAND = ("python -m agents.train_detector --population population "
                         "--out detectors/models/neural_gru_population.npz")
+OFFSET_COMMAND = "python -m experiments.fit_neural_bank --population population"
+SHIPPED_MLP_BANK = Path(__file__).with_name("models") / "mlp_bank_population.npz"
+MLP_BANK_TRAINING_COMMAND = ("python -m agents.train_learned_bank --predictors mlp --hidden 128 --features 32 "
+                             "--iterations 30000 --lr 3e-3 --population population "
+                             "--out detectors/models/mlp_bank_population.npz")
 SHIPPED_PPO = Path(__file__).with_name("models") / "ppo_detector_population"
 PPO_TRAINING_COMMAND = ("python -m agents.train_rl_detector --population population "
                         "--out detectors/models/ppo_detector_population")
@@ -54,3 +62,24 @@ class PopulationPPODetector(ShippedPPODetector):
 
     version = 1
     shipped_models = (SHIPPED_PPO,)
+
+
+class PopulationNeuralBankDetector(NeuralBankDetector):
+    """``neural-bank`` on the population fits: the GRU :data:`SHIPPED_GRU` and the bank :data:`SHIPPED_MODEL`,
+    with their offset fitted on clean runs of the population's train seeds (:data:`OFFSET_COMMAND`); the
+    parameters are :class:`~detectors.neural_bank.NeuralBankDetector`'s."""
+
+    version = 1
+    shipped_models = (SHIPPED_GRU, SHIPPED_MODEL, SHIPPED_OFFSETS)
+
+    def __init__(self, plant=None, neural_model=None, bank_model=None, offset: float | None = None,
+                 threshold: float = 15.0) -> None:
+        super().__init__(plant, neural_model or SHIPPED_GRU, bank_model or SHIPPED_MODEL, offset, threshold)
+
+
+class PopulationMLPBankDetector(LearnedBankDetector):
+    """``mlp-bank``'s detector on its population fit (:data:`SHIPPED_MLP_BANK`); the parameters are
+    :class:`~detectors.learned_bank.LearnedBankDetector`'s."""
+
+    version = 1
+    shipped_models = (SHIPPED_MLP_BANK,)

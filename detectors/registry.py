@@ -26,7 +26,13 @@ from detectors.learned_bank import LearnedBankDetector
 from detectors.mlp_bank import MLPBankDetector
 from detectors.neural import NeuralDelayDetector
 from detectors.neural_bank import NeuralBankDetector
-from detectors.population_bank import PopulationBankDetector, PopulationNeuralDetector, PopulationPPODetector
+from detectors.population_bank import (
+    PopulationBankDetector,
+    PopulationMLPBankDetector,
+    PopulationNeuralBankDetector,
+    PopulationNeuralDetector,
+    PopulationPPODetector,
+)
 from detectors.sb3 import SB3PolicyDetector, ShippedPPODetector
 from detectors.sentinels import ExactRepeatSentinel, InputInversionSentinel
 
@@ -47,14 +53,26 @@ BUILTIN = {
     "learned-bank": LearnedBankDetector,
     "neural-bank": NeuralBankDetector,
     "mlp-bank": MLPBankDetector,
-    # the learned bank, the GRU and the PPO policy fitted on the population's train seeds (models/*_population*)
+    # the learned bank, the GRU, the two together and the PPO policy fitted on the population's train seeds
+    # (models/*_population*)
     "learned-bank-population": PopulationBankDetector,
     "neural-population": PopulationNeuralDetector,
+    "neural-bank-population": PopulationNeuralBankDetector,
+    "mlp-bank-population": PopulationMLPBankDetector,
     "ppo-detector-population": PopulationPPODetector,
     # cheats that exploit artefacts of the simulation (reference rows, never real detectors)
     "sentinel-input": InputInversionSentinel,
     "sentinel-repeat": ExactRepeatSentinel,
 }
+#: Built-ins that are not default rows of the board and the stress test, since each costs more inference than
+#: the board's time budget has room for: ``learned-bank``, ``neural`` and ``ppo-detector`` (fitted to the
+#: nominal loop only; the default rows are their fits on the population's train seeds, ``*-population``),
+#: ``neural-bank`` and ``neural-bank-population`` (the GRU and the learned bank together), ``mlp-bank`` and
+#: ``mlp-bank-population`` (an MLP every step).
+OPT_IN = ("learned-bank", "neural", "ppo-detector", "neural-bank", "neural-bank-population", "mlp-bank",
+          "mlp-bank-population")
+#: The board's default detectors (the sentinels included, as reference rows).
+DEFAULT = tuple(name for name in BUILTIN if name not in OPT_IN)
 
 
 class ProtocolAdapter(Detector):

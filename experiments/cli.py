@@ -32,6 +32,7 @@ COMMANDS = {
     "select-detector": ("experiments.select_detector", "score candidate learned detectors on selection seeds"),
     "fit-neural-bank": ("experiments.fit_neural_bank", "fit neural-bank's offsets on clean training runs"),
     "plants": ("experiments.plants", "the plant zoo's pages and figures"),
+    "env-frames": ("experiments.env_frames", "one rendered episode of each environment (the docs' pictures)"),
     "train": ("agents.train", "train a stable-baselines3 attacker"),
     "evaluate": ("agents.evaluate", "evaluate a trained attacker"),
     "train-detector": ("agents.train_detector", "train the GRU delay detector"),

@@ -1,10 +1,13 @@
 """Fit the offset of the neural-bank detector (detectors.neural_bank): the GRU's log odds onto the bank's scale.
 
     python -m experiments.fit_neural_bank [--neural-model PATH ...] [--runs 2000] [--fa-budget 0.01]
+    python -m experiments.fit_neural_bank --population population   # the population fits' pair
 
 For each GRU model (default: the shipped one and its replay-held-out twin) with the shipped learned bank:
 simulate ``--runs`` clean runs of the realistic family's calibration scenario, re-seeded with a training
-seed (disjoint from every board and stress-test seed, asserted), take each run's peak statistic of the bank
+seed (disjoint from every board and stress-test seed, asserted; with ``--population population``: the
+population's calibration scenario on a seed of its ``train`` population, and by default the GRU and the bank
+fitted on it, :mod:`detectors.population_bank`), take each run's peak statistic of the bank
 (its CUSUM) and of the GRU (its log odds), and set ``offset = q_bank - q_gru``, the difference of their
 ``1 - fa_budget`` quantiles: at a common threshold each part alone would raise about as many false alarms.
 Writes the table of offsets (keyed by both model files' SHA-256 and the statistics' code) to
@@ -32,6 +35,7 @@ from delay_env.arguments import (
     provenance,
     run_command,
 )
+from delay_env.population import train_seeds
 from delay_env.results import write_atomic
 from delay_env.versions import package_versions
 from detectors.learned_bank import SHIPPED_MODEL as SHIPPED_BANK
@@ -45,6 +49,8 @@ from detectors.neural_bank import (
     offset_key,
     statistics_version,
 )
+from detectors.population_bank import SHIPPED_GRU as POPULATION_GRU
+from detectors.population_bank import SHIPPED_MODEL as POPULATION_BANK
 from experiments.learned_detectors import HOLDOUT_MODEL
 from experiments.seeds import check_disjoint
 from experiments.select_detector import simulate_scenario
@@ -53,12 +59,15 @@ from experiments.select_detector import simulate_scenario
 OFFSET_GROUP = 999
 
 
-def clean_scenario(seed: int = 0):
-    """The realistic family's calibration scenario (no attack), re-seeded from training seed ``seed``."""
+def clean_scenario(seed: int = 0, population: str | None = None):
+    """The calibration scenario (no attack) of the realistic family, or of ``population``, re-seeded from
+    training seed ``seed`` (of the population's ``train`` seeds)."""
     from experiments.board.suite import CALIBRATION, family_suite
-    data_seed = training_seeds(seed, OFFSET_GROUP + 1)[OFFSET_GROUP]
+
+    seeds = train_seeds if population else training_seeds
+    data_seed = seeds(seed, OFFSET_GROUP + 1)[OFFSET_GROUP]
     check_disjoint([data_seed])
-    scenario = next(s for s in family_suite("realistic") if s.name == CALIBRATION)
+    scenario = next(s for s in family_suite(population or "realistic") if s.name == CALIBRATION)
     return dataclasses.replace(scenario, seed=data_seed)
 
 
@@ -88,19 +97,24 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
     parser = command_parser(__doc__, prog=prog or "python -m experiments.fit_neural_bank")
     parser.add_argument("--neural-model", type=Path, action="append", default=None,
                         help=f"GRU model file (repeatable; default the shipped {SHIPPED_GRU.name} and "
-                             f"{HOLDOUT_MODEL.name})")
-    parser.add_argument("--bank-model", type=Path, default=SHIPPED_BANK, help="learned-bank model file")
+                             f"{HOLDOUT_MODEL.name}; with --population {POPULATION_GRU.name})")
+    parser.add_argument("--bank-model", type=Path, default=None,
+                        help=f"learned-bank model file (default {SHIPPED_BANK.name}; with --population "
+                             f"{POPULATION_BANK.name})")
+    parser.add_argument("--population", choices=("population",), default=None,
+                        help="fit on the clean runs of this population's train seeds")
     parser.add_argument("--runs", type=positive_int, default=2000, help="clean runs")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm rate matched")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed of the clean runs")
     parser.add_argument("--out", type=Path, default=SHIPPED_OFFSETS, help="offsets file (.npz)")
     args = parser.parse_args(argv)
-    models = args.neural_model or [SHIPPED_GRU, HOLDOUT_MODEL]
+    models = args.neural_model or ([POPULATION_GRU] if args.population else [SHIPPED_GRU, HOLDOUT_MODEL])
+    args.bank_model = args.bank_model or (POPULATION_BANK if args.population else SHIPPED_BANK)
     for path in (*models, args.bank_model):
         if not path.is_file():
             parser.error(f"no model file {path}")
     start = time.perf_counter()
-    scenario = clean_scenario(args.seed)
+    scenario = clean_scenario(args.seed, args.population)
     traj = simulate_scenario(scenario, args.runs)
     u, y = traj.u[..., 0], traj.y[..., 0]
     table = load_offsets(args.out)
@@ -115,7 +129,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
             **fitted, "training_seconds": simulated + time.perf_counter() - began, "neural_model": model.name,
             "bank_model": args.bank_model.name, "runs": args.runs,
             "steps": int(y.shape[1]), "fa_budget": args.fa_budget, "data_seed": scenario.seed,
-            "scenario": scenario.name, "packages": package_versions(),
+            "scenario": scenario.name, "family": scenario.family, "packages": package_versions(),
             "command": provenance("experiments.fit_neural_bank", argv)}
         print(f"{model.name} + {args.bank_model.name}: offset {fitted['offset']:.4f} (bank quantile "
               f"{fitted['bank_quantile']:.4f}, GRU log-odds quantile {fitted['gru_log_odds_quantile']:.4f})")

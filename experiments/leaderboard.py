@@ -60,7 +60,7 @@ from delay_env.arguments import (
     provenance,
     run_command,
 )
-from detectors.registry import BUILTIN
+from detectors.registry import BUILTIN, DEFAULT, OPT_IN
 from experiments.board.bound import BOUND_VERSION
 from experiments.board.cache import ResultCache
 from experiments.board.calibration import CONFIDENCE
@@ -98,12 +98,6 @@ from experiments.stress.report import STRESS_RESULTS, adaptive_stealth
 
 __all__ = ["dask_cluster", "in_process", "leaderboard", "main", "process_pool"]
 
-#: Built-ins that are not default rows, since each costs more inference than the board's time budget has room
-#: for: ``learned-bank``, ``neural`` and ``ppo-detector`` (fitted to the nominal loop only; the default rows are
-#: their fits on the population's train seeds, ``*-population``), ``neural-bank`` (the GRU and the learned bank
-#: together) and ``mlp-bank`` (an MLP every step); ``--detector NAME`` adds one.
-OPT_IN_DETECTORS = ("learned-bank", "neural", "ppo-detector", "neural-bank", "mlp-bank")
-DEFAULT_DETECTORS = tuple(d for d in BUILTIN if d not in OPT_IN_DETECTORS)
 #: The family whose scenarios rank the detectors (``meta.ranking``, across plants with several).
 RANKING_FAMILY = "population"
 
@@ -163,7 +157,7 @@ def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Name
     parser.add_argument("--chunk-runs", type=positive_int, default=100, help="runs per work chunk (task)")
     parser.add_argument("--detector", action="append", default=None,
                         help=f"detector spec: a built-in name ({', '.join(BUILTIN)}) or package.module:Class; "
-                             f"repeatable (default: all built-ins but {', '.join(OPT_IN_DETECTORS)})")
+                             f"repeatable (default: all built-ins but {', '.join(OPT_IN)})")
     parser.add_argument("--detector-kwargs", action="append", type=json_object, default=None,
                         help="JSON object of constructor arguments of the --detector at the same position")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01,
@@ -203,7 +197,7 @@ def parse_args(argv: list[str] | None, prog: str | None = None) -> argparse.Name
     if args.learned is not None and "car" not in args.plants:
         parser.error("--learned: a learned attacker runs on the car; add --plant car")
     kwargs = args.detector_kwargs or []
-    specs = args.detector or list(DEFAULT_DETECTORS)
+    specs = args.detector or list(DEFAULT)
     if len(kwargs) > len(specs):
         parser.error(f"--detector-kwargs: given {len(kwargs)} times for {len(specs)} --detector")
     if args.learned is not None and not args.learned.is_file():

@@ -56,7 +56,7 @@ def simulate_scenario(scenario, runs: int, seed: int | None = None):
     plant, controller, noise_after_channel = scenario.loop()
     return simulate(plant, controller, scenario.schedule, runs, scenario.n_steps,
                     scenario.seed if seed is None else seed, scenario.model().x0,
-                    noise_after_channel=noise_after_channel)
+                    noise_after_channel=noise_after_channel, population=scenario.population)
 
 
 def run_delays(alarm: np.ndarray, onset: np.ndarray, dt: float) -> np.ndarray:

@@ -2,7 +2,7 @@
 suite (scripted schedules, a white-box greedy attacker, CMA-ES search, PPO, recurrent PPO and white-box
 PPO, several seeds each), scored by stealth with common random numbers.
 
-    python -m experiments.stress_test [--detector imm --detector cusum ...] [--family realistic]
+    python -m experiments.stress_test [--detector imm --detector cusum ...] [--family population]
                                       [--objectives delay damage] [--seeds 3] [--episodes 500]
                                       [--workers 2] [--scheduler tcp://HOST:PORT] [--quick] [--out results/stress_test]
 
@@ -14,7 +14,7 @@ each episode runs with and without the attack on the same noise; an alarm is a d
 before the no-attack run's, and damage accrues until the earlier of the two (objectives: ``delay``, the
 time integral of the injected delay in s^2, loop open; ``damage``, the excess squared tracking error of the
 true speed in (km/h)^2 s once the cruise controller takes over at a random time in 10 ... 90 s). Attackers
-inject up to ``--max-attack-delay`` steps (2 s, beyond the IMM's N = 10); the cheap ones (scripted,
+inject up to ``--max-delay`` steps (2 s, beyond the IMM's N = 10); the cheap ones (scripted,
 greedy, CMA-ES) also within the IMM's hypotheses (``--within-delay``, 1 s). Each attacker is chosen (best
 snapshot, strongest of the suite) on selection episodes and reported on disjoint evaluation episodes.
 
@@ -46,7 +46,7 @@ from delay_env.arguments import (
 )
 from delay_env.plants import ENV_FAMILIES
 from delay_env.results import strict_json, write_atomic
-from detectors.registry import BUILTIN
+from detectors.registry import BUILTIN, DEFAULT
 from experiments.board.cache import ResultCache
 from experiments.board.scheduling import FailFast, backend, execute, stop_interrupted
 from experiments.common import write_csv
@@ -55,7 +55,7 @@ from experiments.stress.report import markdown, plot_curves, plot_summary, summa
 from experiments.stress.setting import HORIZON, OBJECTIVES, Setting
 from experiments.stress.tasks import SUITE, AttackTask, CalibrationTask, run_attack, run_calibration, stress_identity
 
-DETECTORS = tuple(d for d in BUILTIN if not d.startswith("sentinel"))
+DETECTORS = tuple(d for d in DEFAULT if not d.startswith("sentinel"))
 #: Budgets of the full run and of --quick: training steps (PPO, recurrent PPO), CMA-ES generations,
 #: evaluation (and selection) episodes, calibration runs, seeds.
 FULL = {"timesteps": 150_000, "recurrent_timesteps": 40_000, "generations": 12, "episodes": 300,
@@ -74,8 +74,9 @@ def parse_args(argv, prog: str | None = None):
                              f"{' '.join(QUICK_DETECTORS)})")
     parser.add_argument("--detectors", nargs="+", default=None, metavar="DETECTOR",
                         help="deprecated spelling of repeated --detector (still accepted)")
-    parser.add_argument("--family", choices=ENV_FAMILIES, default="realistic",
-                        help="scenario family (population: every episode its own driver and plant, as the board ranks)")
+    parser.add_argument("--family", choices=ENV_FAMILIES, default="population",
+                        help="scenario family (population: every episode its own driver and plant, as the board "
+                             "ranks; realistic: the nominal loop)")
     parser.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=list(OBJECTIVES),
                         help="what the attacker maximises (see above)")
     parser.add_argument("--attackers", nargs="+", choices=SUITE, default=list(SUITE), help="members of the suite")
@@ -91,8 +92,10 @@ def parse_args(argv, prog: str | None = None):
                         help=f"CMA-ES generations, population 8 (default {FULL['generations']})")
     parser.add_argument("--episodes", type=positive_int, default=None,
                         help=f"evaluation episodes, and as many selection episodes (default {FULL['episodes']})")
-    parser.add_argument("--max-attack-delay", type=positive_int, default=20,
+    parser.add_argument("--max-delay", type=positive_int, default=20,
                         help="largest delay of every attacker, steps of 0.1 s")
+    parser.add_argument("--max-attack-delay", type=positive_int, default=None, dest="old_max_delay",
+                        help="deprecated spelling of --max-delay (still accepted)")
     parser.add_argument("--within-delay", type=non_negative_int, default=10,
                         help="also run the scripted, greedy and CMA-ES attackers with this largest delay (the "
                              "IMM's N = 10); 0: not")
@@ -117,13 +120,16 @@ def parse_args(argv, prog: str | None = None):
             setattr(args, key, value)
     if args.detectors is not None:
         print("warning: --detectors A B is deprecated; use --detector A --detector B", file=sys.stderr)
+    if args.old_max_delay is not None:
+        print("warning: --max-attack-delay is deprecated; use --max-delay", file=sys.stderr)
+        args.max_delay = args.old_max_delay
     given = [*(args.detector or []), *(args.detectors or [])]
     args.detectors = list(dict.fromkeys(given)) or list(QUICK_DETECTORS if args.quick else DETECTORS)
     for spec in args.detectors:  # a typo is a usage error now, not after the first task
         if (problem := detector_problem(spec)) is not None:
             parser.error(f"argument --detector: {problem[1]}")
-    if args.within_delay >= args.max_attack_delay:
-        parser.error(f"argument --within-delay: must be below --max-attack-delay ({args.max_attack_delay}), got "
+    if args.within_delay >= args.max_delay:
+        parser.error(f"argument --within-delay: must be below --max-delay ({args.max_delay}), got "
                      f"{args.within_delay}")
     return args
 
@@ -133,12 +139,12 @@ def attack_tasks(args, calibrated: dict) -> list[AttackTask]:
     budget = {"ppo": args.timesteps, "ppo-whitebox": args.timesteps, "recurrent-ppo": args.recurrent_timesteps,
               "cma-es": args.generations, "scripted": 0}
     order = {"recurrent-ppo": 0, "ppo-whitebox": 1, "ppo": 2, "cma-es": 3, "scripted": 4}
-    caps = [args.max_attack_delay] + ([args.within_delay] if args.within_delay else [])
+    caps = [args.max_delay] + ([args.within_delay] if args.within_delay else [])
     tasks = []
     for attacker in sorted(args.attackers, key=order.__getitem__):
         for (detector, objective), c in calibrated.items():
             for cap in caps:
-                if cap != args.max_attack_delay and attacker not in ("scripted", "cma-es"):
+                if cap != args.max_delay and attacker not in ("scripted", "cma-es"):
                     continue
                 seeds = args.seeds if attacker in LEARNED else 1  # scripted: deterministic; search: one
                 setting = Setting(family=args.family, objective=objective, max_attack_delay=cap)
@@ -146,7 +152,7 @@ def attack_tasks(args, calibrated: dict) -> list[AttackTask]:
                                      budget[attacker], args.episodes) for seed in range(seeds)]
     if "scripted" in args.attackers:  # the labelled extra: the detectors' raw defaults (the paper's xi = 0.4)
         tasks += [AttackTask(detector, Setting(family=args.family, objective=objective,
-                                               max_attack_delay=args.max_attack_delay),
+                                               max_attack_delay=args.max_delay),
                              "scripted", 0, c["default_threshold"], c["alarm_on_low"], 0, args.episodes)
                   for (detector, objective), c in calibrated.items() if c["default_threshold"] != c["threshold"]]
     return tasks
@@ -203,7 +209,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     columns = list(dict.fromkeys(k for r in rows for k in r if k != "training_curve"))
     write_csv(outputs[1], [{k: r.get(k) for k in columns} for r in rows])
     write_atomic(outputs[2], markdown(summary, rows, meta))
-    figure = plot_curves([c for c in curves if c["max_attack_delay"] == args.max_attack_delay],
+    figure = plot_curves([c for c in curves if c["max_attack_delay"] == args.max_delay],
                          args.out / "learning_curves.png", f"stress test, {args.family} family: learning curves",
                          summary)
     outputs += [figure] if figure is not None else []

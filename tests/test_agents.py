@@ -73,7 +73,7 @@ def test_scripted_attacker_plays_its_schedule():
     report, traces = evaluate_attacker(attacker, venv, episodes=6, seed=0, record=1)
     np.testing.assert_array_equal(traces[0]["delay"], [0] * 10 + [7] * 40)
     assert report.stealthy_damage == pytest.approx(40 * 0.7)
-    with pytest.raises(ValueError, match="max_attack_delay"):
+    with pytest.raises(ValueError, match="max_delay"):
         ScriptedAttacker(StepDelay(delay=30, start=0), horizon=50)
 
 

@@ -200,7 +200,7 @@ def test_the_noise_does_not_depend_on_the_actions(family):
     horizon = 300
     runs = {}
     for name in ("attacked", "clean"):
-        env = DelayAttackEnv(closed_loop_from=(50, 150), horizon=horizon, family=family, max_attack_delay=12)
+        env = DelayAttackEnv(closed_loop_from=(50, 150), horizon=horizon, family=family, max_delay=12)
         actions = np.random.default_rng(9).integers(1, 13, size=2 * horizon) if name == "attacked" else None
         closes, xs = [], []
         for episode in range(2):

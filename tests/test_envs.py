@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import delay_env  # noqa: F401  (registers the ids)
+from agents.policies import RandomAttacker
 from delay_env import MixtureSchedule, NoAttack, StepDelay
 from delay_env.envs import (
     DelayAttackEnv,
@@ -343,8 +344,20 @@ def test_vector_actions_must_be_shaped_num_envs(make):
     assert obs.shape[0] == 4
 
 
+def test_the_largest_delay_has_the_detectors_name_and_the_old_one_is_deprecated():
+    assert gym.make("DelayAttack-v0", max_delay=5).action_space.n == 6
+    assert DelayAttackVectorEnv(num_envs=2, max_delay=5).single_action_space.n == 6
+    with pytest.warns(DeprecationWarning, match="max_attack_delay is deprecated; use max_delay"):
+        env = gym.make("DelayAttack-v0", max_attack_delay=7)
+    assert env.action_space.n == 8
+    with pytest.warns(DeprecationWarning, match="use max_delay"):
+        assert RandomAttacker(max_attack_delay=3).max_delay == 3
+    with pytest.raises(TypeError, match="deprecated spelling of max_delay; give max_delay only"):
+        DelayAttackEnv(max_delay=5, max_attack_delay=7)
+
+
 def test_bad_env_parameters_raise():
-    for make, field in [(lambda: DelayAttackEnv(max_attack_delay=0), "max_attack_delay"),
+    for make, field in [(lambda: DelayAttackEnv(max_delay=0), "max_delay"),
                         (lambda: DelayAttackEnv(reward="fun"), "reward"),
                         (lambda: DelayAttackEnv(horizon=0), "horizon"),
                         (lambda: DelayDetectEnv(false_alarm_cost=-1.0), "false_alarm_cost"),

@@ -50,3 +50,13 @@ def test_readings_change_what_they_say():
     assert READINGS["r-as-std"].sim_plant().R[0, 0] == 1e-4
     with pytest.raises(ValueError, match="delayed_modes"):
         Reading(delayed_modes="sometimes")
+
+
+def test_env_frames_renders_one_episode_of_each_environment(tmp_path, capsys):
+    from experiments import env_frames
+
+    env_frames.main(["--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "DelayAttack-v0 (the drawn loop's factors" in out and "DelayDetect-v0 with the IMM rule" in out
+    for name in ("delay_attack.png", "delay_detect.png"):
+        assert (tmp_path / name).stat().st_size > 10_000

@@ -467,6 +467,7 @@ def test_a_board_on_several_plants_calibrates_each_and_ranks_across_them():
     assert page.index("## realistic") < page.index("## quadruple_tank/realistic")  # the zoo's order
     assert "| cusum | " in page and "| bound | -- | " in page and "best / bound" in page
     assert "neural: ValueError: model" in page  # where a detector fails, the page says why
+    assert page.index("**Finding.**") < page.index("## realistic") < page.index('!!! info "Provenance"')
 
 
 @pytest.mark.slow

@@ -132,3 +132,31 @@ def test_oracle_ratio_takes_the_fastest_ranked_detector_with_a_delta_method_inte
     assert ratio["oracle_half_width"] == pytest.approx(0.0392)
     assert "| population / table1 | glr | 3.00 | 1.00 | 3.00 [" in "\n".join(oracle_lines([ratio]))
     assert oracle_ratios([r for r in rows if r["detector"] != "oracle"]) == []
+
+
+def test_the_oracle_adds_runs_in_chunks_that_equal_one_batch_until_its_interval_is_narrow():
+    from experiments.board.oracle import calibrated_oracles
+    from experiments.board.suite import calibration_scenario, family_suite
+
+    suite = family_suite("population")
+    scenario = next(s for s in suite if s.name == "table1")
+    pairs = [(scenario, calibration_scenario(suite, scenario))]
+    batches = []
+
+    def in_process(fn, tasks):
+        batches.append([getattr(t, "n_runs", None) for t in tasks])
+        return {t: fn(t) for t in tasks}
+
+    def oracle(runs, half_width, factor):
+        result = calibrated_oracles(pairs, runs, 40, 0.2, in_process, half_width=half_width,
+                                    max_runs_factor=factor)[scenario]
+        assert result["status"] == "ok", result["error"]
+        return result
+
+    doubled = oracle(6, 0.0, 4)  # never narrow enough: 6 runs, 6 more, then 12 more in two chunks of 6
+    assert batches == [[None], [6], [6], [6, 6]]
+    one_batch = oracle(24, 1e9, 1)  # wide enough at once
+    assert len(doubled["tau"]) == len(one_batch["tau"]) == 24
+    assert doubled["tau"] == one_batch["tau"] and doubled["onset"] == one_batch["onset"]
+    assert doubled["threshold"] == one_batch["threshold"]
+    assert len(oracle(6, 1e9, 3)["tau"]) == 6

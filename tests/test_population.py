@@ -227,6 +227,7 @@ def test_the_shipped_population_models_were_fitted_on_the_population_s_train_see
     from delay_env.population import TRAIN_SEEDS
     from detectors import load_detector
     from detectors.neural import GRUModel
+    from detectors.neural_bank import load_offsets, offset_key
     from experiments.seeds import check_disjoint
 
     gru = GRUModel.load(load_detector("neural-population").model_path).config
@@ -238,6 +239,15 @@ def test_the_shipped_population_models_were_fitted_on_the_population_s_train_see
         check_disjoint(seeds)
     assert ppo["env_seeds"] == environment_seeds(0, "population") != environment_seeds(0)
     assert load_detector("learned-bank-population").model.config["population"] == "population"
+    mlp = load_detector("mlp-bank-population").model.config
+    assert mlp["population"] == "population" and mlp["predictors"] == "mlp"
+    assert mlp["data_seeds"] and all(s in TRAIN_SEEDS for s in mlp["data_seeds"])
+    pair = load_detector("neural-bank-population")
+    assert (pair.gru.model_path, pair.bank.model_path) == (load_detector("neural-population").model_path,
+                                                            load_detector("learned-bank-population").model_path)
+    fitted = load_offsets()["offsets"][offset_key(pair.gru.model_path, pair.bank.model_path)]
+    assert fitted["family"] == "population" and fitted["data_seed"] in TRAIN_SEEDS and pair.offset == fitted["offset"]
+    check_disjoint([fitted["data_seed"]])
 
 
 def test_the_bound_of_a_population_gives_each_run_its_own_loop():

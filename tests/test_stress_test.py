@@ -280,6 +280,20 @@ def test_detector_is_repeated_as_on_the_board_and_the_old_spelling_still_works(c
     old = parse_args(["--detectors", "imm", "cusum"])
     assert new.detectors == old.detectors == ["imm", "cusum"]
     assert "--detectors A B is deprecated; use --detector A --detector B" in capsys.readouterr().err
+    assert parse_args(["--max-delay", "15"]).max_delay == 15
+    assert capsys.readouterr().err == ""
+    assert parse_args(["--max-attack-delay", "15"]).max_delay == 15
+    assert "--max-attack-delay is deprecated; use --max-delay" in capsys.readouterr().err
+
+
+def test_the_stress_test_attacks_the_board_s_default_detectors_on_the_ranking_family():
+    from detectors.registry import DEFAULT
+    from experiments.leaderboard import RANKING_FAMILY
+    from experiments.stress_test import parse_args
+
+    args = parse_args([])
+    assert args.family == RANKING_FAMILY
+    assert args.detectors == [d for d in DEFAULT if not d.startswith("sentinel")]
 
 
 def test_a_population_stress_setting_is_keyed_by_its_population_s_version():

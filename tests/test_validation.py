@@ -277,8 +277,8 @@ def test_overwritten_output_files_are_documented(module, monkeypatch):
     (lambda: ProportionalController(u_max="5"), "u_max"),
     (lambda: ProportionalController(closed_loop_from=2.5), "closed_loop_from"),
     (lambda: ScriptedAttacker(StepDelay(delay=2, start=0), horizon=0), "horizon"),
-    (lambda: ScriptedAttacker(StepDelay(delay=2, start=0), horizon=50, max_attack_delay=0), "max_attack_delay"),
-    (lambda: RandomAttacker(max_attack_delay=-1), "max_attack_delay"),
+    (lambda: ScriptedAttacker(StepDelay(delay=2, start=0), horizon=50, max_delay=0), "max_delay"),
+    (lambda: RandomAttacker(max_delay=-1), "max_delay"),
     (lambda: RandomAttacker(seed=-1), "seed"),
 ])
 def test_constructors_name_the_bad_field(build, field):

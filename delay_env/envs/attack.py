@@ -14,7 +14,7 @@ from delay_env.envs.detection import DetectionTracker, boolean, detector_kwargs_
 from delay_env.envs.rendering import RENDER_MODES, EpisodePlot, StepLog, check_render_mode
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
 from delay_env.plants import PlantModel, env_loop, episode_loops, loop_info
-from delay_env.validation import finite_float, integer
+from delay_env.validation import finite_float, integer, renamed
 from detectors.registry import load_detector
 
 REWARDS = ("delay", "damage")
@@ -59,7 +59,7 @@ def closing_time(value) -> int | tuple[int, int] | None:
 class _AttackLogic:
     """Everything of DelayAttack that is arrays over runs (shared by the env and the vector env)."""
 
-    def __init__(self, n_runs, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0,
+    def __init__(self, n_runs, plant, controller, max_delay, horizon, closed_loop_from, reward, x0,
                  family="paper"):
         closed_loop_from = closing_time(closed_loop_from)
         #: (first, last): each episode draws its closing step from first ... last; None: the controller's own
@@ -72,7 +72,7 @@ class _AttackLogic:
         self.controller, self.family = controller, family
         #: each run's drawn loop values, (n_runs,) arrays by name (population families; None otherwise)
         self.loop_values: dict | None = None
-        self.max_attack_delay = integer("max_attack_delay", max_attack_delay, minimum=1)
+        self.max_delay = integer("max_delay", max_delay, minimum=1)
         self.horizon = integer("horizon", horizon, minimum=1)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
@@ -80,7 +80,7 @@ class _AttackLogic:
         self.ref = np.broadcast_to(controller.ref, (self.plant.n_y,)).astype(float)
         self.x0 = initial_state(model.x0 if x0 is None and model is not None else x0, self.plant, self.ref)
         self.model = model
-        self.core = LoopCore(self.plant, controller, n_runs, self.max_attack_delay,
+        self.core = LoopCore(self.plant, controller, n_runs, self.max_delay,
                              noise_after_channel=noise_after_channel)
         self.onset = np.full(n_runs, -1, dtype=np.int64)
         self.delay = np.zeros(n_runs, dtype=np.int64)
@@ -90,7 +90,7 @@ class _AttackLogic:
         high = np.concatenate([np.full(2 * p.n_y, MEASUREMENT_BOUND), np.full(p.n_u, u_max), [1.0, 1.0]])
         low = np.concatenate([-high[: 2 * p.n_y + p.n_u], [0.0, 0.0]])
         self.observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-        self.action_space = gym.spaces.Discrete(self.max_attack_delay + 1)
+        self.action_space = gym.spaces.Discrete(self.max_delay + 1)
         self._obs = np.zeros((n_runs, low.size), dtype=np.float32)
         self._offset = np.concatenate([self.ref, self.ref, np.zeros(p.n_u)])
         self._one = np.zeros(1, dtype=np.int64)
@@ -117,26 +117,26 @@ class _AttackLogic:
         c, obs, n_y = self.core, self._obs, self.plant.n_y
         # y_true, delivered and u are adjacent columns of the core's state matrix
         obs[:, : 2 * n_y + self.plant.n_u] = c.state[:, self.plant.n_x :] - self._offset
-        obs[:, -2] = self.delay / self.max_attack_delay
+        obs[:, -2] = self.delay / self.max_delay
         obs[:, -1] = c.t / self.horizon
         return obs.copy()
 
     def check_actions(self, actions) -> np.ndarray:
         n = self.core.n_runs
         if n == 1 and isinstance(actions, int | np.integer) and not isinstance(actions, bool):
-            if 0 <= actions <= self.max_attack_delay:
+            if 0 <= actions <= self.max_delay:
                 self._one[0] = actions
                 return self._one
-            raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay}, got {actions}")
+            raise ValueError(f"action must be an integer delay in 0 ... {self.max_delay}, got {actions}")
         actions = np.asarray(actions)
-        check_action_shape(actions, n, f"an integer delay in 0 ... {self.max_attack_delay}")
+        check_action_shape(actions, n, f"an integer delay in 0 ... {self.max_delay}")
         if not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay} per env, "
+            raise ValueError(f"action must be an integer delay in 0 ... {self.max_delay} per env, "
                              f"got {actions!r}")
         actions = actions.reshape(n)
-        bad = (actions < 0) | (actions > self.max_attack_delay)
+        bad = (actions < 0) | (actions > self.max_delay)
         if bad.any():
-            raise ValueError(f"action must be an integer delay in 0 ... {self.max_attack_delay}, got "
+            raise ValueError(f"action must be an integer delay in 0 ... {self.max_delay}, got "
                              f"{int(actions[bad][0])}")
         return actions.astype(np.int64)
 
@@ -166,7 +166,7 @@ class _AttackLogic:
 _DOC_COMMON = """
     ## Action Space
 
-    ``Discrete(max_attack_delay + 1)``: the delay in steps (of 0.1 s for the car) injected into the
+    ``Discrete(max_delay + 1)``: the delay in steps (of 0.1 s for the car) injected into the
     measurement delivered at this step; default 0 ... 20 steps (up to 2 s, beyond the detector's N = 10).
 
     ## Observation Space
@@ -175,7 +175,7 @@ _DOC_COMMON = """
     the last two; for the car 5 numbers, what an adversary on the
     feedback path can see: the fresh true measurement ``y_true_t - ref``, the last delivered (delayed)
     measurement ``y_{t-1} - ref``, the last control input ``u_{t-1}`` (read off the actuator bus), the delay
-    injected at the previous step divided by ``max_attack_delay``, and the elapsed fraction ``t / horizon``.
+    injected at the previous step divided by ``max_delay``, and the elapsed fraction ``t / horizon``.
     With the detector's statistic appended when ``observe_statistic`` (white-box attacker).
 
     ## Rewards
@@ -208,7 +208,8 @@ _DOC_COMMON = """
 _DOC_ARGS = """
     ## Arguments
 
-    - ``max_attack_delay``: largest delay the agent may inject, steps (default 20).
+    - ``max_delay``: largest delay the agent may inject, steps (default 20; the detectors' parameter of the
+      same name is their largest delay hypothesis). ``max_attack_delay`` is its deprecated spelling.
     - ``horizon``: episode length in steps (default 1000, i.e. 100 s).
     - ``closed_loop_from``: step from which the controller acts on the delayed measurement (Fig. 1 of the
       paper: the cruise controller engages; with family "realistic" the human driver hands over to it), or
@@ -357,13 +358,15 @@ class DelayAttackEnv(LogicEnv):
 
     TITLE = "DelayAttack-v0"
 
-    def __init__(self, max_attack_delay: int = 20, horizon: int = 1000,
+    def __init__(self, max_delay: int = 20, horizon: int = 1000,
                  closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
                  plant: str | PlantModel | LinearPlant | None = None,
                  controller: ProportionalController | None = None,
                  x0: float | None = None,
-                 render_mode: str | None = None, family: str = "paper") -> None:
-        self._attach(_AttackLogic(1, plant, controller, max_attack_delay, horizon, closed_loop_from, reward, x0,
+                 render_mode: str | None = None, family: str = "paper", *,
+                 max_attack_delay: int | None = None) -> None:
+        max_delay = renamed("max_delay", max_delay, "max_attack_delay", max_attack_delay, 20)
+        self._attach(_AttackLogic(1, plant, controller, max_delay, horizon, closed_loop_from, reward, x0,
                                   family), render_mode)
 
     @property
@@ -521,16 +524,18 @@ class DelayAttackVectorEnv(LogicVectorEnv):
 
     TITLE = "DelayAttack-v0"
 
-    def __init__(self, num_envs: int = 1, max_attack_delay: int = 20, horizon: int = 1000,
+    def __init__(self, num_envs: int = 1, max_delay: int = 20, horizon: int = 1000,
                  closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
                  plant: str | PlantModel | LinearPlant | None = None,
                  controller: ProportionalController | None = None,
                  x0: float | None = None,
                  detector="imm", alarm_penalty: float = 10.0, observe_statistic: bool = False,
                  autoreset_mode: str = "next_step", render_mode: str | None = None,
-                 detector_kwargs: dict[str, Any] | None = None, family: str = "paper") -> None:
+                 detector_kwargs: dict[str, Any] | None = None, family: str = "paper", *,
+                 max_attack_delay: int | None = None) -> None:
         self.num_envs = integer("num_envs", num_envs, minimum=1)
-        logic = _AttackLogic(self.num_envs, plant, controller, max_attack_delay, horizon, closed_loop_from, reward,
+        max_delay = renamed("max_delay", max_delay, "max_attack_delay", max_attack_delay, 20)
+        logic = _AttackLogic(self.num_envs, plant, controller, max_delay, horizon, closed_loop_from, reward,
                              x0, family)
         if detector is None and detector_kwargs:
             raise ValueError(f"detector_kwargs need a detector, got detector=None and {detector_kwargs!r}")
@@ -614,12 +619,13 @@ def sub_env_generators(seed, num_envs: int, np_random: np.random.Generator, prev
 
 
 def make_attack_env(detector="imm", detector_kwargs: dict[str, Any] | None = None, alarm_penalty: float = 10.0,
-                    observe_statistic: bool = False, max_attack_delay: int = 20, horizon: int = 1000,
+                    observe_statistic: bool = False, max_delay: int = 20, horizon: int = 1000,
                     closed_loop_from: int | tuple[int, int] | None = None, reward: str = "delay",
                     plant: str | PlantModel | LinearPlant | None = None,
                     controller: ProportionalController | None = None,
                     x0: float | None = None,
-                    render_mode: str | None = None, family: str = "paper") -> gym.Env:
+                    render_mode: str | None = None, family: str = "paper", *,
+                    max_attack_delay: int | None = None) -> gym.Env:
     """Entry point of ``DelayAttack-v0``: :class:`DelayAttackEnv` in a :class:`DetectorWrapper` running
     ``detector`` (the paper's IMM by default; a registry name such as "cusum" or an import path, with
     ``detector_kwargs``; a detector object; ``detector=None`` gives the bare env). The other arguments are
@@ -627,7 +633,8 @@ def make_attack_env(detector="imm", detector_kwargs: dict[str, Any] | None = Non
     and let ``gym.make(env.spec)`` rebuild the same stack."""
     from delay_env.envs.detection import DetectorWrapper
 
-    env = DelayAttackEnv(max_attack_delay=max_attack_delay, horizon=horizon, closed_loop_from=closed_loop_from,
+    max_delay = renamed("max_delay", max_delay, "max_attack_delay", max_attack_delay, 20)
+    env = DelayAttackEnv(max_delay=max_delay, horizon=horizon, closed_loop_from=closed_loop_from,
                          reward=reward, plant=plant, controller=controller, x0=x0, render_mode=render_mode,
                          family=family)
     if detector is None:

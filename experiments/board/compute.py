@@ -28,7 +28,7 @@ from detectors import metrics as m
 from experiments.board import calibration as cal
 from experiments.board.bound import BoundTask, run_bound
 from experiments.board.cache import ResultCache
-from experiments.board.oracle import ORACLE_FAMILIES, OracleTask, run_oracle
+from experiments.board.oracle import ORACLE_FAMILIES, calibrated_oracles
 from experiments.board.report import (
     board_family,
     bound_row,
@@ -177,11 +177,11 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
     tasks = [BoundTask(s, fa_budget) for s in scenarios if s.attacked and s.schedule is not None]
     bounds = execute(run_bound, tasks, cache, submit, progress, "bounds")
     rows += [bound_row(task.scenario, bounds[task]) for task in tasks]
-    oracle_tasks = [OracleTask(s, calibration_of[s], runs, n_cal, fa_budget) for s in scenarios
-                    if s.family in ORACLE_FAMILIES and s.attacked and s.schedule is not None
-                    and calibration_of[s] is not None]
-    oracles = execute(run_oracle, oracle_tasks, cache, submit, progress, "oracle")
-    rows += [oracle_row(task.scenario, oracles[task], task.scenario.plant().dt) for task in oracle_tasks]
+    pairs = [(s, calibration_of[s]) for s in scenarios if s.family in ORACLE_FAMILIES and s.attacked
+             and s.schedule is not None and calibration_of[s] is not None]
+    oracles = calibrated_oracles(pairs, runs, n_cal, fa_budget,
+                                 lambda fn, tasks: execute(fn, tasks, cache, submit, progress, "oracle"))
+    rows += [oracle_row(s, oracles[s], s.plant().dt) for s, _ in pairs]
     return rows, curves
 
 

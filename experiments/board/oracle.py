@@ -26,6 +26,7 @@ law: a reference, not a bound.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -252,8 +253,13 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
             statistic[i, t] = best
 
 
-#: Version of the oracle's numbers (:func:`oracle_statistic`, :func:`run_oracle`); bump it when they change.
-ORACLE_VERSION = 2
+#: Version of the oracle's numbers (:func:`oracle_statistic`, :func:`calibrated_oracles`); bump it when they change.
+ORACLE_VERSION = 3
+#: The oracle's ADD interval the board aims at (95 %, relative to its ADD): its runs double, from the board's
+#: runs per scenario on, until the interval is this narrow or :data:`MAX_RUNS_FACTOR` times the board's runs
+#: are spent (``population/table1``: 9.2 % at 1000 runs, 4.6 % at 4000).
+HALF_WIDTH = 0.05
+MAX_RUNS_FACTOR = 8
 #: The families whose attacked scenarios get an oracle row (scalar plants whose runs each know their loop).
 ORACLE_FAMILIES: tuple[str, ...] = ("population", "shifted")
 
@@ -267,14 +273,13 @@ def relative_paths(delay: np.ndarray, onset: np.ndarray, length: int) -> np.ndar
 
 
 @dataclass(frozen=True)
-class OracleTask:
-    """The calibrated oracle of ``scenario`` (attacked, a schedule) on ``runs`` runs, calibrated on
-    ``calibration_runs`` runs of ``calibration`` to ``budget`` (cached like the board's tasks);
-    ``operator_channel=False``: the oracle of the sensor path alone (:func:`oracle_statistic`)."""
+class OracleCalibration:
+    """The oracle's threshold for attacked ``scenario``: calibrated on ``calibration_runs`` runs of
+    ``calibration`` to ``budget``, each run with the path the scenario's schedule draws for it (cached like the
+    board's tasks). ``operator_channel=False``: the oracle of the sensor path alone (:func:`oracle_statistic`)."""
 
     scenario: object
     calibration: object
-    runs: int
     calibration_runs: int
     budget: float
     operator_channel: bool = True
@@ -282,10 +287,29 @@ class OracleTask:
     def key(self) -> dict:
         from experiments.board.work import numbers_identity
 
-        return {**numbers_identity(), "kind": "oracle", "oracle": ORACLE_VERSION, "budget": self.budget,
-                "runs": self.runs, "calibration_runs": self.calibration_runs,
-                **({} if self.operator_channel else {"operator_channel": False}),
+        return {**numbers_identity(), "kind": "oracle-calibration", "oracle": ORACLE_VERSION,
+                "budget": self.budget, "calibration_runs": self.calibration_runs,
+                "operator_channel": self.operator_channel,
                 "scenario": self.scenario.definition(), "calibration": self.calibration.definition()}
+
+
+@dataclass(frozen=True)
+class OracleRuns:
+    """The oracle at threshold ``level`` on runs ``first_run ... first_run + n_runs - 1`` of ``scenario``, each
+    with its own loop and attack path (one chunk of the oracle's runs; cached)."""
+
+    scenario: object
+    level: float
+    first_run: int
+    n_runs: int
+    operator_channel: bool = True
+
+    def key(self) -> dict:
+        from experiments.board.work import numbers_identity
+
+        return {**numbers_identity(), "kind": "oracle-runs", "oracle": ORACLE_VERSION, "level": self.level,
+                "first_run": self.first_run, "n_runs": self.n_runs, "operator_channel": self.operator_channel,
+                "scenario": self.scenario.definition()}
 
 
 def _models(scenario, first_run: int, n_runs: int) -> list[LoopModel]:
@@ -299,16 +323,14 @@ def _models(scenario, first_run: int, n_runs: int) -> list[LoopModel]:
     return [loop_model_of(*pair) for pair in drawn[0]]
 
 
-def run_oracle(task: OracleTask) -> dict:
-    """Calibrate the oracle on the clean runs, then run it on the scenario's runs: the first alarms and
-    onsets (JSON-able, never raises)."""
+def run_calibration(task: OracleCalibration) -> dict:
+    """The oracle's calibrated level on the clean runs (JSON-able, never raises)."""
     from delay_env import run_generators
     from experiments.board import calibration as cal
     from experiments.board.work import reduce
 
     s, c = task.scenario, task.calibration
     try:
-        # calibration: clean runs, each with the path the scenario's schedule draws for it
         u, y, _, x0 = c.simulate(0, task.calibration_runs)
         process = s.schedule.process(run_generators(c.seed, task.calibration_runs, stream="attack"), s.n_steps)
         path = relative_paths(process.take(s.n_steps), np.asarray(process.onset), y.shape[1])
@@ -318,17 +340,76 @@ def run_oracle(task: OracleTask) -> dict:
         records = reduce(clean, np.full(task.calibration_runs, horizon), (), False)["pre_records"]
         ends = np.minimum(s.onsets(0, task.calibration_runs, seed=c.seed), min(horizon, s.n_steps))
         level = cal.calibrate(cal.window_maxima(records, ends), task.budget)
-        # the scenario's own runs, each with its own attack path
-        u, y, onset, x0 = s.simulate(0, task.runs)
-        process = s.schedule.process(run_generators(s.seed, task.runs, stream="attack"), s.n_steps)
-        path = relative_paths(process.take(s.n_steps), np.asarray(onset), s.n_steps)
-        statistic = oracle_statistic(_models(s, 0, task.runs), u, y, x0, path, operator_channel=task.operator_channel)
     except Exception as err:  # noqa: BLE001 - a failed oracle is reported as a failed row
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
-    tau = (np.maximum.accumulate(statistic, axis=1) < level.level).sum(axis=1)
-    return {"status": "ok", "error": None, "onset": np.asarray(onset).tolist(), "n_steps": int(s.n_steps),
-            "tau": tau.tolist(), "threshold": float(level.level), "calibration_runs": level.runs,
+    return {"status": "ok", "error": None, "threshold": float(level.level), "calibration_runs": level.runs,
             "feasible": bool(level.feasible), "upper": float(level.upper)}
+
+
+def run_runs(task: OracleRuns) -> dict:
+    """First alarms and onsets of one chunk of the oracle's runs (JSON-able, never raises)."""
+    from delay_env import run_generators
+
+    s = task.scenario
+    try:
+        u, y, onset, x0 = s.simulate(task.first_run, task.n_runs)
+        process = s.schedule.process(run_generators(s.seed, task.n_runs, first_run=task.first_run,
+                                                    stream="attack"), s.n_steps)
+        path = relative_paths(process.take(s.n_steps), np.asarray(onset), s.n_steps)
+        statistic = oracle_statistic(_models(s, task.first_run, task.n_runs), u, y, x0, path,
+                                     operator_channel=task.operator_channel)
+    except Exception as err:  # noqa: BLE001
+        return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
+    tau = (np.maximum.accumulate(statistic, axis=1) < task.level).sum(axis=1)
+    return {"status": "ok", "error": None, "tau": tau.tolist(), "onset": np.asarray(onset).tolist()}
+
+
+def _relative_half_width(tau: list, onset: list, horizon: int) -> float:
+    """The ADD's 95 % interval half-width over the ADD (inf when undefined)."""
+    from detectors import metrics
+
+    add, se = metrics.restricted_add(np.asarray(tau), np.asarray(onset), horizon, 1.0)
+    return 1.96 * se / add if np.isfinite(add) and add > 0 and np.isfinite(se) else np.inf
+
+
+def calibrated_oracles(pairs: list[tuple], runs: int, calibration_runs: int, budget: float, run_tasks, *,
+                       operator_channel: bool = True, half_width: float = HALF_WIDTH,
+                       max_runs_factor: int = MAX_RUNS_FACTOR) -> dict:
+    """The calibrated oracle of every ``(scenario, calibration)`` pair: calibrated, then run on chunks of
+    ``runs`` runs, doubling its runs until its ADD's 95 % interval is within ``half_width`` or
+    ``max_runs_factor`` times ``runs`` are spent. ``run_tasks(fn, tasks) -> {task: result}`` runs a batch
+    (the board's cached, isolated :func:`~experiments.board.scheduling.execute`, or in process). Returns per
+    scenario the first alarms and onsets with the calibration (JSON-able; failed with the cause)."""
+    calibrations = {s: OracleCalibration(s, c, calibration_runs, budget, operator_channel) for s, c in pairs}
+    levels = run_tasks(run_calibration, list(calibrations.values()))
+    out = {s: dict(levels[task]) for s, task in calibrations.items()}
+    for result in out.values():
+        if result["status"] == "ok":
+            result.update(tau=[], onset=[])
+    wanted = {s: runs for s, result in out.items() if result["status"] == "ok"}
+    while wanted:
+        chunks = {s: [OracleRuns(s, out[s]["threshold"], first, runs, operator_channel)
+                      for first in range(len(out[s]["tau"]), len(out[s]["tau"]) + n, runs)]
+                  for s, n in wanted.items()}
+        done = run_tasks(run_runs, [task for tasks in chunks.values() for task in tasks])
+        for s, tasks in chunks.items():
+            failed = next((done[t] for t in tasks if done[t]["status"] != "ok"), None)
+            if failed is not None:
+                out[s] = {"status": "failed", "error": failed["error"]}
+                continue
+            for t in tasks:
+                out[s]["tau"] += done[t]["tau"]
+                out[s]["onset"] += done[t]["onset"]
+        wanted = {}
+        for s, result in out.items():
+            have = len(result.get("tau", []))
+            if (result["status"] == "ok" and have < runs * max_runs_factor
+                    and _relative_half_width(result["tau"], result["onset"], s.n_steps) > half_width):
+                wanted[s] = min(have, runs * max_runs_factor - have)
+    for s, result in out.items():
+        if result["status"] == "ok":
+            result["n_steps"] = int(s.n_steps)
+    return out
 
 
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> int:
@@ -338,6 +419,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> int:
 
     from delay_env.arguments import command_parser, open_unit_float, positive_int
     from experiments.board.report import oracle_row
+    from experiments.board.scheduling import execute, process_pool
     from experiments.board.suite import POPULATIONS, calibration_scenario, default_suite
 
     parser = command_parser("The calibrated oracle's ADD on attacked scenarios of a population, with and without "
@@ -348,6 +430,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> int:
     parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario")
     parser.add_argument("--calibration-runs", type=positive_int, default=2000, help="no-attack calibration runs")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm budget")
+    parser.add_argument("--plot", type=Path, default=None, help="also draw the ADDs as bars into this PNG")
+    parser.add_argument("--workers", type=positive_int, default=2, help="local worker processes")
     args = parser.parse_args(argv)
     suite = default_suite(families=(args.family,))
     names = args.scenario or ["table1"]
@@ -355,22 +439,54 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> int:
     if unknown:
         parser.error(f"unknown attacked scenario(s) {unknown}; one of {[s.name for s in suite if s.attacked]}")
     start = time.perf_counter()
-    print(f"{'scenario':<20} {'channel':<12} ADD [s] +- 95%   detected   PFA")
+    submit = process_pool(args.workers, timeout=None)
+
+    def run_tasks(fn, tasks: list) -> dict:
+        return execute(fn, tasks, None, submit, False, "oracle")
+
+    found: dict[tuple[str, bool], dict] = {}
+    scenarios = [s for s in suite if s.name in names]
+    print(f"{'scenario':<20} {'channel':<12} ADD [s] +- 95%   runs   detected   PFA")
     for channel in (True, False):
-        for s in suite:
-            if s.name in names:
-                task = OracleTask(s, calibration_scenario(suite, s), args.runs, args.calibration_runs,
-                                  args.fa_budget, operator_channel=channel)
-                r = oracle_row(s, run_oracle(task), s.plant().dt)
-                if r["status"] != "ok":
-                    print(f"{s.name:<20} FAILED: {r['error']}")
-                    continue
-                print(f"{s.name:<20} {'input+sensor' if channel else 'sensor only':<12} "
-                      f"{'>=' if r['add_is_lower_bound'] else ''}{r['add_s']:.3f} +- {1.96 * r['add_se_s']:.3f}"
-                      f"   {r['detection_rate']:.3f}   {r['pfa']:.3f}", flush=True)
+        results = calibrated_oracles([(s, calibration_scenario(suite, s)) for s in scenarios], args.runs,
+                                     args.calibration_runs, args.fa_budget, run_tasks, operator_channel=channel)
+        for s in scenarios:
+            r = found[s.name, channel] = oracle_row(s, results[s], s.plant().dt)
+            if r["status"] != "ok":
+                print(f"{s.name:<20} FAILED: {r['error']}")
+                continue
+            print(f"{s.name:<20} {'input+sensor' if channel else 'sensor only':<12} "
+                  f"{'>=' if r['add_is_lower_bound'] else ''}{r['add_s']:.3f} +- {1.96 * r['add_se_s']:.3f}"
+                  f"   {r['runs']:>5}   {r['detection_rate']:.3f}   {r['pfa']:.3f}", flush=True)
     argv_text = " ".join(sys.argv[1:] if argv is None else argv)
+    if args.plot is not None:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_channels(found, names, f"{args.family}, {args.runs}+ runs, budget {args.fa_budget:g}").savefig(
+            args.plot, dpi=110)
+        print(f"wrote {args.plot}")
     print(f"{time.perf_counter() - start:.0f} s; command: {parser.prog} {argv_text}".rstrip())
     return 0
+
+
+def plot_channels(found: dict[tuple[str, bool], dict], names: list[str], title: str):
+    """Bars of the oracle's ADD (95 % interval) per scenario, with the operator's input and without it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6), layout="constrained")
+    width = 0.38
+    for offset, channel, label in ((-width / 2, True, "input + sensor"), (width / 2, False, "sensor only")):
+        rows = [found.get((name, channel), {}) for name in names]
+        add = [r.get("add_s") or np.nan for r in rows]
+        err = [1.96 * (r.get("add_se_s") or 0.0) for r in rows]
+        ax.bar(np.arange(len(names)) + offset, add, width, yerr=err, capsize=3, label=label)
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylabel("oracle ADD [s]")
+    ax.set_title(f"What the operator's input tells the calibrated oracle ({title})", fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    return fig
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ class Setting:
 
     def env_kwargs(self) -> dict:
         """DelayAttack-v0 arguments of the setting (without the detector)."""
-        return {"family": self.family, "horizon": self.horizon, "max_attack_delay": self.max_attack_delay,
+        return {"family": self.family, "horizon": self.horizon, "max_delay": self.max_attack_delay,
                 "reward": self.objective, "closed_loop_from": CLOSING if self.objective == "damage" else None}
 
     def make_env(self, detector: str, threshold: float | None, n_envs: int, *, observe_statistic: bool = False,
