@@ -89,10 +89,11 @@ class NeuralBankDetector(Detector):
                              "probability: its log odds are not defined")
         self.bank = LearnedBankDetector(model=bank_model, plant=plant)
         if offset is None:
-            fitted = load_offsets()["offsets"].get(offset_key(self.gru.model_path, self.bank.model_path))
+            offsets = self.shipped_models[2]  # each class reads the offsets file it ships
+            fitted = load_offsets(offsets)["offsets"].get(offset_key(self.gru.model_path, self.bank.model_path))
             if fitted is None:
                 raise ValueError(f"no fitted offset for neural_model {str(self.gru.model_path)!r} with bank_model "
-                                 f"{str(self.bank.model_path)!r} in {SHIPPED_OFFSETS}: run `{FIT_COMMAND} "
+                                 f"{str(self.bank.model_path)!r} in {offsets}: run `{FIT_COMMAND} "
                                  "--neural-model PATH` or pass offset=")
             offset = fitted["offset"]
         self.offset = finite_float("offset", offset)

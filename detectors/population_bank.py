@@ -19,7 +19,7 @@ from pathlib import Path
 
 from detectors.learned_bank import LearnedBankDetector
 from detectors.neural import NeuralDelayDetector
-from detectors.neural_bank import SHIPPED_OFFSETS, NeuralBankDetector
+from detectors.neural_bank import NeuralBankDetector
 from detectors.sb3 import ShippedPPODetector
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "learned_bank_population.npz"
@@ -28,6 +28,7 @@ TRAINING_COMMAND = ("python -m agents.train_learned_bank --population population
 SHIPPED_GRU = Path(__file__).with_name("models") / "neural_gru_population.npz"
 GRU_TRAINING_COMMAND = ("python -m agents.train_detector --population population "
                         "--out detectors/models/neural_gru_population.npz")
+SHIPPED_OFFSETS = Path(__file__).with_name("models") / "neural_bank_population.npz"
 OFFSET_COMMAND = "python -m experiments.fit_neural_bank --population population"
 SHIPPED_MLP_BANK = Path(__file__).with_name("models") / "mlp_bank_population.npz"
 MLP_BANK_TRAINING_COMMAND = ("python -m agents.train_learned_bank --predictors mlp --hidden 128 --features 32 "
@@ -66,8 +67,9 @@ class PopulationPPODetector(ShippedPPODetector):
 
 class PopulationNeuralBankDetector(NeuralBankDetector):
     """``neural-bank`` on the population fits: the GRU :data:`SHIPPED_GRU` and the bank :data:`SHIPPED_MODEL`,
-    with their offset fitted on clean runs of the population's train seeds (:data:`OFFSET_COMMAND`); the
-    parameters are :class:`~detectors.neural_bank.NeuralBankDetector`'s."""
+    with their offset fitted on clean runs of the population's train seeds (:data:`OFFSET_COMMAND`, in its own
+    file :data:`SHIPPED_OFFSETS`, so that ``neural-bank``'s shipped files stay as they were); the parameters
+    are :class:`~detectors.neural_bank.NeuralBankDetector`'s."""
 
     version = 1
     shipped_models = (SHIPPED_GRU, SHIPPED_MODEL, SHIPPED_OFFSETS)

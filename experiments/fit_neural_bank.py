@@ -11,8 +11,8 @@ fitted on it, :mod:`detectors.population_bank`), take each run's peak statistic 
 (its CUSUM) and of the GRU (its log odds), and set ``offset = q_bank - q_gru``, the difference of their
 ``1 - fa_budget`` quantiles: at a common threshold each part alone would raise about as many false alarms.
 Writes the table of offsets (keyed by both model files' SHA-256 and the statistics' code) to
-``detectors/models/neural_bank.npz``, replacing the entries of the pairs it fits, keeping the others fitted on
-the same code and dropping the rest.
+``detectors/models/neural_bank.npz`` (with ``--population``: ``neural_bank_population.npz``), replacing the
+entries of the pairs it fits, keeping the others fitted on the same code and dropping the rest.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from detectors.neural_bank import (
 )
 from detectors.population_bank import SHIPPED_GRU as POPULATION_GRU
 from detectors.population_bank import SHIPPED_MODEL as POPULATION_BANK
+from detectors.population_bank import SHIPPED_OFFSETS as POPULATION_OFFSETS
 from experiments.learned_detectors import HOLDOUT_MODEL
 from experiments.seeds import check_disjoint
 from experiments.select_detector import simulate_scenario
@@ -106,10 +107,13 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> None:
     parser.add_argument("--runs", type=positive_int, default=2000, help="clean runs")
     parser.add_argument("--fa-budget", type=open_unit_float, default=0.01, help="false-alarm rate matched")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="training seed of the clean runs")
-    parser.add_argument("--out", type=Path, default=SHIPPED_OFFSETS, help="offsets file (.npz)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"offsets file (.npz; default {SHIPPED_OFFSETS.name}, with --population "
+                             f"{POPULATION_OFFSETS.name})")
     args = parser.parse_args(argv)
     models = args.neural_model or ([POPULATION_GRU] if args.population else [SHIPPED_GRU, HOLDOUT_MODEL])
     args.bank_model = args.bank_model or (POPULATION_BANK if args.population else SHIPPED_BANK)
+    args.out = args.out or (POPULATION_OFFSETS if args.population else SHIPPED_OFFSETS)
     for path in (*models, args.bank_model):
         if not path.is_file():
             parser.error(f"no model file {path}")

@@ -245,7 +245,7 @@ def test_the_shipped_population_models_were_fitted_on_the_population_s_train_see
     pair = load_detector("neural-bank-population")
     assert (pair.gru.model_path, pair.bank.model_path) == (load_detector("neural-population").model_path,
                                                             load_detector("learned-bank-population").model_path)
-    fitted = load_offsets()["offsets"][offset_key(pair.gru.model_path, pair.bank.model_path)]
+    fitted = load_offsets(pair.shipped_models[2])["offsets"][offset_key(pair.gru.model_path, pair.bank.model_path)]
     assert fitted["family"] == "population" and fitted["data_seed"] in TRAIN_SEEDS and pair.offset == fitted["offset"]
     check_disjoint([fitted["data_seed"]])
 

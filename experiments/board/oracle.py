@@ -257,9 +257,9 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
 ORACLE_VERSION = 3
 #: The oracle's ADD interval the board aims at (95 %, relative to its ADD): its runs double, from the board's
 #: runs per scenario on, until the interval is this narrow or :data:`MAX_RUNS_FACTOR` times the board's runs
-#: are spent (``population/table1``: 9.2 % at 1000 runs, 4.6 % at 4000).
+#: are spent (``population/table1``: 9.2 % at 1000 runs, 4.6 % at 4000; ``shifted/random``: 5.3 % at 8000).
 HALF_WIDTH = 0.05
-MAX_RUNS_FACTOR = 8
+MAX_RUNS_FACTOR = 16
 #: The families whose attacked scenarios get an oracle row (scalar plants whose runs each know their loop).
 ORACLE_FAMILIES: tuple[str, ...] = ("population", "shifted")
 
