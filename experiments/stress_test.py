@@ -95,6 +95,7 @@ def parse_args(argv, prog: str | None = None):
     parser.add_argument("--max-delay", type=positive_int, default=20,
                         help="largest delay of every attacker, steps of 0.1 s")
     parser.add_argument("--max-attack-delay", type=positive_int, default=None, dest="old_max_delay",
+                        metavar="MAX_DELAY",
                         help="deprecated spelling of --max-delay (still accepted)")
     parser.add_argument("--within-delay", type=non_negative_int, default=10,
                         help="also run the scripted, greedy and CMA-ES attackers with this largest delay (the "

@@ -285,12 +285,8 @@ class OracleCalibration:
     operator_channel: bool = True
 
     def key(self) -> dict:
-        from experiments.board.work import numbers_identity
-
-        return {**numbers_identity(), "kind": "oracle-calibration", "oracle": ORACLE_VERSION,
-                "budget": self.budget, "calibration_runs": self.calibration_runs,
-                "operator_channel": self.operator_channel,
-                "scenario": self.scenario.definition(), "calibration": self.calibration.definition()}
+        return _key("oracle-calibration", self.scenario, budget=self.budget, calibration_runs=self.calibration_runs,
+                    operator_channel=self.operator_channel, calibration=self.calibration.definition())
 
 
 @dataclass(frozen=True)
@@ -305,11 +301,16 @@ class OracleRuns:
     operator_channel: bool = True
 
     def key(self) -> dict:
-        from experiments.board.work import numbers_identity
+        return _key("oracle-runs", self.scenario, level=self.level, first_run=self.first_run, n_runs=self.n_runs,
+                    operator_channel=self.operator_channel)
 
-        return {**numbers_identity(), "kind": "oracle-runs", "oracle": ORACLE_VERSION, "level": self.level,
-                "first_run": self.first_run, "n_runs": self.n_runs, "operator_channel": self.operator_channel,
-                "scenario": self.scenario.definition()}
+
+def _key(kind: str, scenario, **fields) -> dict:
+    """A cache key of the oracle's tasks: what its numbers depend on, declared."""
+    from experiments.board.work import numbers_identity
+
+    return {**numbers_identity(), "kind": kind, "oracle": ORACLE_VERSION, **fields,
+            "scenario": scenario.definition()}
 
 
 def _models(scenario, first_run: int, n_runs: int) -> list[LoopModel]:
