@@ -31,6 +31,7 @@ nav:
       - Reproduction of the paper: reproduction.md
       - Adversarial stress test: stress_test.md
       - Learned detectors: learned_detectors.md
+      - "Learned detectors on the nominal loop (suite v3)": learned_detectors_v3.md
       - "Learned detectors: what was tried": learned_detectors_tried.md
   - API reference:
       - delay_env: api/delay_env.md

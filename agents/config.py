@@ -14,20 +14,25 @@ from delay_env.envs import DelayAttackVectorEnv
 from detectors.registry import load_detector
 
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
+#: Algorithms of ``python -m agents.train``.
 ALGOS = ("ppo", "a2c", "dqn")
+#: Algorithms with a hyperparameters file (recurrent PPO: the stress test's, from sb3-contrib).
+HYPERPARAMS_ALGOS = (*ALGOS, "recurrent-ppo")
 ENV_ID = "DelayAttack-v0"
 
 
-def load_hyperparams(algo: str, path: Path | None = None) -> dict[str, Any]:
-    """The YAML entry for ``DelayAttack-v0`` of ``algo`` (``agents/hyperparams/<algo>.yml`` by default)."""
-    if algo not in ALGOS:
-        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+def load_hyperparams(algo: str, path: Path | None = None, *, entry: str = ENV_ID) -> dict[str, Any]:
+    """The YAML entry ``entry`` of ``algo`` (``agents/hyperparams/<algo>.yml`` by default): ``DelayAttack-v0``
+    for ``agents.train``, ``stress-test`` for the stress test's attackers, ``DelayDetect-v0`` for the RL
+    detector."""
+    if algo not in HYPERPARAMS_ALGOS:
+        raise ValueError(f"algo must be one of {HYPERPARAMS_ALGOS}, got {algo!r}")
     path = HYPERPARAMS / f"{algo}.yml" if path is None else Path(path)
     with open(path) as f:
         entries = yaml.safe_load(f)
-    if ENV_ID not in entries:
-        raise ValueError(f"{path} has no entry for {ENV_ID}")
-    params = copy.deepcopy(entries[ENV_ID])
+    if entry not in entries:
+        raise ValueError(f"{path} has no entry {entry!r} (it has {sorted(entries)})")
+    params = copy.deepcopy(entries[entry])
     if isinstance(params.get("policy_kwargs"), str):  # rl-zoo writes "dict(net_arch=[64, 64])"
         params["policy_kwargs"] = eval(params["policy_kwargs"], {"__builtins__": {}}, {"dict": dict})  # noqa: S307
     return params

@@ -31,9 +31,23 @@ ALGORITHM_KEYS = ("n_envs", "env_kwargs", "policy")
 
 
 def algorithm_class(algo: str):
+    """The SB3 class of ``algo`` (one of :data:`agents.config.HYPERPARAMS_ALGOS`)."""
     from stable_baselines3 import A2C, DQN, PPO
 
+    if algo == "recurrent-ppo":
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO
     return {"ppo": PPO, "a2c": A2C, "dqn": DQN}[algo]
+
+
+def make_model(algo: str, venv, hyperparams: dict, *, seed: int, tensorboard_log: str | None = None):
+    """The SB3 model of ``algo`` on ``venv`` with the arguments of a hyperparameters entry
+    (:func:`agents.config.load_hyperparams`; ``n_envs`` and ``env_kwargs`` describe the env and are not
+    passed): the one place where every attacker and the RL detector get their model."""
+    kwargs = {k: v for k, v in hyperparams.items() if k not in ALGORITHM_KEYS}
+    return algorithm_class(algo)(hyperparams.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu",
+                                 tensorboard_log=tensorboard_log, verbose=0, **kwargs)
 
 
 def build_model(config: TrainConfig, *, tensorboard_log: str | None = None):
@@ -43,9 +57,7 @@ def build_model(config: TrainConfig, *, tensorboard_log: str | None = None):
     from delay_env.envs.sb3 import SB3VecEnv
 
     venv = VecMonitor(SB3VecEnv(make_vector_env(config)))
-    kwargs = {k: v for k, v in config.hyperparams.items() if k not in ALGORITHM_KEYS}
-    return algorithm_class(config.algo)(config.hyperparams.get("policy", "MlpPolicy"), venv, seed=config.seed,
-                                        device="cpu", tensorboard_log=tensorboard_log, verbose=0, **kwargs)
+    return make_model(config.algo, venv, config.hyperparams, seed=config.seed, tensorboard_log=tensorboard_log)
 
 
 def train(config: TrainConfig, out: Path, *, progress_bar: bool = True, tensorboard: bool = False,

@@ -41,8 +41,8 @@ N_ENVS = 16
 #: Closing steps of the cruise controller, drawn per episode; beyond the horizon the loop stays open, so with
 #: the default 1000-step episodes about 18 % of them close (as in the neural detector's closed-loop share).
 CLOSING_RANGE = (100, 5000)
-HYPERPARAMS = {"n_steps": 256, "batch_size": 512, "n_epochs": 4, "learning_rate": 3e-4, "gamma": 0.99,
-               "gae_lambda": 0.95, "ent_coef": 0.01, "clip_range": 0.2, "policy_kwargs": {"net_arch": [64, 64]}}
+#: The ``agents/hyperparams/ppo.yml`` entry of the RL detector.
+HYPERPARAMS_ENTRY = "DelayDetect-v0"
 
 
 def environment_seeds(seed: int, population: str | None = None) -> list[int]:
@@ -59,9 +59,10 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     """Train PPO on the native DelayDetect vector env (every episode the nominal realistic loop, or with
     ``population`` its own loop drawn from that population's ranges); returns ``(model, config)``."""
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor
 
+    from agents.config import load_hyperparams
+    from agents.train import make_model
     from delay_env.envs import DelayDetectVectorEnv
     from delay_env.envs.sb3 import SB3VecEnv
 
@@ -69,6 +70,7 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     if population is not None and population not in POPULATIONS:
         raise ValueError(f"population must be one of {sorted(POPULATIONS)}, got {population!r}")
     seeds = environment_seeds(seed, population)
+    hyperparams = load_hyperparams("ppo", entry=HYPERPARAMS_ENTRY)
     family = population or "realistic"
     venv = DelayDetectVectorEnv(num_envs=N_ENVS, scenario=training_mixture(horizon + 1), horizon=horizon,
                                 history=history, false_alarm_cost=false_alarm_cost, family=family,
@@ -78,7 +80,7 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the same policy on every machine
     try:
-        model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **HYPERPARAMS)
+        model = make_model("ppo", env, hyperparams, seed=seed)
         start = time.perf_counter()
         model.learn(total_timesteps=timesteps, progress_bar=progress_on_terminal(progress))
         seconds = time.perf_counter() - start
@@ -86,7 +88,7 @@ def train(*, seed: int = 0, timesteps: int = 2_000_000, history: int = 20, horiz
         torch.set_num_threads(threads)
     config = {"command": command, "algo": "ppo", "seed": seed, "env_seeds": seeds, "timesteps": timesteps,
               "history": history, "horizon": horizon, "false_alarm_cost": false_alarm_cost, "family": family,
-              "closed_loop_from": list(CLOSING_RANGE), "ref": PAPER_SPEED, "n_envs": N_ENVS, "hyperparams": HYPERPARAMS,
+              "closed_loop_from": list(CLOSING_RANGE), "ref": PAPER_SPEED, "n_envs": N_ENVS, "hyperparams": hyperparams,
               "training_seconds": round(seconds, 1)}
     return model, config
 

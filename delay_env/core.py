@@ -38,6 +38,9 @@ from delay_env.plant import HumanDriver, LinearPlant, ProportionalController
 from delay_env.run_loops import RunLoops
 
 NOISE_BLOCK = 1024
+#: ``LoopCore`` backends: "auto" (the scalar kernel for scalar plants, the vector kernel for plants it fits,
+#: numpy otherwise), "numpy" (the readable reference) and "nd" (the vector kernel for scalar plants too).
+BACKENDS = ("auto", "numpy", "nd")
 #: Version of the physics' numbers: the simulator, both loop families, every plant of the zoo and the
 #: environments (:mod:`delay_env.versions`; bump it when any of their numbers changes).
 PHYSICS_VERSION = 1
@@ -87,7 +90,8 @@ class LoopCore:
         ``closed_loop_from`` (the default of every run's ``closes_at``).
     n_runs : number of runs.
     capacity : largest delay the channel serves.
-    backend : "auto" (compiled when possible) or "numpy".
+    backend : one of :data:`BACKENDS`: "auto" (compiled when possible), "numpy", or "nd" (the vector plants'
+        kernel for scalar plants too; the same numbers, measured slower: ``python -m experiments.bench_simulator``).
     noise_after_channel : False: the channel delays ``y_true`` (the paper); True: it delays ``C x`` and the
         sensor noise is added at delivery (the realistic family).
     """
@@ -95,8 +99,8 @@ class LoopCore:
     def __init__(self, plant: LinearPlant, controller: ProportionalController, n_runs: int, capacity: int,
                  backend: str = "auto", *, noise_after_channel: bool = False) -> None:
         controller.check_plant(plant)
-        if backend not in ("auto", "numpy"):
-            raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if not isinstance(noise_after_channel, bool | np.bool_):
             raise ValueError(f"noise_after_channel must be True or False, got {noise_after_channel!r}")
         self.plant, self.controller, self.n_runs = plant, controller, n_runs
@@ -133,7 +137,7 @@ class LoopCore:
         self._known = type(controller) in (ProportionalController, HumanDriver)
         self.compiled = n_x == n_y == n_u == 1 and self._known and backend == "auto"
         #: the compiled kernel for vector plants (:mod:`delay_env.core_numba_nd`)
-        self.compiled_nd = (not self.compiled and self._known and backend == "auto"
+        self.compiled_nd = (not self.compiled and self._known and backend != "numpy"
                             and core_numba_nd.fits(n_x, n_y, n_u))
         self.capacity = int(capacity)
         self._all = np.ones(n_runs, dtype=bool)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from delay_env.attacks import DelaySchedule
-from delay_env.core import LoopCore
+from delay_env.core import BACKENDS, LoopCore
 from delay_env.plant import PAPER_SPEED, LinearPlant, ProportionalController, as_state
 from delay_env.population import LoopPopulation
 from delay_env.random import run_generators
@@ -94,8 +94,8 @@ def simulate_stream(
     Raises ValueError naming the run and the step as soon as a chunk holds a non-finite state or
     measurement (an unstable loop diverged; checked once per chunk).
     """
-    if backend not in ("auto", "numpy"):
-        raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     n_runs = integer("n_runs", n_runs, minimum=1)
     n_steps = integer("n_steps", n_steps, minimum=1)
     chunk_steps = integer("chunk_steps", chunk_steps, minimum=1)
@@ -173,8 +173,9 @@ def simulate(
     seed : experiment seed (non-negative integer).
     x0 : true initial state: scalar, (n_x,), (n_runs,) if n_x = 1, or (n_runs, n_x); default 60 (km/h).
     first_run : global index of the first run, to split a large experiment into batches.
-    backend : "auto" (the core's compiled step for plants up to n_x = 6, n_y = n_u = 4, numpy otherwise) or
-        "numpy" (the readable reference); the same numbers, bit for bit.
+    backend : "auto" (the core's compiled step for plants up to n_x = 6, n_y = n_u = 4, numpy otherwise),
+        "numpy" (the readable reference) or "nd" (the vector plants' kernel, scalar plants too); the same
+        numbers, bit for bit.
     noise_after_channel : False (the paper): the channel delays the sensor reading, ``y_t = y_true[t -
         delta_t]``, so a delay re-sends earlier readings bit for bit; True (the realistic family): the
         channel delays the noise-free output and fresh sensor noise is added at delivery, ``y_t = C x_{t -

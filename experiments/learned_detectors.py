@@ -1,15 +1,25 @@
-"""Learned detectors against the baselines and the bound: the tables of docs/learned_detectors.md.
+"""Learned detectors against the model-based detectors and the references: the tables of
+docs/learned_detectors.md.
 
-    python -m experiments.learned_detectors [--runs 1000] [--out results/learned_detectors]
+    python -m experiments.learned_detectors [--family population] [--runs 1000] [--out results/learned_detectors]
 
-Runs the leaderboard (``experiments.leaderboard``, realistic family, cached) with the shipped neural
-detector, the same network trained with the replay family held out, the shipped PPO detector and the
-baselines, all calibrated to the common false-alarm budget. Writes ``learned_detectors.md`` and
-``.json`` (ADD of Def. 2 per scenario with its standard error and detection rate, the held-out PFA, the
-ratio to the bound and to the best baseline, the generalisation check on the held-out family, training
-and inference cost, the neural detector's onset response) and ``learned_detectors.png``,
-``onset_response.png``. With a stress-test JSON computed by this code
-(``python -m experiments.stress_test``), it adds the adaptive attacks' stealth per detector.
+``--family population`` (the default, suite v4): runs the leaderboard (``experiments.leaderboard``, cached) on
+the ranking population and the shifted one with the learned detectors refitted on the population's train
+seeds (:data:`LEARNED_POPULATION`) and the model-based detectors; writes ``learned_detectors_population.md``,
+``.json`` and ``.png`` into ``--out``: per scenario the calibrated ADD (Def. 2) with its standard error and
+detection rate, the ratio to the calibrated oracle (with its interval) and the difference to the best
+model-based detector, the same on ``shifted``, and what a deployment gets: the held-out false-alarm
+probability, its worst parameter bin (flagged above the budget) and the false alarms on ``shifted`` at the
+population's threshold.
+
+``--family realistic`` (the suite-v3 study on the nominal loop): the shipped neural detector, the same network
+trained with the replay family held out, the shipped PPO detector, the banks and the baselines. Writes
+``learned_detectors.md`` and ``.json`` (ratio to the asymptotic reference and to the best baseline, the
+generalisation check on the held-out family, training and inference cost, the neural detector's onset
+response) and ``learned_detectors.png``, ``onset_response.png``.
+
+Both add the stress test's adaptive attacks per detector when they find a stress-test JSON of that family
+computed by this code (``python -m experiments.stress_test``).
 """
 
 from __future__ import annotations
@@ -61,6 +71,13 @@ UNSEEN_BY_STEP_TRAINED = ("ramp", "random", "intermittent", "replay")
 BASELINES = {"glr": "glr", "shiryaev": "shiryaev", "cusum": "cusum", "chi2": "chi2", "imm": "imm", "mht": "mht",
              "loop-cusum": "detectors.loop_bank:LoopCUSUMDetector"}
 GOAL_RATIO = 1.5  # the neural detector's target: ADD within 1.5x of the bound on table1
+
+#: Suite v4: the learned detectors refitted on the population's train seeds (label -> registry spec; the
+#: default board's learned rows) and the model-based detectors of the default board.
+LEARNED_POPULATION = {"neural": "neural-population", "learned bank": "learned-bank-population",
+                      "PPO detector": "ppo-detector-population"}
+MODEL_BASED = ("glr", "shiryaev", "cusum", "chi2", "imm", "mht", "consistency")
+POPULATION_FAMILIES = ("population", "shifted")
 
 
 def shipped_configs() -> dict[str, dict]:
@@ -402,13 +419,220 @@ def plot(table: dict, path: Path, command: str) -> Path | None:
     return save_figure(plt, fig, path)
 
 
+def population_board(runs: int, out: Path, progress: bool) -> dict:
+    """The leaderboard JSON of :data:`LEARNED_POPULATION` and :data:`MODEL_BASED` on the population families."""
+    from experiments import leaderboard
+
+    argv = ["--runs", str(runs), "--out", str(out), "--task-timeout", "1800"]
+    for family in POPULATION_FAMILIES:
+        argv += ["--family", family]
+    for spec in (*LEARNED_POPULATION.values(), *MODEL_BASED):
+        argv += ["--detector", spec]
+    try:
+        leaderboard.main(argv + ([] if progress else ["--no-progress"]))
+    except SystemExit as stop:  # a FAILED row: the report shows it
+        if stop.code not in (0, 1, None):
+            raise
+    return json.loads((out / "leaderboard.json").read_text())
+
+
+def _cell(row: dict | None) -> dict | None:
+    if row is None or row["status"] != "ok":
+        return None
+    return {k: row[k] for k in ("add_s", "add_se_s", "add_is_lower_bound", "detection_rate", "pfa", "pfa_high",
+                                "censored", "us_per_step")}
+
+
+def compare_population(data: dict) -> dict:
+    """Per family and attacked scenario: each detector's calibrated ADD, the calibrated oracle's, the ratio to
+    it (with the board's interval where the detector is the best) and the difference to the best model-based
+    detector; per detector the deployment false alarms of the family's no-attack scenario."""
+    rows = {(r["family"], r["detector"], r["scenario"]): r for r in data["rows"]
+            if r["variant"] in ("calibrated", "reference") and r.get("plant") in (None, "car")}
+    intervals = {(o["family"], o["scenario"], o["detector"]): o for o in data["meta"].get("oracle_ratios", [])}
+    specs = {**LEARNED_POPULATION, **{d: d for d in MODEL_BASED}}
+    out: dict = {}
+    for family in POPULATION_FAMILIES:
+        scenarios = [sc for f, d, sc in rows if f == family and d == "oracle"]
+        table = {}
+        for scenario in scenarios:
+            oracle = rows[(family, "oracle", scenario)]
+            cells = {label: _cell(rows.get((family, spec, scenario))) for label, spec in specs.items()}
+            model_based = {d: cells[d] for d in MODEL_BASED if cells[d] is not None}
+            best = min(model_based, key=lambda d: model_based[d]["add_s"]) if model_based else None
+            for label, c in cells.items():
+                if c is None:
+                    continue
+                c["to_oracle"] = c["add_s"] / oracle["add_s"] if oracle["add_s"] else None
+                interval = intervals.get((family, scenario, specs[label]))
+                if interval is not None:
+                    c["to_oracle_interval"] = [interval["ratio_low"], interval["ratio_high"]]
+                if best is not None and label in LEARNED_POPULATION:
+                    b = model_based[best]
+                    c["minus_best_s"] = c["add_s"] - b["add_s"]
+                    c["minus_best_se_s"] = math.hypot(c["add_se_s"] or 0.0, b["add_se_s"] or 0.0)
+            table[scenario] = {"oracle_s": oracle["add_s"], "oracle_pfa": oracle["pfa"], "best_model_based": best,
+                               "detectors": cells}
+        deployment = {}
+        for label, spec in specs.items():
+            r = rows.get((family, spec, "no-attack"))
+            if r is not None and r["status"] == "ok":
+                deployment[label] = {k: r[k] for k in ("pfa", "pfa_low", "pfa_high", "pfa_worst_bin",
+                                                       "pfa_worst_bin_low", "pfa_worst_bin_high", "worst_bin",
+                                                       "deployment_flag", "pfa_shifted", "pfa_shifted_low",
+                                                       "pfa_shifted_high")}
+        out[family] = {"scenarios": table, "deployment": deployment}
+    return out
+
+
+def _add_text(c: dict | None) -> str:
+    if c is None:
+        return "failed"
+    bound = ">= " if c["add_is_lower_bound"] else ""
+    return f"{bound}{c['add_s']:.2f} ± {c['add_se_s']:.2f} ({c['detection_rate']:.3f})"
+
+
+def _percent(value, low=None, high=None) -> str:
+    if value is None:
+        return "–"
+    return f"{100 * value:.1f} %" + ("" if low is None else f" [{100 * low:.1f}, {100 * high:.1f}]")
+
+
+def markdown_population(table: dict, stress: list[dict], stress_note: str, command: str, budget: float) -> str:
+    labels = [*LEARNED_POPULATION, *MODEL_BASED]
+    lines = [f"Command: `{command}`", "",
+             "Learned detectors: " + ", ".join(f"{k} = `{v}`" for k, v in LEARNED_POPULATION.items()) +
+             " (each refitted on the population's train seeds). Calibrated ADD (Def. 2) in s ± standard error "
+             "(detection rate); `>=`: runs without an alarm count at the horizon. Oracle: the calibrated CUSUM "
+             "of the exact log-likelihood ratio that knows each run's loop and the attack's delay path.", ""]
+    for family, entry in table.items():
+        lines += [f"### {family}", "", "| scenario | oracle | " + " | ".join(labels) + " | best model-based |",
+                  "| --- | ---: | " + " | ".join("---:" for _ in labels) + " | --- |"]
+        for scenario, e in entry["scenarios"].items():
+            lines.append(f"| {scenario} | {e['oracle_s']:.2f} | " + " | ".join(
+                _add_text(e["detectors"][label]) for label in labels) + f" | {e['best_model_based']} |")
+        lines += ["", "Learned ADD / oracle (the board's 95 % interval where the detector is the scenario's best) "
+                  "and learned minus the best model-based detector (± SE):", "",
+                  "| scenario | " + " | ".join(f"{k} / oracle | {k} − best" for k in LEARNED_POPULATION) + " |",
+                  "| --- | " + " | ".join("---: | ---:" for _ in LEARNED_POPULATION) + " |"]
+        for scenario, e in entry["scenarios"].items():
+            cells = []
+            for label in LEARNED_POPULATION:
+                c = e["detectors"][label]
+                if c is None or c.get("to_oracle") is None:
+                    cells += ["–", "–"]
+                    continue
+                ratio = f"{'>= ' if c['add_is_lower_bound'] else ''}{c['to_oracle']:.2f}"
+                if "to_oracle_interval" in c:
+                    ratio += " [{:.2f}, {:.2f}]".format(*c["to_oracle_interval"])
+                cells += [ratio, "–" if "minus_best_s" not in c else
+                          f"{c['minus_best_s']:+.2f} ± {c['minus_best_se_s']:.2f}"]
+            lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
+        lines += ["", f"Deployment false alarms ({family}, no-attack scenario, budget {budget:.0%}): held-out PFA, "
+                  "the worst bin of a drawn parameter (FLAGGED: its lower bound above the budget)"
+                  + (", the PFA on `shifted` at this threshold" if family == "population" else "") + ":", "",
+                  "| detector | PFA | worst bin | PFA in it |" + (" shifted PFA |" if family == "population" else ""),
+                  "| --- | ---: | --- | ---: |" + (" ---: |" if family == "population" else "")]
+        for label, d in entry["deployment"].items():
+            flag = " FLAGGED" if d["deployment_flag"] else ""
+            line = (f"| {label} | {_percent(d['pfa'], d['pfa_low'], d['pfa_high'])} | {d['worst_bin'] or '–'} | "
+                    f"{_percent(d['pfa_worst_bin'], d['pfa_worst_bin_low'], d['pfa_worst_bin_high'])}{flag} |")
+            if family == "population":
+                line += f" {_percent(d['pfa_shifted'], d['pfa_shifted_low'], d['pfa_shifted_high'])} |"
+            lines.append(line)
+        lines.append("")
+    us = {label: [e["detectors"][label]["us_per_step"] for e in table["population"]["scenarios"].values()
+                  if e["detectors"][label] and e["detectors"][label]["us_per_step"] is not None] for label in labels}
+    lines += ["Inference, µs per run-step (mean over the population's scenarios, the board's timing): " +
+              ", ".join(f"{k} {sum(v) / len(v):.2f}" for k, v in us.items() if v) + ".", "",
+              f"Adaptive attacks: {stress_note}", ""]
+    if stress:
+        lines += ["| detector | objective | best scripted | strongest adaptive | attacker |",
+                  "| --- | --- | ---: | ---: | --- |"]
+        for s in sorted(stress, key=lambda s: (s["objective"], s["stealth"])):
+            lines.append(f"| {s['detector']} | {s['objective']} | {_num(s['best_scripted_stealth'])} | "
+                         f"{_num(s['stealth'])} ± {_num(s['stealth_se'])} | {s['strongest']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_population(table: dict, path: Path, command: str) -> Path | None:
+    """Calibrated ADD per scenario on both families: the oracle, the learned detectors and the two best
+    model-based detectors."""
+    plt = pyplot()
+    if plt is None:
+        return None
+    labels = ["oracle", *LEARNED_POPULATION, "shiryaev", "glr"]
+    fig, axes = plt.subplots(1, len(table), figsize=(13, 4.6), sharey=True)
+    for ax, (family, entry) in zip(axes, table.items(), strict=True):
+        scenarios = list(entry["scenarios"])
+        width = 0.8 / len(labels)
+        for i, label in enumerate(labels):
+            values = [entry["scenarios"][s]["oracle_s"] if label == "oracle" else
+                      (entry["scenarios"][s]["detectors"][label] or {}).get("add_s", float("nan")) for s in scenarios]
+            ax.bar([k + i * width for k in range(len(scenarios))], values, width, label=label,
+                   color="black" if label == "oracle" else None)
+        ax.set_xticks([k + 0.4 for k in range(len(scenarios))], scenarios, rotation=30, ha="right", fontsize=8)
+        ax.set_yscale("log")
+        ax.set_title(f"{family} (learned detectors fitted on population train seeds)", fontsize=9)
+    axes[0].set_ylabel("ADD (Def. 2) [s], calibrated")
+    axes[0].legend(fontsize=7)
+    fig.text(0.01, 0.01, command, fontsize=7, color="grey")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    return save_figure(plt, fig, path)
+
+
+def adaptive_population(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
+    """The population stress test's summary rows (largest attack delay) of the detectors of this report."""
+    usable, notes = usable_stress_results(stress_paths, {"population": 0.01})
+    if usable is None:
+        return [], "; ".join(notes) or "no population stress-test results (run python -m experiments.stress_test)"
+    path, data = usable
+    top = max(s["max_attack_delay"] for s in data["summary"])
+    wanted = {*LEARNED_POPULATION.values(), *MODEL_BASED}
+    rows = [s for s in data["summary"] if s["detector"] in wanted and s["max_attack_delay"] == top]
+    return rows, f"from {path} ({data['meta'].get('command')}), attack delays up to {top} steps"
+
+
+def population_main(args, command: str) -> None:
+    if args.board is None:
+        data = population_board(args.runs, args.out / "board_population", not args.no_progress)
+    else:
+        data = json.loads(args.board.read_text())
+        have = {(r["family"], r["detector"]) for r in data["rows"]}
+        missing = [f"{d} ({f})" for f in POPULATION_FAMILIES for d in (*LEARNED_POPULATION.values(), *MODEL_BASED)
+                   if (f, d) not in have]
+        if missing:
+            raise SystemExit(f"error: the board {args.board} has no rows for {', '.join(missing)}")
+    table = compare_population(data)
+    stress, note = adaptive_population()
+    budget = data["meta"]["fa_budget"]
+    result = {"command": command, "board_command": data["meta"]["command"], "runs": args.runs, "fa_budget": budget,
+              "learned": LEARNED_POPULATION, "families": table, "adaptive": stress, "adaptive_note": note}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "learned_detectors_population.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+    text = markdown_population(table, stress, note, command, budget)
+    (args.out / "learned_detectors_population.md").write_text(text)
+    figure = plot_population(table, args.out / "learned_detectors_population.png", command)
+    print(text)
+    print(f"wrote {args.out / 'learned_detectors_population.md'}, .json" + (f", {figure}" if figure else ""))
+
+
 def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     parser = command_parser(__doc__, prog=prog or "python -m experiments.learned_detectors")
     parser.add_argument("--runs", type=positive_int, default=1000, help="runs per scenario (the board's default)")
     parser.add_argument("--out", type=Path, default=Path("results/learned_detectors"), help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    parser.add_argument("--family", choices=("population", "realistic"), default="population",
+                        help="population: suite v4 (refits on the population, both population families); "
+                             "realistic: the suite-v3 study on the nominal loop")
+    parser.add_argument("--board", type=Path, default=None,
+                        help="population: read this leaderboard JSON instead of running the board (e.g. "
+                             "docs/data/leaderboard.json, the default board, which holds every row needed)")
     args = parser.parse_args(argv)
     command = provenance("experiments.learned_detectors", argv)
+    if args.family == "population":
+        population_main(args, command)
+        return
     for path in (SHIPPED_MODEL, HOLDOUT_MODEL, SHIPPED_POLICY):
         if not path.is_file():
             parser.error(f"model {path} is missing (see the README: retraining the learned detectors)")

@@ -80,6 +80,8 @@ def test_scripted_attacker_plays_its_schedule():
 def test_bad_training_arguments(capsys):
     with pytest.raises(ValueError, match="algo"):
         load_hyperparams("sac")
+    with pytest.raises(ValueError, match="no entry 'CartPole-v1'"):
+        load_hyperparams("ppo", entry="CartPole-v1")
     from agents.train import main as train_main
 
     with pytest.raises(SystemExit) as exit_info:  # a usage error, not a traceback
@@ -121,3 +123,21 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
         model, _ = load_model(path)
         params.append(torch.cat([p.detach().flatten() for p in model.policy.parameters()]))
     assert torch.equal(params[0], params[1])
+
+
+def test_every_ppo_user_builds_its_model_from_a_hyperparameters_file():
+    """agents.train, the stress test's attackers and the RL detector share one model builder and one set of
+    YAML files: each entry loads and builds its algorithm (the RecurrentPPO entry included)."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.train import make_model
+    from delay_env.envs.sb3 import SB3VecEnv
+
+    venv = VecMonitor(SB3VecEnv(make_vector_env(easy_config(64), n_envs=2)))
+    for algo, entry in (("ppo", "DelayAttack-v0"), ("ppo", "stress-test"), ("recurrent-ppo", "stress-test"),
+                        ("ppo", "DelayDetect-v0")):
+        hp = load_hyperparams(algo, entry=entry)
+        model = make_model(algo, venv, hp, seed=0)
+        assert model.n_steps == hp["n_steps"] and model.learning_rate == hp["learning_rate"], (algo, entry)
+    assert type(make_model("recurrent-ppo", venv, load_hyperparams("recurrent-ppo", entry="stress-test"),
+                           seed=0)).__name__ == "RecurrentPPO"

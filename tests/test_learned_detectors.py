@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -434,3 +435,33 @@ def test_selection_command_keeps_the_scored_models_when_interrupted(tmp_path, mo
     with pytest.raises(KeyboardInterrupt):
         select.main([str(SHIPPED_MODEL), str(SHIPPED_MODEL), "--json", str(out)])
     assert [r["model"] for r in json.loads(out.read_text())["results"]] == [str(SHIPPED_MODEL)]
+
+
+def test_the_population_report_reads_the_published_board():
+    """``--family population --board docs/data/leaderboard.json``: every ratio is the row's ADD over the
+    oracle's, the best model-based detector is the fastest of them, and a flagged deployment is shown."""
+    from experiments.learned_detectors import (
+        LEARNED_POPULATION,
+        MODEL_BASED,
+        compare_population,
+        markdown_population,
+    )
+
+    board = json.loads((Path(__file__).parents[1] / "docs" / "data" / "leaderboard.json").read_text())
+    rows = {(r["family"], r["detector"], r["scenario"]): r for r in board["rows"]
+            if r["variant"] in ("calibrated", "reference") and r.get("plant") in (None, "car")}
+    table = compare_population(board)
+    assert set(table) == {"population", "shifted"}
+    for family, entry in table.items():
+        assert "table1" in entry["scenarios"] and "no-attack" not in entry["scenarios"]
+        for scenario, e in entry["scenarios"].items():
+            oracle = rows[(family, "oracle", scenario)]["add_s"]
+            adds = {d: rows[(family, d, scenario)]["add_s"] for d in MODEL_BASED}
+            assert e["best_model_based"] == min(adds, key=adds.get)
+            for label, spec in LEARNED_POPULATION.items():
+                c = e["detectors"][label]
+                assert c["to_oracle"] == pytest.approx(rows[(family, spec, scenario)]["add_s"] / oracle)
+                assert c["minus_best_s"] == pytest.approx(c["add_s"] - adds[e["best_model_based"]])
+    flagged = [label for entry in table.values() for label, d in entry["deployment"].items() if d["deployment_flag"]]
+    text = markdown_population(table, [], "none", "cmd", board["meta"]["fa_budget"])
+    assert text.count("FLAGGED |") == len(flagged)

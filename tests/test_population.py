@@ -68,6 +68,8 @@ def test_population_numpy_path_equals_compiled_kernel_bit_for_bit(plant_name):
     compiled = run(plant_name, 8, 900, population=POPULATION)
     reference = run(plant_name, 8, 900, population=POPULATION, backend="numpy")
     assert_same(compiled, reference)
+    if plant_name == "car":  # the vector plants' kernel on the scalar plant: the same numbers too
+        assert_same(compiled, run(plant_name, 8, 900, population=POPULATION, backend="nd"))
 
 
 def test_population_runs_do_not_depend_on_batching_or_chunking():

@@ -306,3 +306,31 @@ def test_a_population_stress_setting_is_keyed_by_its_population_s_version():
     assert drawn["families"] == {**nominal["families"], "population": FAMILY_VERSIONS["population"]}
     assert {k: v for k, v in drawn.items() if k != "families"} == {k: v for k, v in nominal.items() if k != "families"}
     assert stress_identity("cusum", "paper") == nominal  # the loop families' keys are unchanged
+
+
+def test_publish_attaches_a_finished_stress_test_without_rerunning_the_board(tmp_path):
+    from experiments.board.publish import reattach_stress
+
+    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
+    meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "versions": {"d": stress_identity("d")},
+            "command": "c"}
+    stress = tmp_path / "stress.json"
+    stress.write_text(json.dumps({"meta": meta, "summary": summary}))
+    cell = {name: None for name in ROW_FIELDS} | {"detector_kwargs": "{}", "family": "realistic", "plant": "car",
+                                                   "variant": "calibrated", "status": "ok", "scenario": "table1",
+                                                   "add_s": 1.0, "add_se_s": 0.1, "runs": 10}
+    rows = [cell | {"detector": "d"}, cell | {"detector": "e", "adaptive_stealth_s2": 5.0,
+                                               "adaptive_stealth_se_s2": 1.0, "adaptive_attacker": "old"}]
+    board_meta = {"fa_budget": 0.01, "families": ["realistic"], "runs": 10, "calibration_runs": 10,
+                  "command": "board", "curves": {}, "suite_version": 4, "seconds": 1.0,
+                  "descriptions": {}, "failed": [], "succeeded": 2}
+    board = tmp_path / "board"
+    board.mkdir()
+    (board / "leaderboard.json").write_text(json.dumps({"meta": board_meta, "rows": rows}))
+    notes = reattach_stress(board, [stress])
+    published = json.loads((board / "leaderboard.json").read_text())
+    d, e = published["rows"]
+    assert (d["adaptive_stealth_s2"], d["adaptive_attacker"]) == (120, "greedy")
+    assert e["adaptive_stealth_s2"] is None  # the stress test no longer covers it: cleared, not kept stale
+    assert published["meta"]["stress_test"] == notes and any(str(stress) in n for n in notes)
+    assert "120.0 +- 3.0 (greedy)" in (board / "leaderboard.md").read_text()

@@ -21,15 +21,10 @@ import numpy as np
 from experiments.stress.setting import Setting
 
 LEARNED = ("ppo", "recurrent-ppo", "ppo-whitebox")
-#: Hyperparameters (SB3 arguments): rl-zoo-like defaults for a 21-action, 5-number observation task.
-HYPERPARAMS = {
-    "ppo": {"policy": "MlpPolicy", "n_steps": 64, "batch_size": 256, "n_epochs": 4, "learning_rate": 3e-4,
-            "gamma": 0.99, "gae_lambda": 0.95, "ent_coef": 0.01, "policy_kwargs": {"net_arch": [64, 64]}},
-    "recurrent-ppo": {"policy": "MlpLstmPolicy", "n_steps": 32, "batch_size": 256, "n_epochs": 4,
-                      "learning_rate": 3e-4, "gamma": 0.99, "gae_lambda": 0.95, "ent_coef": 0.01,
-                      "policy_kwargs": {"lstm_hidden_size": 32, "net_arch": [64]}},
-}
-HYPERPARAMS["ppo-whitebox"] = HYPERPARAMS["ppo"]
+#: The SB3 algorithm of each learned attacker; its hyperparameters are the ``stress-test`` entry of
+#: ``agents/hyperparams/<algorithm>.yml`` (rl-zoo-like defaults for a 21-action, 5-number observation task).
+ALGORITHM = {"ppo": "ppo", "recurrent-ppo": "recurrent-ppo", "ppo-whitebox": "ppo"}
+HYPERPARAMS_ENTRY = "stress-test"
 #: Sub-environments of the training vector env (32: twice to 2.5 times faster than 8 per step of training
 #: on this machine, at the same rollout size and the same learned stealth).
 TRAIN_ENVS = 32
@@ -182,14 +177,16 @@ def train_attacker(kind: str, setting: Setting, detector: str, threshold: float,
     ``timesteps`` counts the agent's decisions (an agent that holds each for ``ACTION_REPEAT`` steps sees
     that many times more environment steps; snapshot and curve steps count environment steps). Returns the
     policy snapshots ``[(steps, policy)]`` after ``timesteps * k / snapshots`` decisions for ``k = 1 ...
-    snapshots`` (each with SB3's ``predict``; the last is the trained attacker), the training
+    snapshots`` (each with SB3's ``predict``; the last is the trained attacker; a snapshot is taken when the
+    count is reached while a rollout is collected, so before that rollout's update), the training
     curve (mean episode return of the last 20 training episodes per rollout) and the training seconds.
     """
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
+    from agents.config import load_hyperparams
+    from agents.train import make_model
     from delay_env.envs.sb3 import SB3VecEnv
 
     if kind not in LEARNED:
@@ -208,15 +205,9 @@ def train_attacker(kind: str, setting: Setting, detector: str, threshold: float,
     if white_box:
         venv = _margin_vec_env(venv, threshold, alarm_on_low)
     # rewards normalised for the value function only: the policy sees the raw observation
-    venv = VecNormalize(VecMonitor(venv), norm_obs=False, norm_reward=True, gamma=HYPERPARAMS[kind]["gamma"])
-    params = dict(HYPERPARAMS[kind])
-    policy = params.pop("policy")
-    if kind == "recurrent-ppo":
-        from sb3_contrib import RecurrentPPO
-
-        model = RecurrentPPO(policy, venv, seed=seed, device="cpu", verbose=0, **params)
-    else:
-        model = PPO(policy, venv, seed=seed, device="cpu", verbose=0, **params)
+    hyperparams = load_hyperparams(ALGORITHM[kind], entry=HYPERPARAMS_ENTRY)
+    venv = VecNormalize(VecMonitor(venv), norm_obs=False, norm_reward=True, gamma=hyperparams["gamma"])
+    model = make_model(ALGORITHM[kind], venv, hyperparams, seed=seed)
     decisions = timesteps
     marks = [decisions * k // snapshots for k in range(1, snapshots + 1)]
     taken: list[tuple[int, object]] = []
