@@ -51,6 +51,18 @@ class FlakyDetector(Detector):
         return np.abs(y - 60), np.abs(y - 60) >= self.threshold
 
 
+class WritesIntoItsInput(FlakyDetector):
+    """Overwrites the measurements and inputs it was given (a plug-in bug the board must contain)."""
+
+    def update(self, u_prev, y_t):
+        return np.zeros(self.n), np.zeros(self.n, dtype=bool)
+
+    def run(self, u, y, x0=None):
+        result = super().run(u, y, x0=x0)
+        u[...], y[...] = 0.0, 0.0
+        return result
+
+
 def rows_by_key(rows):
     """Rows without the timing column, as JSON text (so that NaN equals NaN)."""
     return {(r["detector"], r["detector_kwargs"], r["variant"], r["scenario"]):
@@ -185,6 +197,40 @@ def test_calibration_helpers_against_hand_values():
     assert not infeasible.feasible and infeasible.allowed == 0 and infeasible.level > 9.0
 
 
+def test_the_detectors_of_a_chunk_share_one_simulation_that_none_of_them_can_change(monkeypatch):
+    simulated = []
+    simulate = Scenario.simulate
+
+    def counted(self, first_run, n_runs):
+        simulated.append((self.name, first_run, n_runs))
+        return simulate(self, first_run, n_runs)
+
+    alone, _ = board(in_process(), detectors=[("cusum", "{}")])
+    monkeypatch.setattr(Scenario, "simulate", counted)
+    writer = "tests.test_leaderboard:WritesIntoItsInput"
+    shared, _ = board(in_process(), detectors=[(writer, "{}"), ("cusum", "{}"), ("imm", "{}")])
+    assert len(simulated) == len(set(simulated)) == len(TINY) * 3  # 40 runs in chunks of 15: once each
+    def cusum(rows):
+        return {k: v for k, v in rows_by_key(rows).items() if k[0] == "cusum"}
+
+    assert cusum(shared) == cusum(alone) and len(cusum(alone)) == 6  # the writer ran first on each chunk
+
+
+def test_a_free_worker_takes_its_last_chunk_s_tasks_then_a_chunk_no_other_worker_holds():
+    from types import SimpleNamespace
+
+    from experiments.board.pool import _Queue
+
+    tasks = [SimpleNamespace(affinity=key, n=n) for n, key in enumerate("abacbd")] + [SimpleNamespace(n=6)]
+    queue = _Queue(tasks)
+    first, second = queue.take(None, set()), queue.take(None, {"a"})
+    assert (first.n, second.n) == (0, 1)  # the second worker starts on another chunk
+    assert queue.take("a", {"b"}).n == 2  # the first one stays on its chunk
+    assert queue.take("a", {"b"}).n == 3  # chunk a is done: the first chunk nobody holds (c)
+    assert queue.take("b", {"c"}).n == 4
+    assert [queue.take(None, set()).n for _ in range(2)] == [5, 6] and queue.take(None, set()) is None
+
+
 @pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results():
     distributed = pytest.importorskip("distributed")
@@ -205,6 +251,7 @@ def test_process_pool_and_dask_local_cluster_give_identical_results():
     assert "KilledWorker" in errors["Exits"] or "no Dask worker ran it" in errors["Exits"]
 
 
+@pytest.mark.slow
 def test_command_writes_the_board(tmp_path, capsys):
     leaderboard_main(["--runs", "20", "--calibration-runs", "20", "--chunk-runs", "20", "--detector", "cusum",
                       "--detector", "imm",

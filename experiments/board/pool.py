@@ -5,6 +5,10 @@ imported the board, so a replacement starts in milliseconds). Each runs one task
 waits on their pipes and process sentinels together. A worker that dies (``os._exit``, a segfault, the
 OOM killer) or exceeds ``timeout`` seconds is killed and replaced, and its task yields a failure text
 instead of a result; the other tasks go on. Workers ignore Ctrl-C: the parent stops them at once.
+
+A task may declare an ``affinity`` (any hashable, e.g. the chunk of runs it simulates): a free worker takes
+the next task of its last task's affinity, else the first task whose affinity no other worker holds, so that
+what a worker keeps from one task (a simulated chunk) serves the next ones of the same affinity.
 """
 
 from __future__ import annotations
@@ -47,6 +51,34 @@ def _worker_loop(conn: Connection) -> None:
             conn.send((False, f"{line} (raised outside the detector's error handling)"))
 
 
+def affinity_of(task) -> Any:
+    """A task's ``affinity`` attribute (None when it has none)."""
+    return getattr(task, "affinity", None)
+
+
+class _Queue:
+    """Tasks in their given order within each affinity, affinities in order of first appearance."""
+
+    def __init__(self, tasks: Iterable[Any]) -> None:
+        self.groups: dict[Any, list] = {}
+        for task in tasks:
+            self.groups.setdefault(affinity_of(task), []).append(task)
+        for group in self.groups.values():
+            group.reverse()  # popped from the end
+
+    def take(self, last: Any, held: set) -> Any:
+        """The next task for a worker whose last task had affinity ``last``, others holding ``held``."""
+        if not self.groups:
+            return None
+        key = last if last is not None and last in self.groups else next((k for k in self.groups if k not in held),
+                                                    next(iter(self.groups)))
+        group = self.groups[key]
+        task = group.pop()
+        if not group:
+            del self.groups[key]
+        return task
+
+
 class _Worker:
     def __init__(self, context) -> None:
         self.conn, child = context.Pipe()
@@ -54,10 +86,11 @@ class _Worker:
         self.process.start()
         child.close()
         self.task: Any = None
+        self.last: Any = None  # the affinity of its last task
         self.started = 0.0
 
     def give(self, fn, task) -> None:
-        self.task = task
+        self.task, self.last = task, affinity_of(task)
         self.started = time.monotonic()
         self.conn.send((fn, task))
 
@@ -97,23 +130,25 @@ class IsolatedPool:
     def map_unordered(self, fn: Callable[[Any], Any], tasks: Iterable[Any],
                       skip: Callable[[Any], str | None] | None = None) -> Iterator[tuple[Any, Any]]:
         """Yield ``(task, fn(task))`` as tasks finish, or ``(task, TaskFailure(why))``; a task for which
-        ``skip(task)`` gives a cause when its turn comes is not run but yields that cause."""
-        todo = list(tasks)[::-1]
+        ``skip(task)`` gives a cause when its turn comes is not run but yields that cause. Tasks run in the
+        given order, except that a free worker first takes the tasks of its last task's affinity."""
+        todo = _Queue(tasks)
+        n_tasks = sum(len(group) for group in todo.groups.values())
         pool: list[_Worker] = []
         skipped: list[tuple[Any, TaskFailure]] = []
 
-        def next_task():
-            while todo:
-                task = todo.pop()
+        def next_task(worker: _Worker):
+            held = {w.last for w in pool if w is not worker and w.task is not None}
+            while (task := todo.take(worker.last, held)) is not None:
                 if skip is None or (cause := skip(task)) is None:
                     return task
                 skipped.append((task, TaskFailure(cause)))
             return None
 
         try:
-            pool = [_Worker(self.context) for _ in range(min(self.workers, len(todo)))]
+            pool = [_Worker(self.context) for _ in range(min(self.workers, n_tasks))]
             for worker in pool:
-                task = next_task()
+                task = next_task(worker)
                 if task is not None:
                     worker.give(fn, task)
             while any(w.task is not None for w in pool) or skipped:
@@ -132,7 +167,7 @@ class IsolatedPool:
                         worker.stop(graceful=False)
                         worker = pool[k] = _Worker(self.context)
                     yield task, outcome
-                    task = next_task()
+                    task = next_task(worker)
                     if task is not None:
                         worker.give(fn, task)
         finally:  # also on Ctrl-C or when the consumer stops early: busy workers are killed at once

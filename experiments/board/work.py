@@ -100,6 +100,11 @@ class Task:
                 "thresholds": [float(t) for t in self.thresholds]}
 
     @property
+    def affinity(self) -> tuple:
+        """The chunk of runs it simulates: the detectors of one chunk share one simulation on a worker."""
+        return self.scenario, self.first_run, self.n_runs
+
+    @property
     def label(self) -> str:
         return f"{self.detector} on {self.scenario.name}, runs {self.first_run}..{self.first_run + self.n_runs - 1}"
 
@@ -132,9 +137,25 @@ def failure(err: BaseException | str) -> dict:
     return {"status": "failed", "error": text}
 
 
+#: This process's last simulated chunk, ``{(scenario definition, first run, runs): (u, y, onset, x0)}``.
+_LAST_CHUNK: dict = {}
+
+
+def simulated_chunk(scenario: Scenario, first_run: int, n_runs: int) -> tuple[np.ndarray, ...]:
+    """``scenario.simulate(first_run, n_runs)``, kept for the next task of the same chunk (the simulation is
+    deterministic); every caller gets its own copies, so a detector that writes into its input changes
+    nothing for the next one."""
+    key = (scenario.definition(), first_run, n_runs)
+    if key not in _LAST_CHUNK:
+        _LAST_CHUNK.clear()
+        _LAST_CHUNK[key] = scenario.simulate(first_run, n_runs)
+    return tuple(np.array(a, copy=True) for a in _LAST_CHUNK[key])
+
+
 def run_task(task: Task) -> dict:
-    """Simulate the chunk, run the detector, reduce. Never raises for a detector's fault."""
-    u, y, onset, x0 = task.scenario.simulate(task.first_run, task.n_runs)
+    """Simulate the chunk (or reuse this process's simulation of it), run the detector, reduce. Never raises
+    for a detector's fault."""
+    u, y, onset, x0 = simulated_chunk(task.scenario, task.first_run, task.n_runs)
     try:
         det = load_detector(task.detector, plant=task.scenario.plant(), **json.loads(task.detector_kwargs))
         start = time.perf_counter()
