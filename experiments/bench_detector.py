@@ -2,6 +2,7 @@
 paper's scalar car), and of every built-in detector's batch path.
 
     python -m experiments.bench_detector [--plant car] [--runs 2000] [--steps 5000] [--repeats 5] [--all]
+                                         [--oracle RUNS]
 
 Prints batched run-steps per second for the compiled kernel and for the numpy reference (and their
 ratio), and the streaming single-run ``update`` cost in microseconds per step. Best of ``--repeats``
@@ -9,7 +10,9 @@ timings. Targets: >= 15 M run-steps/s on the car; on the two-state vehicle (``--
 longitudinal_vehicle``) >= 5 M run-steps/s and >= 10x the numpy reference. With ``--all``, also
 microseconds per run-step of every built-in detector of the registry (compiled batch path and numpy
 reference, the cost that the leaderboard's ``us per run-step`` column shows, and streaming ``update`` on
-:data:`STREAM_RUNS` runs at once, the cost an environment or the stress test pays).
+:data:`STREAM_RUNS` runs at once, the cost an environment or the stress test pays). With ``--oracle RUNS``,
+also microseconds per run-step of the calibrated oracle's compiled kernel (the board's reference row, one of
+its largest costs) on RUNS runs of each attacked scenario of the ranking population.
 """
 
 from __future__ import annotations
@@ -58,6 +61,8 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
                         help="streaming updates timed (at most --steps - 1)")
     parser.add_argument("--all", action="store_true",
                         help="also time every built-in detector of the registry (compiled and numpy batch paths)")
+    parser.add_argument("--oracle", type=positive_int, default=None, metavar="RUNS",
+                        help="also time the calibrated oracle on RUNS runs of each attacked population scenario")
     args = parser.parse_args(argv)
     if args.steps < 2:
         parser.error(f"argument --steps: must be >= 2 (the streaming benchmark needs a step after the first), "
@@ -122,7 +127,35 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             t_s = best_time(lambda det=compiled: stream_updates(det, u, y, stream_runs, stream_steps), args.repeats)
             print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}"
                   f"   streaming {1e6 * t_s / (stream_runs * stream_steps):7.3f}")
+    if args.oracle:
+        bench_oracle(args.oracle)
     footer("bench_detector", argv, [])
+
+
+def bench_oracle(runs: int) -> None:
+    """Print the oracle kernel's microseconds per run-step on ``runs`` runs of each attacked scenario of the
+    ranking population (each run with its own loop and its attack's delay path)."""
+    from experiments.board.oracle import _models, oracle_statistic, relative_paths
+    from experiments.board.suite import default_suite
+
+    print(f"calibrated oracle, compiled kernel, {runs} runs per scenario of the population, us per run-step:")
+    total_s = total_steps = 0.0
+    for scenario in default_suite(families=("population",)):
+        if not scenario.attacked or scenario.schedule is None:
+            continue
+        plant, controller, noise_after_channel = scenario.loop()
+        traj = simulate(plant, controller, scenario.schedule, runs, scenario.n_steps, scenario.seed,
+                        scenario.model().x0, noise_after_channel=noise_after_channel, population=scenario.population)
+        path = relative_paths(traj.delay, traj.onset, scenario.n_steps)
+        u, y, x0 = traj.u[..., 0], traj.y[..., 0], traj.x[:, 0, 0]
+        models = _models(scenario, 0, runs)
+        oracle_statistic(models[:1], u[:1, :20], y[:1, :20], x0[:1], path[:1, :20])  # compile / load cache
+        start = time.perf_counter()
+        oracle_statistic(models, u, y, x0, path)
+        seconds = time.perf_counter() - start
+        total_s, total_steps = total_s + seconds, total_steps + y.size
+        print(f"  {scenario.name:<20} {1e6 * seconds / y.size:7.3f}")
+    print(f"  {'all':<20} {1e6 * total_s / total_steps:7.3f}")
 
 
 if __name__ == "__main__":

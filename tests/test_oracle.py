@@ -160,3 +160,16 @@ def test_the_oracle_adds_runs_in_chunks_that_equal_one_batch_until_its_interval_
     assert doubled["tau"] == one_batch["tau"] and doubled["onset"] == one_batch["onset"]
     assert doubled["threshold"] == one_batch["threshold"]
     assert len(oracle(6, 1e9, 3)["tau"]) == 6
+
+
+def test_a_run_s_statistic_does_not_depend_on_the_depth_of_the_runs_beside_it():
+    """The compiled kernel gives each run its own depth (the lags that run reads): a run batched with a run of
+    longer delays gets the same numbers, bit for bit, as alone."""
+    models, u, y, x0, path = population_runs(n_runs=2)
+    path = path.copy()
+    path[1] = np.where(path[1] > 0, 12, 0)  # the second run: a longer delay, a deeper state
+    together = oracle_statistic(models, u, y, x0, path)
+    for r in range(2):
+        alone = oracle_statistic(models[r:r + 1], u[r:r + 1], y[r:r + 1], x0[r:r + 1], path[r:r + 1])
+        np.testing.assert_array_equal(together[r], alone[0])
+    assert not np.array_equal(together[0], together[1])

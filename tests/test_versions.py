@@ -33,7 +33,8 @@ scenarios = [s for family in ("paper", "realistic") for s in family_suite(family
 board = {{f"{{d}} {{s.family}}": digest(Task(d, "{{}}", s, 0, 100, (1.0,), digest(detector_identity(d))).key())
           for d in specs for s in scenarios}}
 stress = {{d: digest(stress_identity(d)) for d in specs}}
-usable, notes = usable_stress_results(STRESS_RESULTS[1:], {{"realistic": 0.01}})
+meta = json.loads(STRESS_RESULTS[1].read_text())["meta"]  # the committed run's family and budget
+usable, notes = usable_stress_results(STRESS_RESULTS[1:], {{meta["family"]: meta["fa_budget"]}})
 fresh = sorted({{s["detector"] for s in usable[1]["summary"]}}) if usable else []
 print(json.dumps({{"where": detectors.__file__, "board": board, "stress": stress, "notes": notes, "fresh": fresh}}))
 """

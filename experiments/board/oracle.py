@@ -207,9 +207,11 @@ def _filter_step(m, P, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, 
 def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_max, closed, depth, candidates,
                    every, statistic):  # pragma: no cover - compiled
     """:func:`oracle_statistic` one run after the other (the same formulas, in plain loops; empty slots
-    are skipped)."""
+    are skipped). Each run's filters keep only the lags that run reads (its own depth, at most ``depth``):
+    no entry of the state or covariance is a sum over other entries, so the lags it never reads change
+    none of its numbers, and a run with short delays costs a fraction of the longest one."""
     n, horizon = y.shape
-    size, bias = depth + 1, depth
+    size = depth + 1
     means = np.empty((1 + candidates, size))
     covs = np.empty((1 + candidates, size, size))
     llr = np.empty(candidates)
@@ -218,10 +220,15 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
     ph2 = np.empty(size)
     fresh = np.empty(size)
     for i in range(n):
+        run_depth = lag[i]
+        for t in range(horizon):
+            run_depth = max(run_depth, path[i, t])
+        run_depth += 1
+        bias, run_size = run_depth, run_depth + 1
         q_bias = sb2[i] * (1.0 - rho[i] ** 2)
-        means[0, :depth] = x0[i]
+        means[0, :run_depth] = x0[i]
         means[0, bias] = 0.0
-        covs[0] = 0.0
+        covs[0, :run_size, :run_size] = 0.0
         covs[0, bias, bias] = sb2[i]
         llr[:] = -np.inf
         for t in range(horizon):
@@ -231,22 +238,22 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
                     if llr[j] < llr[slot]:
                         slot = j
                 if llr[slot] < 0.0:
-                    means[1 + slot] = means[0]
-                    covs[1 + slot] = covs[0]
+                    means[1 + slot, :run_size] = means[0, :run_size]
+                    covs[1 + slot, :run_size, :run_size] = covs[0, :run_size, :run_size]
                     llr[slot], since[slot] = 0.0, 0
             u_t = u[i, t]
             informative = abs(u_t) < u_max[i] and (closed[i] < 0 or t < closed[i])
             r_u = k[i] ** 2 * se2[i] if informative else NO_INFORMATION
             o_t = k[i] * ref[i] - u_t
             nominal = _filter_step(means[0], covs[0], 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i], q[i],
-                                   r[i], k[i], rho[i], q_bias, depth, ph1, ph2, fresh)
+                                   r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2, fresh)
             best = 0.0
             for j in range(candidates):
                 if llr[j] == -np.inf:
                     continue
                 d = path[i, min(since[j], horizon - 1)]
                 alternative = _filter_step(means[1 + j], covs[1 + j], d, lag[i], u_t, y[i, t], o_t, r_u, a[i],
-                                           b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, depth, ph1, ph2, fresh)
+                                           b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2, fresh)
                 llr[j] += alternative - nominal
                 since[j] += 1
                 best = max(best, llr[j])
