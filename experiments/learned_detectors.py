@@ -503,8 +503,9 @@ def markdown_population(table: dict, stress: list[dict], stress_note: str, comma
     lines = [f"Command: `{command}`", "",
              "Learned detectors: " + ", ".join(f"{k} = `{v}`" for k, v in LEARNED_POPULATION.items()) +
              " (each refitted on the population's train seeds). Calibrated ADD (Def. 2) in s ± standard error "
-             "(detection rate); `>=`: runs without an alarm count at the horizon. Oracle: the calibrated CUSUM "
-             "of the exact log-likelihood ratio that knows each run's loop and the attack's delay path.", ""]
+             "(detection rate); `>=`: runs without an alarm count at the horizon. Oracle: the calibrated GLR over "
+             "candidate onsets of the exact log-likelihood ratio, knowing each run's loop and the attack's delay "
+             "path.", ""]
     for family, entry in table.items():
         lines += [f"### {family}", "", "| scenario | oracle | " + " | ".join(labels) + " | best model-based |",
                   "| --- | ---: | " + " | ".join("---:" for _ in labels) + " | --- |"]
@@ -581,9 +582,10 @@ def plot_population(table: dict, path: Path, command: str) -> Path | None:
     return save_figure(plt, fig, path)
 
 
-def adaptive_population(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
-    """The population stress test's summary rows (largest attack delay) of the detectors of this report."""
-    usable, notes = usable_stress_results(stress_paths, {"population": 0.01})
+def adaptive_population(budget: float, stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
+    """The population stress test's summary rows (largest attack delay) of the detectors of this report, at
+    false-alarm ``budget``."""
+    usable, notes = usable_stress_results(stress_paths, {"population": budget})
     if usable is None:
         return [], "; ".join(notes) or "no population stress-test results (run python -m experiments.stress_test)"
     path, data = usable
@@ -593,7 +595,7 @@ def adaptive_population(stress_paths=STRESS_RESULTS) -> tuple[list[dict], str]:
     return rows, f"from {path} ({data['meta'].get('command')}), attack delays up to {top} steps"
 
 
-def population_main(args, command: str) -> None:
+def population_main(parser, args, command: str) -> None:
     if args.board is None:
         data = population_board(args.runs, args.out / "board_population", not args.no_progress)
     else:
@@ -602,10 +604,10 @@ def population_main(args, command: str) -> None:
         missing = [f"{d} ({f})" for f in POPULATION_FAMILIES for d in (*LEARNED_POPULATION.values(), *MODEL_BASED)
                    if (f, d) not in have]
         if missing:
-            raise SystemExit(f"error: the board {args.board} has no rows for {', '.join(missing)}")
+            parser.error(f"--board: {args.board} has no rows for {', '.join(missing)}")
     table = compare_population(data)
-    stress, note = adaptive_population()
     budget = data["meta"]["fa_budget"]
+    stress, note = adaptive_population(budget)
     result = {"command": command, "board_command": data["meta"]["command"], "runs": args.runs, "fa_budget": budget,
               "learned": LEARNED_POPULATION, "families": table, "adaptive": stress, "adaptive_note": note}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -631,7 +633,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
     args = parser.parse_args(argv)
     command = provenance("experiments.learned_detectors", argv)
     if args.family == "population":
-        population_main(args, command)
+        population_main(parser, args, command)
         return
     for path in (SHIPPED_MODEL, HOLDOUT_MODEL, SHIPPED_POLICY):
         if not path.is_file():

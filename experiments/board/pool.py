@@ -56,26 +56,30 @@ def affinity_of(task) -> Any:
     return getattr(task, "affinity", None)
 
 
+def group_by_affinity(tasks: Iterable[Any]) -> dict[Any, list]:
+    """The tasks of each affinity in their given order, affinities in order of first appearance."""
+    groups: dict[Any, list] = {}
+    for task in tasks:
+        groups.setdefault(affinity_of(task), []).append(task)
+    return groups
+
+
 class _Queue:
-    """Tasks in their given order within each affinity, affinities in order of first appearance."""
+    """The tasks to run, taken by affinity (:meth:`take`)."""
 
     def __init__(self, tasks: Iterable[Any]) -> None:
-        self.groups: dict[Any, list] = {}
-        for task in tasks:
-            self.groups.setdefault(affinity_of(task), []).append(task)
-        for group in self.groups.values():
-            group.reverse()  # popped from the end
+        self.groups = {key: group[::-1] for key, group in group_by_affinity(tasks).items()}  # popped from the end
 
     def take(self, last: Any, held: set) -> Any:
         """The next task for a worker whose last task had affinity ``last``, others holding ``held``."""
         if not self.groups:
             return None
-        key = last if last is not None and last in self.groups else next((k for k in self.groups if k not in held),
-                                                    next(iter(self.groups)))
-        group = self.groups[key]
+        if last is None or last not in self.groups:
+            last = next((key for key in self.groups if key not in held), next(iter(self.groups)))
+        group = self.groups[last]
         task = group.pop()
         if not group:
-            del self.groups[key]
+            del self.groups[last]
         return task
 
 

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 from delay_env.arguments import progress_disabled
 from experiments.board.cache import ResultCache
-from experiments.board.pool import IsolatedPool, TaskFailure, affinity_of
+from experiments.board.pool import IsolatedPool, TaskFailure, group_by_affinity
 from experiments.board.work import failure
 
 #: Default per-task limit: a default chunk takes well under a second, so this only catches hangs.
@@ -173,16 +173,6 @@ def stop_interrupted(cache: ResultCache | None, what: str) -> NoReturn:
     raise SystemExit(130)
 
 
-def by_affinity(args: list) -> list:
-    """``args`` with the tasks of one affinity (a board chunk: every detector on the same runs) next to one
-    another, in order of first appearance: a process that runs them one after the other simulates the chunk
-    once."""
-    groups: dict = {}
-    for arg in args:
-        groups.setdefault(affinity_of(arg), []).append(arg)
-    return [arg for group in groups.values() for arg in group]
-
-
 def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress: bool, description: str,
             fail_fast: FailFast | None = None) -> dict:
     """Results of ``fn`` on ``args``: from the cache, or computed by ``submit`` (cached as each one
@@ -197,7 +187,8 @@ def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress:
             todo.append(arg)
         else:
             results[arg] = hit
-    todo = by_affinity(todo)
+    # the tasks of one affinity (a board chunk: every detector on the same runs) one after the other
+    todo = [arg for group in group_by_affinity(todo).values() for arg in group]
     with tqdm(total=len(args), initial=len(results), desc=description, unit="task",
               disable=progress_disabled(progress)) as bar:
         for arg, result in submit(fn, todo, fail_fast.skip):
