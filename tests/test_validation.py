@@ -137,6 +137,19 @@ def test_progress_bars_stay_off_a_piped_log(tmp_path):
                            "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "\r" not in done.stderr and "task/s" not in done.stderr, done.stderr[-2000:]
+    # instead of a bar, a plain line per phase (at most one a minute while it runs)
+    assert re.search(r"^scenarios: (\d+)/\1 tasks \(0 from the cache\), \d+ s$", done.stderr, re.M), done.stderr
+
+
+def test_a_piped_log_gets_progress_lines_with_an_estimate_of_the_rest(capsys):
+    from experiments.board.scheduling import LogLines
+
+    log = LogLines("attackers", total=10, cached=4, every_s=0.0)
+    log.update(6)
+    log.update(10)
+    first, last = capsys.readouterr().err.splitlines()
+    assert re.fullmatch(r"attackers: 6/10 tasks \(4 from the cache\), \d+ s, about \d+ s left", first), first
+    assert re.fullmatch(r"attackers: 10/10 tasks \(4 from the cache\), \d+ s", last), last
 
 
 def parser_of(module: str, monkeypatch) -> argparse.ArgumentParser:

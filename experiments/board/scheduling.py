@@ -24,6 +24,9 @@ from experiments.board.work import failure
 #: Default per-task limit: a default chunk takes well under a second, so this only catches hangs.
 DEFAULT_TASK_TIMEOUT_S = 600.0
 
+#: Seconds between the plain progress lines a piped log (CI, ``nohup``) gets instead of a bar.
+LOG_EVERY_S = 60.0
+
 #: ``skip(arg)``: why a task must not run (it fails with that cause), or None.
 Skip = Callable[[Any], "str | None"]
 #: ``submit(fn, args, skip=None)`` yields ``(arg, fn(arg))`` (or ``(arg, TaskFailure)``) as each finishes.
@@ -189,6 +192,7 @@ def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress:
             results[arg] = hit
     # the tasks of one affinity (a board chunk: every detector on the same runs) one after the other
     todo = [arg for group in group_by_affinity(todo).values() for arg in group]
+    log = LogLines(description, len(args), len(results)) if progress and not sys.stderr.isatty() else None
     with tqdm(total=len(args), initial=len(results), desc=description, unit="task",
               disable=progress_disabled(progress)) as bar:
         for arg, result in submit(fn, todo, fail_fast.skip):
@@ -199,4 +203,30 @@ def execute(fn, args: list, cache: ResultCache | None, submit: Submit, progress:
                 cache.put(arg, result)
             results[arg] = result
             bar.update()
+            if log is not None:
+                log.update(len(results))
     return results
+
+
+class LogLines:
+    """Progress for a log without a terminal: a line on stderr at most every :data:`LOG_EVERY_S` seconds and
+    at the end, with the tasks done, those served from the cache, the time spent and an estimate of the rest."""
+
+    def __init__(self, description: str, total: int, cached: int, every_s: float = LOG_EVERY_S) -> None:
+        self.description, self.total, self.cached, self.every_s = description, total, cached, every_s
+        self.start = self.last = time.monotonic()
+
+    def update(self, done: int) -> None:
+        now = time.monotonic()
+        if now - self.last < self.every_s and done < self.total:
+            return
+        self.last = now
+        computed, elapsed = done - self.cached, now - self.start
+        left = "" if done >= self.total or computed <= 0 else \
+            f", about {_minutes(elapsed / computed * (self.total - done))} left"
+        print(f"{self.description}: {done}/{self.total} tasks ({self.cached} from the cache), "
+              f"{_minutes(elapsed)}{left}", file=sys.stderr, flush=True)
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
