@@ -370,3 +370,35 @@ def test_a_delay_under_way_from_the_first_step_is_detected_in_closed_loop():
     assert (episodes.delay[:, 0] == 20).all()  # the attack is under way from the first step
     assert (episodes.alarm < episodes.closes_at).all()
     assert max(episodes.error[i, :episodes.alarm[i]].max() for i in range(len(seeds))) < 100.0
+
+
+#: The population bank on a closed-loop chunk, its statistic as bytes' digest (run in a subprocess, whose
+#: OpenBLAS kernel the environment chooses).
+_BANK_DIGEST = """
+import hashlib
+from experiments.board.suite import default_suite
+from detectors.registry import load_detector
+s = next(s for s in default_suite(families=("population",)) if s.name == "closed-loop")
+u, y, onset, x0 = s.simulate(0, 8)
+stat = load_detector("learned-bank-population", plant=s.plant()).run(u[:, :800], y[:, :800], x0=x0).statistic
+print(hashlib.sha256(stat.tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known: the compiled bank's closed-loop input prediction is a numba `@` "
+                   "(a BLAS dot), whose summation order is the CPU kernel's; plain loops would fix it and change "
+                   "the numbers at rounding level (a version bump, board and stress rows rerun)")
+def test_the_bank_s_numbers_do_not_depend_on_the_blas_kernel():
+    import os
+    import subprocess
+    import sys
+
+    digests = set()
+    for core in ("Haswell", "Prescott"):
+        env = {**os.environ, "OPENBLAS_CORETYPE": core}
+        done = subprocess.run([sys.executable, "-c", _BANK_DIGEST], env=env, capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        digests.add(done.stdout.strip().splitlines()[-1])
+    assert len(digests) == 1, digests
