@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
 def bench_oracle(runs: int) -> None:
     """Print the oracle kernel's microseconds per run-step on ``runs`` runs of each attacked scenario of the
     ranking population (each run with its own loop and its attack's delay path)."""
-    from experiments.board.oracle import _models, oracle_statistic, relative_paths
+    from experiments.board.oracle import oracle_inputs, oracle_statistic
     from experiments.board.suite import default_suite
 
     print(f"calibrated oracle, compiled kernel, {runs} runs per scenario of the population, us per run-step:")
@@ -143,12 +143,7 @@ def bench_oracle(runs: int) -> None:
     for scenario in default_suite(families=("population",)):
         if not scenario.attacked or scenario.schedule is None:
             continue
-        plant, controller, noise_after_channel = scenario.loop()
-        traj = simulate(plant, controller, scenario.schedule, runs, scenario.n_steps, scenario.seed,
-                        scenario.model().x0, noise_after_channel=noise_after_channel, population=scenario.population)
-        path = relative_paths(traj.delay, traj.onset, scenario.n_steps)
-        u, y, x0 = traj.u[..., 0], traj.y[..., 0], traj.x[:, 0, 0]
-        models = _models(scenario, 0, runs)
+        models, u, y, x0, path, _ = oracle_inputs(scenario, 0, runs)
         oracle_statistic(models[:1], u[:1, :20], y[:1, :20], x0[:1], path[:1, :20])  # compile / load cache
         start = time.perf_counter()
         oracle_statistic(models, u, y, x0, path)

@@ -354,18 +354,23 @@ def run_calibration(task: OracleCalibration) -> dict:
             "feasible": bool(level.feasible), "upper": float(level.upper)}
 
 
-def run_runs(task: OracleRuns) -> dict:
-    """First alarms and onsets of one chunk of the oracle's runs (JSON-able, never raises)."""
+def oracle_inputs(scenario, first_run: int, n_runs: int) -> tuple:
+    """``(models, u, y, x0, path, onset)`` of runs ``first_run ... first_run + n_runs - 1`` of an attacked
+    scenario: what :func:`oracle_statistic` reads, each run with its loop and its attack's delay path."""
     from delay_env import run_generators
 
-    s = task.scenario
+    u, y, onset, x0 = scenario.simulate(first_run, n_runs)
+    process = scenario.schedule.process(run_generators(scenario.seed, n_runs, first_run=first_run, stream="attack"),
+                                        scenario.n_steps)
+    path = relative_paths(process.take(scenario.n_steps), np.asarray(onset), scenario.n_steps)
+    return _models(scenario, first_run, n_runs), u, y, x0, path, onset
+
+
+def run_runs(task: OracleRuns) -> dict:
+    """First alarms and onsets of one chunk of the oracle's runs (JSON-able, never raises)."""
     try:
-        u, y, onset, x0 = s.simulate(task.first_run, task.n_runs)
-        process = s.schedule.process(run_generators(s.seed, task.n_runs, first_run=task.first_run,
-                                                    stream="attack"), s.n_steps)
-        path = relative_paths(process.take(s.n_steps), np.asarray(onset), s.n_steps)
-        statistic = oracle_statistic(_models(s, task.first_run, task.n_runs), u, y, x0, path,
-                                     operator_channel=task.operator_channel)
+        models, u, y, x0, path, onset = oracle_inputs(task.scenario, task.first_run, task.n_runs)
+        statistic = oracle_statistic(models, u, y, x0, path, operator_channel=task.operator_channel)
     except Exception as err:  # noqa: BLE001
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
     tau = (np.maximum.accumulate(statistic, axis=1) < task.level).sum(axis=1)
