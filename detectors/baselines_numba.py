@@ -1,9 +1,9 @@
 """Compiled kernels of the baseline and sentinel detectors for scalar plants (n_x = n_y = n_u = 1).
 
 Same algorithms as the numpy references in :mod:`detectors.baselines` and :mod:`detectors.sentinels`
-(tested equal to them). One step of one run is :func:`_step`, which dispatches on the detector ``kind``;
-the parallel batch kernel and the streaming kernels all call it, so batch and streaming give the same
-numbers bit for bit.
+(tested equal to them). One step of one run is :func:`_simple_step` (CHI2, CUSUM, INPUT, REPEAT), :func:`_mht`
+or :func:`_shifted_bank` (SHIRYAEV, GLR), by the detector ``kind``; the parallel batch kernel and the
+streaming kernels of that family all call it, so batch and streaming give the same numbers bit for bit.
 
 Every run has its own clock ``t`` and a state row whose layout depends on the kind (``L = N + 1``):
 
@@ -185,8 +185,9 @@ def _mht(row, t, u, y, par, n):
 
 
 @njit(cache=True, inline="always")
-def _step(kind, row, t, u, y, par, n):
-    """One step of one run: consume ``u = u_{t-1}`` (unused at t = 0) and ``y = y_t``; the statistic."""
+def _simple_step(kind, row, t, u, y, par, n):
+    """CHI2, CUSUM, INPUT or REPEAT: one step of one run; consumes ``u = u_{t-1}`` (unused at t = 0) and
+    ``y = y_t``; the statistic."""
     if kind == CHI2:
         nis = _nominal_nis(row, t, u, y, par)
         if t == 0:
@@ -207,10 +208,6 @@ def _step(kind, row, t, u, y, par, n):
             g = 0.0
         row[1] = g
         return g
-    if kind == MHT:
-        return _mht(row, t, u, y, par, n)
-    if kind == SHIRYAEV or kind == GLR:
-        return _shifted_bank(row, t, u, y, par, n, kind)
     if kind == INPUT:
         stat = 0.0
         if t > 0 and abs(u) < par[P7]:
@@ -226,30 +223,95 @@ def _step(kind, row, t, u, y, par, n):
     return stat
 
 
+# One batch kernel and two streaming kernels per family of kinds: a detector compiles only its own family's
+# code (the shifted bank and MHT cost most of the compile time of one kernel for every kind).
+
 @njit(cache=True, parallel=True)
-def run_batch(kind, state, t_runs, u_prev, y, par, n, out):
-    """Advance every run over ``y.shape[1]`` steps from its own clock ``t_runs[r]`` (advanced in place);
-    ``u_prev[r, k]`` is the input applied before ``y[r, k]``. Inputs must be finite (checked by the caller)."""
-    n_runs, n_steps = y.shape
-    for r in prange(n_runs):
-        row = state[r]
-        t0 = t_runs[r]
-        for k in range(n_steps):
-            out[r, k] = _step(kind, row, t0 + k, u_prev[r, k], y[r, k], par, n)
-        t_runs[r] = t0 + n_steps
+def _batch_simple(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in prange(y.shape[0]):
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _simple_step(kind, row, t0 + k, u_prev[r, k], y[r, k], par, n)
+        t_runs[r] = t0 + y.shape[1]
 
 
 @njit(cache=True)
-def run_stream(kind, state, t_runs, u_prev, y, par, n, out):
-    """One streaming step for every run (inputs checked by the caller)."""
+def _stream_simple(kind, state, t_runs, u_prev, y, par, n, out):
     for r in range(y.shape[0]):
-        out[r] = _step(kind, state[r], t_runs[r], u_prev[r], y[r], par, n)
+        out[r] = _simple_step(kind, state[r], t_runs[r], u_prev[r], y[r], par, n)
         t_runs[r] += 1
 
 
 @njit(cache=True, parallel=True)
-def run_stream_parallel(kind, state, t_runs, u_prev, y, par, n, out):
-    """:func:`run_stream` with the runs spread over threads (for many runs; same numbers)."""
+def _stream_parallel_simple(kind, state, t_runs, u_prev, y, par, n, out):
     for r in prange(y.shape[0]):
-        out[r] = _step(kind, state[r], t_runs[r], u_prev[r], y[r], par, n)
+        out[r] = _simple_step(kind, state[r], t_runs[r], u_prev[r], y[r], par, n)
         t_runs[r] += 1
+
+
+@njit(cache=True, parallel=True)
+def _batch_mht(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in prange(y.shape[0]):
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _mht(row, t0 + k, u_prev[r, k], y[r, k], par, n)
+        t_runs[r] = t0 + y.shape[1]
+
+
+@njit(cache=True)
+def _stream_mht(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in range(y.shape[0]):
+        out[r] = _mht(state[r], t_runs[r], u_prev[r], y[r], par, n)
+        t_runs[r] += 1
+
+
+@njit(cache=True, parallel=True)
+def _stream_parallel_mht(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in prange(y.shape[0]):
+        out[r] = _mht(state[r], t_runs[r], u_prev[r], y[r], par, n)
+        t_runs[r] += 1
+
+
+@njit(cache=True, parallel=True)
+def _batch_bank(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in prange(y.shape[0]):
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _shifted_bank(row, t0 + k, u_prev[r, k], y[r, k], par, n, kind)
+        t_runs[r] = t0 + y.shape[1]
+
+
+@njit(cache=True)
+def _stream_bank(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in range(y.shape[0]):
+        out[r] = _shifted_bank(state[r], t_runs[r], u_prev[r], y[r], par, n, kind)
+        t_runs[r] += 1
+
+
+@njit(cache=True, parallel=True)
+def _stream_parallel_bank(kind, state, t_runs, u_prev, y, par, n, out):
+    for r in prange(y.shape[0]):
+        out[r] = _shifted_bank(state[r], t_runs[r], u_prev[r], y[r], par, n, kind)
+        t_runs[r] += 1
+
+
+_KERNELS = {CHI2: (_batch_simple, _stream_simple, _stream_parallel_simple),
+            MHT: (_batch_mht, _stream_mht, _stream_parallel_mht),
+            SHIRYAEV: (_batch_bank, _stream_bank, _stream_parallel_bank)}
+_KERNELS.update({CUSUM: _KERNELS[CHI2], INPUT: _KERNELS[CHI2], REPEAT: _KERNELS[CHI2], GLR: _KERNELS[SHIRYAEV]})
+
+
+def run_batch(kind, state, t_runs, u_prev, y, par, n, out) -> None:
+    """Advance every run over ``y.shape[1]`` steps from its own clock ``t_runs[r]`` (advanced in place);
+    ``u_prev[r, k]`` is the input applied before ``y[r, k]``. Inputs must be finite (checked by the caller)."""
+    _KERNELS[kind][0](kind, state, t_runs, u_prev, y, par, n, out)
+
+
+def run_stream(kind, state, t_runs, u_prev, y, par, n, out) -> None:
+    """One streaming step for every run (inputs checked by the caller)."""
+    _KERNELS[kind][1](kind, state, t_runs, u_prev, y, par, n, out)
+
+
+def run_stream_parallel(kind, state, t_runs, u_prev, y, par, n, out) -> None:
+    """:func:`run_stream` with the runs spread over threads (for many runs; same numbers)."""
+    _KERNELS[kind][2](kind, state, t_runs, u_prev, y, par, n, out)

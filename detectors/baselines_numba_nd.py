@@ -2,9 +2,9 @@
 (n_x <= 6, n_y <= 4, n_u <= 4); scalar plants have their own kernels (:mod:`detectors.baselines_numba`).
 
 Same algorithms as the numpy references in :mod:`detectors.baselines` (tested equal to them). One step of
-one run is :func:`_step`, which dispatches on the detector ``kind`` (the constants of
-:mod:`detectors.baselines_numba`); the parallel batch kernel and the streaming kernel both call it, so
-batch and streaming give the same numbers bit for bit.
+one run is :func:`_nominal_step` (CHI2, CUSUM), :func:`_mht` or :func:`_shifted_bank` (SHIRYAEV, GLR), by the
+detector ``kind`` (the constants of :mod:`detectors.baselines_numba`); the parallel batch kernel and the
+streaming kernel of that family both call it, so batch and streaming give the same numbers bit for bit.
 
 Per-run state rows (``L = N + 1``; vectors stored one after the other):
 
@@ -189,11 +189,11 @@ def _mht(row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0, e0):
 
 
 @njit(cache=True, inline="always")
-def _step(kind, row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0, e0):
-    """One step of one run: consume ``u = u_{t-1}`` (unused at t = 0) and ``y = y_t``; the statistic."""
+def _nominal_step(kind, row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, pred, e):
+    """CHI2 or CUSUM: one step of one run; consumes ``u = u_{t-1}`` (unused at t = 0) and ``y = y_t``."""
     n_x = B.shape[0]
+    nis = _nominal_nis(row, t, u, y, A, B, C, K, S_inv, C_pinv, pred, e)
     if kind == CHI2:
-        nis = _nominal_nis(row, t, u, y, A, B, C, K, S_inv, C_pinv, pred, e)
         if t == 0:
             for i in range(n):
                 row[n_x + i] = 0.0
@@ -202,42 +202,86 @@ def _step(kind, row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0,
         for i in range(n):
             total += row[n_x + i]
         return total
-    if kind == CUSUM:
-        nis = _nominal_nis(row, t, u, y, A, B, C, K, S_inv, C_pinv, pred, e)
-        if t == 0:
-            row[n_x] = 0.0
-            return 0.0
-        g = row[n_x] + nis - par[P5]
-        if g < 0.0:
-            g = 0.0
-        row[n_x] = g
-        return g
-    if kind == MHT:
-        return _mht(row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0, e0)
-    return _shifted_bank(row, t, u, y, A, B, C, K, S_inv, C_pinv, par, n, kind, pred, e)
+    if t == 0:
+        row[n_x] = 0.0
+        return 0.0
+    g = row[n_x] + nis - par[P5]
+    if g < 0.0:
+        g = 0.0
+    row[n_x] = g
+    return g
+
+
+# One batch and one streaming kernel per family of kinds (nominal, MHT, shifted bank): a detector compiles
+# only its own family's code, a third of what one kernel for every kind took (measured in docs/benchmarks.md).
+
+@njit(cache=True, parallel=True)
+def _batch_nominal(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
+    for r in prange(y.shape[0]):
+        pred, e = np.empty(MAX_X), np.empty(MAX_Y)
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _nominal_step(kind, row, t0 + k, u_prev[r, k], y[r, k], A, B, C, K, S_inv, C_pinv, par, n,
+                                      pred, e)
+        t_runs[r] = t0 + y.shape[1]
 
 
 @njit(cache=True, parallel=True)
-def run_batch(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
-    """Advance every run over ``y.shape[1]`` steps (``u_prev``, ``y``: (n_runs, n_steps, dim)) from its own
-    clock ``t_runs[r]`` (advanced in place); ``u_prev[r, k]`` is the input applied before ``y[r, k]``.
-    Inputs must be finite (checked by the caller)."""
-    n_runs, n_steps = y.shape[0], y.shape[1]
-    for r in prange(n_runs):
+def _batch_mht(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
+    for r in prange(y.shape[0]):
         pred, e, pred0, e0 = np.empty(MAX_X), np.empty(MAX_Y), np.empty(MAX_X), np.empty(MAX_Y)
-        row = state[r]
-        t0 = t_runs[r]
-        for k in range(n_steps):
-            out[r, k] = _step(kind, row, t0 + k, u_prev[r, k], y[r, k], A, B, C, K, S_inv, C_pinv, par, n, pred, e,
-                              pred0, e0)
-        t_runs[r] = t0 + n_steps
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _mht(row, t0 + k, u_prev[r, k], y[r, k], A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0, e0)
+        t_runs[r] = t0 + y.shape[1]
+
+
+@njit(cache=True, parallel=True)
+def _batch_bank(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
+    for r in prange(y.shape[0]):
+        pred, e = np.empty(MAX_X), np.empty(MAX_Y)
+        row, t0 = state[r], t_runs[r]
+        for k in range(y.shape[1]):
+            out[r, k] = _shifted_bank(row, t0 + k, u_prev[r, k], y[r, k], A, B, C, K, S_inv, C_pinv, par, n, kind,
+                                      pred, e)
+        t_runs[r] = t0 + y.shape[1]
 
 
 @njit(cache=True)
-def run_stream(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
-    """One streaming step for every run (``u_prev``, ``y``: (n_runs, dim); inputs checked by the caller)."""
+def _stream_nominal(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
+    pred, e = np.empty(MAX_X), np.empty(MAX_Y)
+    for r in range(y.shape[0]):
+        out[r] = _nominal_step(kind, state[r], t_runs[r], u_prev[r], y[r], A, B, C, K, S_inv, C_pinv, par, n, pred, e)
+        t_runs[r] += 1
+
+
+@njit(cache=True)
+def _stream_mht(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
     pred, e, pred0, e0 = np.empty(MAX_X), np.empty(MAX_Y), np.empty(MAX_X), np.empty(MAX_Y)
     for r in range(y.shape[0]):
-        out[r] = _step(kind, state[r], t_runs[r], u_prev[r], y[r], A, B, C, K, S_inv, C_pinv, par, n, pred, e,
-                       pred0, e0)
+        out[r] = _mht(state[r], t_runs[r], u_prev[r], y[r], A, B, C, K, S_inv, C_pinv, par, n, pred, e, pred0, e0)
         t_runs[r] += 1
+
+
+@njit(cache=True)
+def _stream_bank(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out):
+    pred, e = np.empty(MAX_X), np.empty(MAX_Y)
+    for r in range(y.shape[0]):
+        out[r] = _shifted_bank(state[r], t_runs[r], u_prev[r], y[r], A, B, C, K, S_inv, C_pinv, par, n, kind, pred, e)
+        t_runs[r] += 1
+
+
+_KERNELS = {CHI2: (_batch_nominal, _stream_nominal), CUSUM: (_batch_nominal, _stream_nominal),
+            MHT: (_batch_mht, _stream_mht), SHIRYAEV: (_batch_bank, _stream_bank), GLR: (_batch_bank, _stream_bank)}
+
+
+def run_batch(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out) -> None:
+    """Advance every run over ``y.shape[1]`` steps (``u_prev``, ``y``: (n_runs, n_steps, dim)) from its own
+    clock ``t_runs[r]`` (advanced in place); ``u_prev[r, k]`` is the input applied before ``y[r, k]``.
+    Inputs must be finite (checked by the caller)."""
+    _KERNELS[kind][0](kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out)
+
+
+def run_stream(kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out) -> None:
+    """One streaming step for every run (``u_prev``, ``y``: (n_runs, dim); inputs checked by the caller)."""
+    _KERNELS[kind][1](kind, state, t_runs, u_prev, y, A, B, C, K, S_inv, C_pinv, par, n, out)

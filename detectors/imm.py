@@ -397,12 +397,13 @@ def _check_statistic(statistic: np.ndarray, t_before: np.ndarray, y: np.ndarray)
 
 
 def _run_vector(name: str, value, n: int) -> np.ndarray:
-    """One value per run as a float64 (n,) array; the common case (already such an array) costs nothing."""
+    """One value per run as a contiguous float64 (n,) array (one layout: one compiled streaming kernel); the
+    common case (already such an array) costs nothing."""
     if type(value) is np.ndarray and value.dtype == np.float64 and value.size == n and value.ndim <= 2:
-        return value.reshape(n)
+        return np.ascontiguousarray(value.reshape(n))
     if np.size(value) == n:
-        return np.asarray(value, dtype=float).reshape(n)
-    return as_step(name, value, n, 1)[:, 0]
+        return np.ascontiguousarray(np.asarray(value, dtype=float).reshape(n))
+    return np.ascontiguousarray(as_step(name, value, n, 1)[:, 0])
 
 
 def _as_scalar_series(name: str, value) -> np.ndarray:
