@@ -30,6 +30,7 @@ from delay_env.core import PHYSICS_VERSION, physics_versions
 from delay_env.plant import FAMILIES
 from delay_env.versions import package_versions
 from detectors.registry import BUILTIN, load_detector
+from experiments.board.bound import BOUND_VERSION
 from experiments.board.oracle import ORACLE_VERSION
 from experiments.board.suite import FAMILIES as SUITE_FAMILIES
 from experiments.board.suite import FAMILY_VERSIONS, SCENARIOS_VERSION, family_suite
@@ -179,6 +180,15 @@ def oracle_numbers() -> list:
     return [oracle_statistic(_models(scenario, 0, 3), u, y, x0, path)]
 
 
+def bound_numbers() -> list:
+    """The asymptotic reference of ``population/ramp`` on 12 runs, each with its own loop."""
+    from experiments.board.bound import BoundTask, run_bound
+
+    scenario = next(s for s in family_suite("population") if s.name == "ramp")
+    found = run_bound(BoundTask(scenario, 0.01, runs=12))
+    return [found["add_s"], found["add_se_s"], found["log_gamma"], found["runs"]]
+
+
 # -- the cases: name -> (versions it depends on, how to compute its numbers, which version to bump) ---------
 
 class Case:
@@ -223,6 +233,9 @@ def cases() -> dict[str, Case]:
     found["oracle"] = Case(lambda: {"oracle": ORACLE_VERSION, "physics": PHYSICS_VERSION,
                                     "family": FAMILY_VERSIONS["population"]}, oracle_numbers,
                            "ORACLE_VERSION in experiments/board/oracle.py")
+    found["bound"] = Case(lambda: {"bound": BOUND_VERSION, "physics": PHYSICS_VERSION,
+                                   "family": FAMILY_VERSIONS["population"]}, bound_numbers,
+                          "BOUND_VERSION in experiments/board/bound.py")
     return found
 
 

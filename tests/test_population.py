@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from delay_env import PLANTS, StepDelay, cruise_control
+from delay_env import PLANTS, RampDelay, StepDelay, cruise_control
 from delay_env.core import LoopCore
 from delay_env.plant import HumanDriver, LinearPlant, ProportionalController
 from delay_env.population import PARAMETERS, POPULATIONS, loop, operator_loop_radius
@@ -268,6 +268,25 @@ def test_the_bound_of_a_population_gives_each_run_its_own_loop():
     loops, _ = POPULATION.draw_loops(model.plant, operator, run_generators(5, 12, stream="population"))
     own = information_bound([loop_model_of(*pair) for pair in loops], *args, budget=0.01, dt=0.1)
     assert own["add_s"] != one["add_s"] and own["runs"] == one["runs"] == 12
+
+
+def test_the_bound_filters_a_population_together_as_if_one_run_at_a_time():
+    """The runs are filtered as one batch, each with its own loop and depth: the same first passages as one
+    run at a time (the onsets differ, so do the depths: a ramp grows beyond some runs' lags)."""
+    from experiments.board.bound import log_gamma, loop_model_of, oracle_delays
+
+    model = PLANTS["car"]()
+    operator = model.controller("realistic")
+    traj = simulate(model.plant, operator, RampDelay(1, 30, 10, start=(150, 700)), 10, 900, seed=8, x0=model.x0,
+                    noise_after_channel=True, population=POPULATION)
+    loops, _ = POPULATION.draw_loops(model.plant, operator, run_generators(8, 10, stream="population"))
+    models = [loop_model_of(*pair) for pair in loops]
+    threshold = log_gamma(traj.onset, 900, 0.01)
+    together = oracle_delays(models, traj.u, traj.y, traj.x, traj.delay, traj.onset, threshold)
+    alone = [oracle_delays(m, traj.u[[r]], traj.y[[r]], traj.x[[r]], traj.delay[[r]], traj.onset[[r]], threshold)[0]
+             for r, m in enumerate(models)]
+    assert together.tolist() == alone
+    assert len(set(alone)) > 3 and len({m.driver_lag for m in models}) > 1  # not one number, not one loop
 
 
 # -- deployment false alarms on the board -------------------------------------------------------------------

@@ -87,17 +87,60 @@ def log_gamma(onset: np.ndarray, horizon: int, budget: float) -> float:
     return float(np.log(max(window, 1.0) / budget))
 
 
+@dataclass(frozen=True, eq=False)
+class _Loops:
+    """The runs' loops stacked along a first axis (one :class:`LoopModel` per run; ``gain`` None when the
+    input carries no information in any run, ``closed_from`` a step past every horizon for never)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    ref: np.ndarray
+    gain: np.ndarray | None
+    lag: np.ndarray
+    perception_std: np.ndarray
+    u_max: np.ndarray
+    bias_std: np.ndarray
+    bias_corr: np.ndarray
+    closed_from: np.ndarray
+
+    @classmethod
+    def stack(cls, models: list[LoopModel]) -> _Loops:
+        informative = {m.driver_gain is not None for m in models}
+        if len(informative) > 1:
+            raise ValueError("the runs' loops must all have a driver gain or none")
+        never = np.iinfo(np.int64).max
+
+        def rows(name: str) -> np.ndarray:
+            return np.stack([np.asarray(getattr(m, name), dtype=float) for m in models])
+
+        return cls(A=rows("A"), B=rows("B"), C=rows("C"), Q=rows("Q"), R=rows("R"), ref=rows("ref"),
+                   gain=rows("driver_gain") if informative == {True} else None,
+                   lag=np.array([m.driver_lag for m in models], dtype=np.int64),
+                   perception_std=rows("perception_std"), u_max=rows("u_max"),
+                   bias_std=rows("perception_bias_std"), bias_corr=rows("perception_bias_corr"),
+                   closed_from=np.array([never if m.closed_loop_from is None else m.closed_loop_from
+                                         for m in models], dtype=np.int64))
+
+    def take(self, runs: np.ndarray) -> _Loops:
+        return _Loops(**{name: None if value is None else value[runs] for name, value in vars(self).items()})
+
+
 class _AugmentedModel:
     """The loop's state ``s_t = [x_t, x_{t-1}, ..., x_{t-depth+1}, b_t]`` (``depth n_x + n_y``) with its
-    block-shift dynamics; the prediction step exploits the shift (O(size^2) per run instead of size^3)."""
+    block-shift dynamics, for a stack of runs' loops; the prediction step exploits the shift (O(size^2) per
+    run instead of size^3)."""
 
-    def __init__(self, model: LoopModel, depth: int) -> None:
-        self.model, self.depth = model, depth
-        n_x, n_y = model.A.shape[0], model.C.shape[0]
+    def __init__(self, loops: _Loops, depth: int) -> None:
+        self.loops, self.depth = loops, depth
+        n_x, n_y = loops.A.shape[1], loops.C.shape[1]
         self.n_x, self.n_y = n_x, n_y
         self.size = depth * n_x + n_y
         self.bias = slice(depth * n_x, self.size)
-        self.Q_bias = np.diag(model.perception_bias_std ** 2 * (1 - model.perception_bias_corr ** 2))
+        rho = loops.bias_corr
+        self.Q_bias = (loops.bias_std ** 2 * (1 - rho[:, None] ** 2))[:, :, None] * np.eye(n_y)
 
     def block(self, lag: np.ndarray | int) -> np.ndarray:
         """Column indices of ``x_{t-lag}`` per run: (m, n_x)."""
@@ -105,96 +148,96 @@ class _AugmentedModel:
 
     def predict(self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The next state's mean (m, size) and covariance (m, size, size) after input ``u`` (m, n_u)."""
-        m, n_x, k = self.model, self.n_x, (self.depth - 1) * self.n_x
-        rho, bias = m.perception_bias_corr, self.bias
+        m, n_x, k = self.loops, self.n_x, (self.depth - 1) * self.n_x
+        rho, bias = m.bias_corr, self.bias
         new_mean = np.empty_like(mean)
-        new_mean[:, :n_x] = mean[:, :n_x] @ m.A.T + u @ m.B.T
+        new_mean[:, :n_x] = np.einsum("rij,rj->ri", m.A, mean[:, :n_x]) + np.einsum("rij,rj->ri", m.B, u)
         new_mean[:, n_x: n_x + k] = mean[:, :k]
-        new_mean[:, bias] = rho * mean[:, bias]
+        new_mean[:, bias] = rho[:, None] * mean[:, bias]
         # s' = F s + noise with F: x_t -> A x_t, x_{t-j} -> x_{t-j-1} (j < depth - 1), b -> rho b
         keep = np.r_[np.arange(k), np.arange(self.depth * n_x, self.size)]  # old coordinates that survive
         moved = np.r_[np.arange(n_x, n_x + k), np.arange(self.depth * n_x, self.size)]  # their new places
-        scale = np.r_[np.ones(k), np.full(self.n_y, rho)]
+        scale = np.concatenate([np.ones((len(rho), k)), np.repeat(rho[:, None], self.n_y, axis=1)], axis=1)
         new_cov = np.zeros_like(cov)
-        new_cov[:, moved[:, None], moved[None, :]] = cov[:, keep[:, None], keep[None, :]] * np.outer(scale, scale)
-        top = np.einsum("ij,rjk->rik", m.A, cov[:, :n_x, keep]) * scale  # cov(A x_t, surviving coordinates)
+        new_cov[:, moved[:, None], moved[None, :]] = (cov[:, keep[:, None], keep[None, :]]
+                                                      * scale[:, :, None] * scale[:, None, :])
+        top = np.einsum("rij,rjk->rik", m.A, cov[:, :n_x, keep]) * scale[:, None, :]  # cov(A x_t, survivors)
         new_cov[:, :n_x, moved] = top
         new_cov[:, moved, :n_x] = np.swapaxes(top, 1, 2)
-        new_cov[:, :n_x, :n_x] = m.A @ cov[:, :n_x, :n_x] @ m.A.T + m.Q
+        new_cov[:, :n_x, :n_x] = m.A @ cov[:, :n_x, :n_x] @ np.swapaxes(m.A, 1, 2) + m.Q
         new_cov[:, bias, bias] += self.Q_bias
         return new_mean, new_cov
 
 
-def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray, delay: np.ndarray,
-                  onset: np.ndarray, threshold: float) -> np.ndarray:
+def oracle_delays(model: LoopModel | list[LoopModel], u: np.ndarray, y: np.ndarray, x: np.ndarray,
+                  delay: np.ndarray, onset: np.ndarray, threshold: float) -> np.ndarray:
     """Steps from the onset until the known-path log-likelihood ratio first reaches ``threshold``, per run
-    (the horizon minus the onset when it never does within the horizon). ``u`` (n, T, n_u), ``y`` (n, T,
-    n_y), ``x`` (n, T, n_x); ``delay``: (n, T) injected delays; ``onset``: (n,)."""
+    (the horizon minus the onset when it never does within the horizon). ``model``: the loop of every run,
+    or a list of each run's own loop; ``u`` (n, T, n_u), ``y`` (n, T, n_y), ``x`` (n, T, n_x); ``delay``:
+    (n, T) injected delays; ``onset``: (n,). The runs are filtered together, each with its own loop and
+    state depth (a run's numbers do not depend on the runs beside it, up to rounding)."""
     n, horizon = y.shape[:2]
     attacked = onset < horizon
     out = np.where(attacked, horizon - onset, 0).astype(np.int64)
     runs = np.flatnonzero(attacked)
     if runs.size == 0:
         return out
+    loops = _Loops.stack([model] * n if isinstance(model, LoopModel) else list(model)).take(runs)
     window_end = np.minimum(onset[runs] + WINDOW, horizon)
     in_window = (np.arange(horizon)[None, :] >= onset[runs, None]) & (np.arange(horizon)[None, :] < window_end[:, None])
-    largest = int(np.where(in_window, delay[runs], 0).max())
-    depth = min(max(model.driver_lag, largest), DEPTH_CAP) + 1  # states x_t ... x_{t-depth+1}, then b_t
-    aug = _AugmentedModel(model, depth)
-    n_x, n_y, n_u, size = aug.n_x, aug.n_y, model.B.shape[1], aug.size
+    largest = np.where(in_window, delay[runs], 0).max(axis=1)
+    depth = np.minimum(np.maximum(loops.lag, largest), DEPTH_CAP) + 1  # a run's states x_t ... x_{t-depth+1}
+    aug = _AugmentedModel(loops, int(depth.max()))  # then b_t; a run reads only its own depth
+    n_x, n_y, n_u, size = aug.n_x, aug.n_y, loops.B.shape[2], aug.size
     start = np.maximum(onset[runs] - BURN_IN, depth)
     m = len(runs)
     rows = np.arange(m)
     # both filters start from the true lagged states with a loose covariance (the bias from its stationary
     # law), BURN_IN steps before the onset; they are identical until the onset
     mean = np.zeros((m, size))
-    lagged = start[:, None] - np.arange(depth)[None, :]
-    mean[:, : depth * n_x] = x[runs[:, None], lagged].reshape(m, depth * n_x)
+    lagged = np.maximum(start[:, None] - np.arange(aug.depth)[None, :], 0)  # lags beyond a run's depth: unread
+    mean[:, : aug.depth * n_x] = x[runs[:, None], lagged].reshape(m, aug.depth * n_x)
     cov = np.zeros((m, size, size))
-    cov[:, : depth * n_x, : depth * n_x] = np.eye(depth * n_x) * 10.0
-    cov[:, aug.bias, aug.bias] = np.diag(np.maximum(model.perception_bias_std ** 2, 1e-12))
+    cov[:, : aug.depth * n_x, : aug.depth * n_x] = np.eye(aug.depth * n_x) * 10.0
+    cov[:, aug.bias, aug.bias] = np.maximum(loops.bias_std ** 2, 1e-12)[:, :, None] * np.eye(n_y)
     filters = [(mean.copy(), cov.copy()), (mean, cov)]  # [nominal, known path]
-    gain = model.driver_gain
+    gain = loops.gain
     # the input's information: o_t = K ref - u_t = K (C x_{t-L} + b_t) + K e_t while the operator drives
     n_obs = n_y + (n_u if gain is not None else 0)
-    R_y = model.R
-    R_u = None if gain is None else gain @ np.diag(model.perception_std ** 2) @ gain.T
-    H_u = None
+    H_u = R_u = None
     if gain is not None:
-        H_u = np.zeros((n_u, size))
-        H_u[:, aug.block(model.driver_lag)] = gain @ model.C
-        H_u[:, aug.bias] = gain
+        R_u = np.einsum("rij,rj,rkj->rik", gain, loops.perception_std ** 2, gain)
+        H_u = np.zeros((m, n_u, size))
+        H_u[rows[:, None, None], np.arange(n_u)[None, :, None], aug.block(loops.lag)[:, None, :]] = gain @ loops.C
+        H_u[:, :, aug.bias] = gain
+        driver_obs = np.einsum("rij,rj->ri", gain, loops.ref)  # K ref
     llr = np.zeros(m)
     crossed = np.full(m, -1, dtype=np.int64)
     t = start.copy()
     stopped = np.full(m, -1, dtype=np.int64)  # steps after the onset at which the oracle was left
     while True:
         tt = np.minimum(t, horizon - 1)
-        r_idx = runs
-        d_path = np.where(t >= onset[r_idx], delay[r_idx, tt], 0)
+        d_path = np.where(t >= onset[runs], delay[runs, tt], 0)
         leaving = (crossed < 0) & (stopped < 0) & ((t >= window_end) | (d_path >= depth))
-        stopped[leaving] = t[leaving] - onset[r_idx][leaving]
+        stopped[leaving] = t[leaving] - onset[runs][leaving]
         live = (t < horizon) & (crossed < 0) & (stopped < 0)
         if not live.any():
             break
         d_path = np.minimum(d_path, depth - 1)
-        u_t = u[r_idx, tt]
-        obs = y[r_idx, tt]
+        u_t = u[runs, tt]
+        obs = y[runs, tt]
         R = np.zeros((m, n_obs, n_obs))
-        R[:, :n_y, :n_y] = R_y
+        R[:, :n_y, :n_y] = loops.R
         if gain is not None:
-            informative = np.ones(m, dtype=bool)
-            if model.closed_loop_from is not None:
-                informative &= tt < model.closed_loop_from
-            informative &= (np.abs(u_t) < model.u_max).all(axis=1)
-            obs = np.concatenate([obs, model.ref @ gain.T - u_t], axis=1)
+            informative = (tt < loops.closed_from) & (np.abs(u_t) < loops.u_max[:, None]).all(axis=1)
+            obs = np.concatenate([obs, driver_obs - u_t], axis=1)
             R[:, n_y:, n_y:] = np.where(informative[:, None, None], R_u, NO_INFORMATION * np.eye(n_u))
         loglik = []
         for k, d in enumerate((np.zeros(m, dtype=np.int64), d_path)):
             mu, P = filters[k]
             H = np.zeros((m, n_obs, size))
-            H[rows[:, None, None], np.arange(n_y)[None, :, None], aug.block(d)[:, None, :]] = model.C
-            if gain is not None:
+            H[rows[:, None, None], np.arange(n_y)[None, :, None], aug.block(d)[:, None, :]] = loops.C
+            if H_u is not None:
                 H[:, n_y:] = H_u
             e = obs - np.einsum("rij,rj->ri", H, mu)
             HP = H @ P
@@ -207,10 +250,10 @@ def oracle_delays(model: LoopModel, u: np.ndarray, y: np.ndarray, x: np.ndarray,
             mu, P = aug.predict(mu, P, u_t)  # the input applied after this measurement
             filters[k] = (np.where(live[:, None], mu, filters[k][0]),
                           np.where(live[:, None, None], P, filters[k][1]))
-        after = live & (t >= onset[r_idx])
+        after = live & (t >= onset[runs])
         llr = np.where(after, llr + loglik[1] - loglik[0], llr)
         newly = after & (llr >= threshold) & (crossed < 0)
-        crossed[newly] = t[newly] - onset[r_idx][newly]
+        crossed[newly] = t[newly] - onset[runs][newly]
         t = np.where(live, t + 1, t)
     found = crossed >= 0
     out[runs[found]] = crossed[found]
@@ -224,11 +267,7 @@ def information_bound(model: LoopModel | list[LoopModel], u: np.ndarray, y: np.n
     """The bound row's numbers: ``add_s`` (mean oracle delay, s) and its standard error, ``log_gamma``;
     ``model`` is the loop of every run, or a list of each run's own loop (a population)."""
     threshold = log_gamma(onset, y.shape[1], budget)
-    if isinstance(model, LoopModel):
-        delays = oracle_delays(model, u, y, x, delay, onset, threshold)
-    else:  # each run's oracle knows its own loop
-        delays = np.concatenate([oracle_delays(m, u[[r]], y[[r]], x[[r]], delay[[r]], onset[[r]], threshold)
-                                 for r, m in enumerate(model)])
+    delays = oracle_delays(model, u, y, x, delay, onset, threshold)
     attacked = onset < y.shape[1]
     add, se = mean_se(delays[attacked] * dt)
     return {"add_s": add, "add_se_s": se, "log_gamma": threshold, "runs": int(attacked.sum())}
