@@ -231,6 +231,23 @@ def test_a_free_worker_takes_its_last_chunk_s_tasks_then_a_chunk_no_other_worker
     assert [queue.take(None, set()).n for _ in range(2)] == [5, 6] and queue.take(None, set()) is None
 
 
+def numba_threads(_task) -> int:
+    import numba
+
+    return numba.get_num_threads()
+
+
+def test_pool_workers_share_the_cores_among_their_parallel_kernels():
+    import os
+
+    from experiments.board.pool import IsolatedPool
+
+    cores = os.cpu_count() or 1
+    for workers in (1, 2):
+        found = [threads for _, threads in IsolatedPool(workers, timeout=60).map_unordered(numba_threads, range(3))]
+        assert found == [max(1, cores // min(workers, 3))] * 3
+
+
 @pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results():
     distributed = pytest.importorskip("distributed")

@@ -14,12 +14,15 @@ what a worker keeps from one task (a simulated chunk) serves the next ones of th
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import Connection, wait
 from typing import Any
+
+import numba
 
 #: Seconds between checks of the running tasks' clocks.
 POLL_S = 0.2
@@ -30,12 +33,15 @@ class TaskFailure(str):
     error handling)."""
 
 
-def _worker_loop(conn: Connection) -> None:
+def _worker_loop(conn: Connection, threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the workers
     # numba's parallel kernels take a multiprocessing lock at their first launch when the start method is a
     # fork variant; a worker killed later would leak it (a resource-tracker warning at exit). A worker
     # starts no processes itself, so its start method only decides that lock: a plain one.
     multiprocessing.set_start_method("spawn", force=True)
+    # the workers share the cores: a worker's parallel kernels get its share (two workers with two threads
+    # each on two cores made the stress test's per-step streaming updates 2-3 times slower)
+    numba.set_num_threads(max(1, min(threads, numba.get_num_threads())))  # a fresh process: all threads
     while True:
         try:
             message = conn.recv()
@@ -84,9 +90,9 @@ class _Queue:
 
 
 class _Worker:
-    def __init__(self, context) -> None:
+    def __init__(self, context, threads: int) -> None:
         self.conn, child = context.Pipe()
-        self.process = context.Process(target=_worker_loop, args=(child,), daemon=True)
+        self.process = context.Process(target=_worker_loop, args=(child, threads), daemon=True)
         self.process.start()
         child.close()
         self.task: Any = None
@@ -149,8 +155,10 @@ class IsolatedPool:
                 skipped.append((task, TaskFailure(cause)))
             return None
 
+        size = min(self.workers, n_tasks)
+        threads = max(1, (os.cpu_count() or 1) // max(1, size))  # the workers' share of the cores
         try:
-            pool = [_Worker(self.context) for _ in range(min(self.workers, n_tasks))]
+            pool = [_Worker(self.context, threads) for _ in range(size)]
             for worker in pool:
                 task = next_task(worker)
                 if task is not None:
@@ -169,7 +177,7 @@ class IsolatedPool:
                     task, worker.task = worker.task, None
                     if broken:
                         worker.stop(graceful=False)
-                        worker = pool[k] = _Worker(self.context)
+                        worker = pool[k] = _Worker(self.context, threads)
                     yield task, outcome
                     task = next_task(worker)
                     if task is not None:
