@@ -11,7 +11,7 @@ from delay_env.population import POPULATIONS
 from delay_env.random import run_generators
 from delay_env.simulate import simulate
 from experiments.board.bound import NO_INFORMATION, loop_model_of
-from experiments.board.oracle import oracle_statistic, relative_paths
+from experiments.board.oracle import oracle_statistic, relative_paths, truncated
 
 
 def full_matrix_glr(model, u, y, x0, path, candidates, every) -> np.ndarray:
@@ -88,6 +88,27 @@ def test_oracle_equals_the_written_out_full_matrix_filters(candidates, every):
         np.testing.assert_allclose(compiled[r], written, rtol=1e-8, atol=1e-8)
         np.testing.assert_allclose(reference[r], written, rtol=1e-8, atol=1e-8)
     assert (compiled[:, 150:300].max(axis=1) > 20).all()  # the 0.4 s delay from 15-20 s is seen at once
+
+
+def test_a_run_that_ends_early_keeps_its_numbers_and_reads_as_the_truncated_full_run():
+    models, u, y, x0, path = population_runs(n_runs=4)
+    full = oracle_statistic(models, u, y, x0, path)
+    stop = np.array([400, 170, 0, 260])
+    level = float(np.median(full.max(axis=1)))  # half the runs pass it
+    for kwargs in ({"stop": stop}, {"level": level}, {"stop": stop, "level": level}):
+        early = oracle_statistic(models, u, y, x0, path, **kwargs)
+        expected = truncated(full.copy(), kwargs.get("stop", np.full(4, 400)), kwargs.get("level", np.inf))
+        np.testing.assert_array_equal(early, expected)  # bit for bit: the steps before the end are the same
+        reference = oracle_statistic(models, u, y, x0, path, backend="numpy", **kwargs)
+        np.testing.assert_allclose(reference, early, rtol=1e-8, atol=1e-8)
+    passed = oracle_statistic(models, u, y, x0, path, level=level)
+    first = (np.maximum.accumulate(full, axis=1) < level).sum(axis=1)
+    assert 0 < (first < 400).sum() < 4  # the level splits the runs
+    np.testing.assert_array_equal((np.maximum.accumulate(passed, axis=1) < level).sum(axis=1), first)
+    stopped = oracle_statistic(models, u, y, x0, path, stop=stop)
+    assert (stopped[1, 170:] == 0).all() and (stopped[2] == 0).all() and (full[1, 170:] > 0).any()
+    with pytest.raises(ValueError, match="stop must be"):
+        oracle_statistic(models, u, y, x0, path, stop=np.array([401, 0, 0, 0]))
 
 
 def test_an_alternative_without_delay_is_the_nominal_law_and_never_moves():

@@ -64,13 +64,19 @@ def _stack(models: list[LoopModel]) -> dict[str, np.ndarray]:
 
 def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: np.ndarray,
                      path: np.ndarray, backend: str = "auto", candidates: int = CANDIDATES,
-                     every: int = CANDIDATE_EVERY, operator_channel: bool = True) -> np.ndarray:
+                     every: int = CANDIDATE_EVERY, operator_channel: bool = True, stop=None,
+                     level: float = np.inf) -> np.ndarray:
     """``S_t`` (n, T) of every run: ``models`` one per run, ``u``, ``y`` (n, T), ``x0`` (n,) the known start,
     ``path`` (n, T) integers: the delay of the attack ``k`` steps after its onset (capped at
     :data:`~experiments.board.bound.DEPTH_CAP`); ``candidates`` onsets kept at most, one started every ``every``
     steps. ``operator_channel=False`` never reads ``k ref - u_t`` (an oracle of the sensor path alone, ``u``
     an exogenous input). ``backend``: "auto" (the compiled kernel) or "numpy" (the readable reference, batched
-    over runs and candidates; equal to rounding)."""
+    over runs and candidates; equal to rounding).
+
+    Only what a caller reads need be computed (:func:`truncated`): ``stop`` (n,) steps per run (a
+    calibration run's window ends at its onset), after which ``S_t`` reads 0, and ``level``: from a run's
+    first ``S_t >= level`` on (its first alarm), ``S_t`` keeps that value. The steps before are the same
+    numbers."""
     if backend not in ("auto", "numpy"):
         raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
     if int(candidates) < 1 or int(every) < 1:
@@ -86,11 +92,17 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
     path = np.ascontiguousarray(np.minimum(np.asarray(path, dtype=np.int64), DEPTH_CAP))
     depth = int(max(path.max(initial=0), p["lag"].max(initial=0))) + 1
     x0 = np.asarray(x0, dtype=float)
+    stop = np.full(n, horizon, dtype=np.int64) if stop is None else np.asarray(stop, dtype=np.int64)
+    if stop.shape != (n,) or ((stop < 0) | (stop > horizon)).any():
+        raise ValueError(f"stop must be (n,) = ({n},) steps in [0, {horizon}], got {stop.tolist()}")
+    level = float(level)
+    if np.isnan(level):
+        raise ValueError("level must not be NaN")
     statistic = np.empty((n, horizon))
     if backend == "auto":
         _oracle_kernel(u, y, x0, path, p["a"], p["b"], p["c"], p["q"], p["r"], p["k"], p["lag"], p["se2"],
                        p["sb2"], p["rho"], p["ref"], p["u_max"], p["closed"], depth, int(candidates), int(every),
-                       statistic)
+                       stop, level, statistic)
         return statistic
     # the reference: filter rows (run, slot), slot 0 the nominal filter, slots 1 ... K the candidates
     n_f = 1 + int(candidates)
@@ -135,6 +147,17 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
         llr = llr + (loglik[:, 1:] - loglik[:, :1])
         statistic[:, t] = np.maximum(0.0, llr.max(axis=1))
         since += 1
+    return truncated(statistic, stop, level)
+
+
+def truncated(statistic: np.ndarray, stop: np.ndarray, level: float) -> np.ndarray:
+    """``statistic`` (n, T) as :func:`oracle_statistic` gives it with ``stop`` and ``level``: 0 from each
+    run's ``stop`` on, and from its first value ``>= level`` on that value (in place)."""
+    for i, end in enumerate(stop):
+        statistic[i, end:] = 0.0
+        passed = np.flatnonzero(statistic[i, :end] >= level)
+        if passed.size:
+            statistic[i, passed[0]:] = statistic[i, passed[0]]
     return statistic
 
 
@@ -205,11 +228,12 @@ def _filter_step(m, P, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, 
 
 @numba.njit(cache=True)
 def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_max, closed, depth, candidates,
-                   every, statistic):  # pragma: no cover - compiled
+                   every, stop, level, statistic):  # pragma: no cover - compiled
     """:func:`oracle_statistic` one run after the other (the same formulas, in plain loops; empty slots
     are skipped). Each run's filters keep only the lags that run reads (its own depth, at most ``depth``):
     no entry of the state or covariance is a sum over other entries, so the lags it never reads change
-    none of its numbers, and a run with short delays costs a fraction of the longest one."""
+    none of its numbers, and a run with short delays costs a fraction of the longest one. A run ends at its
+    ``stop`` or its first value ``>= level``, the rest filled as :func:`truncated` says."""
     n, horizon = y.shape
     size = depth + 1
     means = np.empty((1 + candidates, size))
@@ -220,8 +244,9 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
     ph2 = np.empty(size)
     fresh = np.empty(size)
     for i in range(n):
+        steps = stop[i]
         run_depth = lag[i]
-        for t in range(horizon):
+        for t in range(steps):  # the delays read before the run ends
             run_depth = max(run_depth, path[i, t])
         run_depth += 1
         bias, run_size = run_depth, run_depth + 1
@@ -231,7 +256,8 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
         covs[0, :run_size, :run_size] = 0.0
         covs[0, bias, bias] = sb2[i]
         llr[:] = -np.inf
-        for t in range(horizon):
+        rest, end = 0.0, steps
+        for t in range(steps):
             if t % every == 0:  # a candidate onset nu = t from the nominal prediction
                 slot = 0
                 for j in range(1, candidates):
@@ -258,6 +284,10 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
                 since[j] += 1
                 best = max(best, llr[j])
             statistic[i, t] = best
+            if best >= level:
+                rest, end = best, t + 1
+                break
+        statistic[i, end:] = rest
 
 
 #: Version of the oracle's numbers (:func:`oracle_statistic`, :func:`calibrated_oracles`); bump it when they change.
@@ -342,11 +372,11 @@ def run_calibration(task: OracleCalibration) -> dict:
         u, y, _, x0 = c.simulate(0, task.calibration_runs)
         process = s.schedule.process(run_generators(c.seed, task.calibration_runs, stream="attack"), s.n_steps)
         path = relative_paths(process.take(s.n_steps), np.asarray(process.onset), y.shape[1])
-        clean = oracle_statistic(_models(c, 0, task.calibration_runs), u, y, x0, path,
-                                 operator_channel=task.operator_channel)
-        horizon = clean.shape[1]
-        records = reduce(clean, np.full(task.calibration_runs, horizon), (), False)["pre_records"]
+        horizon = y.shape[1]
         ends = np.minimum(s.onsets(0, task.calibration_runs, seed=c.seed), min(horizon, s.n_steps))
+        clean = oracle_statistic(_models(c, 0, task.calibration_runs), u, y, x0, path,
+                                 operator_channel=task.operator_channel, stop=ends)  # a run's window: [0, end)
+        records = reduce(clean, np.full(task.calibration_runs, horizon), (), False)["pre_records"]
         level = cal.calibrate(cal.window_maxima(records, ends), task.budget)
     except Exception as err:  # noqa: BLE001 - a failed oracle is reported as a failed row
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
@@ -370,7 +400,8 @@ def run_runs(task: OracleRuns) -> dict:
     """First alarms and onsets of one chunk of the oracle's runs (JSON-able, never raises)."""
     try:
         models, u, y, x0, path, onset = oracle_inputs(task.scenario, task.first_run, task.n_runs)
-        statistic = oracle_statistic(models, u, y, x0, path, operator_channel=task.operator_channel)
+        statistic = oracle_statistic(models, u, y, x0, path, operator_channel=task.operator_channel,
+                                     level=task.level)  # a run ends at its first alarm
     except Exception as err:  # noqa: BLE001
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
     tau = (np.maximum.accumulate(statistic, axis=1) < task.level).sum(axis=1)
