@@ -91,7 +91,7 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
                          f"x0 {np.shape(x0)}, path {np.shape(path)}, {len(models)} models")
     path = np.ascontiguousarray(np.minimum(np.asarray(path, dtype=np.int64), DEPTH_CAP))
     depth = int(max(path.max(initial=0), p["lag"].max(initial=0))) + 1
-    x0 = np.asarray(x0, dtype=float)
+    x0 = np.ascontiguousarray(x0, dtype=float)  # one layout: one compiled kernel
     stop = np.full(n, horizon, dtype=np.int64) if stop is None else np.asarray(stop, dtype=np.int64)
     if stop.shape != (n,) or ((stop < 0) | (stop > horizon)).any():
         raise ValueError(f"stop must be (n,) = ({n},) steps in [0, {horizon}], got {stop.tolist()}")
