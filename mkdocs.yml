@@ -30,6 +30,7 @@ nav:
   - Reports:
       - Reproduction of the paper: reproduction.md
       - Adversarial stress test: stress_test.md
+      - "Adversarial stress test on the nominal loop (suite v3)": stress_test_v3.md
       - Learned detectors: learned_detectors.md
       - "Learned detectors on the nominal loop (suite v3)": learned_detectors_v3.md
       - "Learned detectors: what was tried": learned_detectors_tried.md

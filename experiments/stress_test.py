@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             curves.append({"detector": task.detector, "objective": task.setting.objective,
                            "max_attack_delay": task.setting.max_attack_delay, "attacker": task.attacker,
                            "seed": task.seed, "points": result["curve"]})
-    summary = summarise([r for r in rows if r["operating_point"] == "calibrated"])
+    summary = summarise([r for r in rows if r["operating_point"] == "calibrated"], args.fa_budget)
     by_detector: dict = {}  # detector -> objective -> calibration
     for (detector, objective), c in calibrated.items():
         by_detector.setdefault(detector, {})[objective] = c

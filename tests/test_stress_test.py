@@ -12,7 +12,7 @@ from agents.policies import ScriptedAttacker
 from delay_env import StepDelay
 from experiments.board.report import ROW_FIELDS, attach_adaptive, table_cells
 from experiments.stress.attackers import GreedyWhiteBox, PiecewiseSchedule
-from experiments.stress.report import adaptive_stealth, summarise
+from experiments.stress.report import adaptive_stealth, markdown, plot_summary, summarise
 from experiments.stress.setting import Setting
 from experiments.stress.stealth import NoAttack, Rollout, episode_scores, evaluate, rollout
 from experiments.stress.stealth import summarise as stealth_of
@@ -109,29 +109,42 @@ def row(attacker, kind, stealth, se, selection=None, **extra):
     return {"detector": "d", "family": "realistic", "objective": "delay", "max_attack_delay": 20,
             "threshold": 1.0, "attacker": attacker, "kind": kind, "white_box": kind == "white-box greedy",
             "stealth": stealth, "stealth_se": se, "selection_stealth": stealth if selection is None else selection,
-            "seed": 0, "ceiling": 200.0, "no_attack_alarm_rate": 0.01, "no_attack_alarm_high": 0.02, **extra}
+            "seed": 0, "ceiling": 200.0, "no_attack_alarm_rate": 0.01, "no_attack_alarm_low": 0.005,
+            "no_attack_alarm_high": 0.02, **extra}
 
 
 def test_summary_verdicts():
-    beats = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])[0]
+    beats = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)], 0.01)[0]
     assert beats["strongest"] == "greedy" and beats["margin"] == 20 and beats["verdict"].startswith("beats")
-    close = summarise([row("constant", "scripted", 100, 5), row("ppo", "ppo", 104, 5)])[0]
+    close = summarise([row("constant", "scripted", 100, 5), row("ppo", "ppo", 104, 5)], 0.01)[0]
     assert close["verdict"].startswith("does not beat")
-    ceiling = summarise([row("constant", "scripted", 198, 1.5), row("ppo", "ppo", 199, 1)])[0]
+    ceiling = summarise([row("constant", "scripted", 198, 1.5), row("ppo", "ppo", 199, 1)], 0.01)[0]
     assert "ceiling" in ceiling["verdict"]
     # on the same episodes (common random numbers) the margin's error is that of the paired differences
     base = np.linspace(0, 200, 50)
     paired = summarise([row("constant", "scripted", base.mean(), base.std(ddof=1) / np.sqrt(50), scores=base),
-                        row("ppo", "ppo", base.mean() + 1, base.std(ddof=1) / np.sqrt(50), scores=base + 1)])[0]
+                        row("ppo", "ppo", base.mean() + 1, base.std(ddof=1) / np.sqrt(50), scores=base + 1)], 0.01)[0]
     assert paired["margin"] == pytest.approx(1) and paired["margin_se"] == 0
     assert paired["verdict"].startswith("beats")  # independent errors (8.3 each) would call 1 a tie
     # the strongest is chosen on the selection episodes, not on the reported ones
-    chosen = summarise([row("a", "scripted", 100, 1, selection=90), row("b", "ppo", 95, 1, selection=99)])[0]
+    chosen = summarise([row("a", "scripted", 100, 1, selection=90), row("b", "ppo", 95, 1, selection=99)], 0.01)[0]
     assert chosen["strongest"] == "b" and chosen["margin"] == -5
 
 
+def test_a_detector_whose_held_out_false_alarms_exceed_the_budget_is_flagged(tmp_path):
+    at = summarise([row("constant", "scripted", 100, 2)], 0.01)[0]
+    off = summarise([row("constant", "scripted", 10, 2, no_attack_alarm_rate=0.15, no_attack_alarm_low=0.11,
+                         no_attack_alarm_high=0.19)], 0.01)[0]
+    assert not at["above_budget"] and off["above_budget"]
+    meta = {"family": "realistic", "fa_budget": 0.01, "command": "c"}
+    page = markdown([at, {**off, "detector": "e"}], [], meta)
+    assert "**0.150 [0.110, 0.190] above the budget**" in page and page.count("above the budget") == 1
+    if plot_summary([at, {**off, "detector": "e"}], tmp_path / "summary.png", "t") is not None:
+        assert (tmp_path / "summary.png").stat().st_size > 0
+
+
 def test_leaderboard_merges_fresh_results_only(tmp_path):
-    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
+    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)], 0.01)
     meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "versions": {"d": stress_identity("d")},
             "command": "c"}
     fresh, stale, quick = tmp_path / "fresh.json", tmp_path / "stale.json", tmp_path / "quick.json"
@@ -311,7 +324,7 @@ def test_a_population_stress_setting_is_keyed_by_its_population_s_version():
 def test_publish_attaches_a_finished_stress_test_without_rerunning_the_board(tmp_path):
     from experiments.board.publish import reattach_stress
 
-    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)])
+    summary = summarise([row("constant", "scripted", 100, 2), row("greedy", "white-box greedy", 120, 3)], 0.01)
     meta = {"family": "realistic", "fa_budget": 0.01, "quick": False, "versions": {"d": stress_identity("d")},
             "command": "c"}
     stress = tmp_path / "stress.json"

@@ -24,10 +24,12 @@ def paired_se(a: dict, b: dict) -> float:
     return float(np.hypot(a["stealth_se"], b["stealth_se"]))
 
 
-def summarise(rows: list[dict]) -> list[dict]:
+def summarise(rows: list[dict], fa_budget: float) -> list[dict]:
     """Per (detector, family, objective, max_attack_delay): the best scripted schedule and the strongest
     attacker of the suite, both chosen on the selection episodes and reported on the evaluation episodes,
-    the margin with its standard error (paired over the evaluation episodes), and the verdict."""
+    the margin with its standard error (paired over the evaluation episodes), and the verdict.
+    ``above_budget``: the held-out false-alarm rate without attack (95 % interval) lies above ``fa_budget``,
+    so the detector is not at the common operating point there (a false alarm also ends an attack's damage)."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         key = (row["detector"], row["family"], row["objective"], row["max_attack_delay"])
@@ -43,7 +45,9 @@ def summarise(rows: list[dict]) -> list[dict]:
                  "white_box": strongest["white_box"], "stealth": strongest["stealth"],
                  "stealth_se": strongest["stealth_se"], "ceiling": strongest.get("ceiling"),
                  "no_attack_alarm_rate": strongest["no_attack_alarm_rate"],
-                 "no_attack_alarm_high": strongest["no_attack_alarm_high"], "attackers": len(group),
+                 "no_attack_alarm_low": strongest["no_attack_alarm_low"],
+                 "no_attack_alarm_high": strongest["no_attack_alarm_high"],
+                 "above_budget": bool(strongest["no_attack_alarm_low"] > fa_budget), "attackers": len(group),
                  "best_scripted": None, "best_scripted_stealth": None, "best_scripted_se": None,
                  "margin": None, "margin_se": None, "verdict": "no scripted attacker ran"}
         if best is not None:
@@ -71,6 +75,12 @@ def _pm(value, se) -> str:
     return "--" if value is None else f"{_num(value)} +- {_num(se)}"
 
 
+def _alarms(s: dict) -> str:
+    """The held-out false-alarm rate without attack of a summary entry, flagged above the budget."""
+    text = f"{s['no_attack_alarm_rate']:.3f} [{s['no_attack_alarm_low']:.3f}, {s['no_attack_alarm_high']:.3f}]"
+    return f"**{text} above the budget**" if s["above_budget"] else text
+
+
 def markdown(summary: list[dict], rows: list[dict], meta: dict) -> str:
     """The summary table, then per detector and objective every attacker's row."""
     lines = [f"# Stress test ({meta['family']} family, false-alarm budget {meta['fa_budget']:g} per episode)", "",
@@ -80,14 +90,14 @@ def markdown(summary: list[dict], rows: list[dict], meta: dict) -> str:
              "episodes are disjoint; values are evaluation means +- standard error.", "",
              *([f"**FAILED** {what}: {error}" for what, error in meta.get("failed", {}).items()] + [""]
                if meta.get("failed") else []),
-             "| detector | objective | max delay [s] | threshold | strongest attacker | stealth | best scripted | "
-             "stealth | margin | ceiling | verdict |", "|" + " --- |" * 11]
+             "| detector | objective | max delay [s] | threshold | no-attack alarms [95% CI] | strongest attacker | "
+             "stealth | best scripted | stealth | margin | ceiling | verdict |", "|" + " --- |" * 12]
     for s in summary:
         unit = UNITS[s["objective"]]
         ceiling = "--" if s["ceiling"] is None else f"{s['ceiling']:.1f}"
         margin = "--" if s["margin"] is None else f"{'+' if s['margin'] >= 0 else ''}{_pm(s['margin'], s['margin_se'])}"
         lines.append(f"| {s['detector']} | {s['objective']} [{unit}] | {s['max_attack_delay'] / 10:.1f} | "
-                     f"{s['threshold']:.4g} | {s['strongest']} | {_pm(s['stealth'], s['stealth_se'])} | "
+                     f"{s['threshold']:.4g} | {_alarms(s)} | {s['strongest']} | {_pm(s['stealth'], s['stealth_se'])} | "
                      f"{s['best_scripted']} | {_pm(s['best_scripted_stealth'], s['best_scripted_se'])} | {margin} | "
                      f"{ceiling} | {s['verdict']} |")
     for point, title in (("calibrated", "Every attacker at the calibrated threshold"),
@@ -166,15 +176,22 @@ def plot_summary(summary: list[dict], path: Path, title: str) -> Path | None:
         y = np.arange(len(mine))
         ax.barh(y, [s["stealth"] for s in mine], xerr=[Z95 * s["stealth_se"] for s in mine], color="C3",
                 label="strongest adaptive attack")
+        off = [k for k, s in enumerate(mine) if s.get("above_budget")]
+        if off:  # not at the common operating point: grey, and the held-out false-alarm rate on the label
+            ax.barh(y[off], [mine[k]["stealth"] for k in off], color="0.75", hatch="//",
+                    label="false alarms without attack above the budget")
         ax.scatter([s["best_scripted_stealth"] or np.nan for s in mine], y, color="k", marker="|", s=200, zorder=3,
                    label="best scripted schedule")
-        ax.set_yticks(y, [s["detector"] for s in mine], fontsize=8)
+        labels = [s["detector"] + (f" ({100 * s['no_attack_alarm_rate']:.1f} % false alarms)"
+                                   if s.get("above_budget") else "") for s in mine]
+        ax.set_yticks(y, labels, fontsize=8)
         ax.invert_yaxis()  # the most robust on top
         ax.set_xscale("log")
         ax.set_xlabel(f"stealth [{UNITS[objective]}] (lower: more robust)")
         ax.set_title(f"{objective} objective", fontsize=10)
         ax.grid(axis="x", alpha=0.3, which="both")
-    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=8)
+    handles = {label: handle for ax in axes[0] for handle, label in zip(*ax.get_legend_handles_labels(), strict=True)}
+    fig.legend(handles.values(), handles.keys(), loc="outside lower center", ncols=len(handles), fontsize=8)
     fig.suptitle(title, fontsize=10)
     return save_figure(plt, fig, path)
 
