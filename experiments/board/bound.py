@@ -88,7 +88,7 @@ def log_gamma(onset: np.ndarray, horizon: int, budget: float) -> float:
 
 
 @dataclass(frozen=True, eq=False)
-class _Loops:
+class StackedLoops:
     """The runs' loops stacked along a first axis (one :class:`LoopModel` per run; ``gain`` None when the
     input carries no information in any run, ``closed_from`` a step past every horizon for never)."""
 
@@ -107,7 +107,7 @@ class _Loops:
     closed_from: np.ndarray
 
     @classmethod
-    def stack(cls, models: list[LoopModel]) -> _Loops:
+    def stack(cls, models: list[LoopModel]) -> StackedLoops:
         informative = {m.driver_gain is not None for m in models}
         if len(informative) > 1:
             raise ValueError("the runs' loops must all have a driver gain or none")
@@ -124,8 +124,8 @@ class _Loops:
                    closed_from=np.array([never if m.closed_loop_from is None else m.closed_loop_from
                                          for m in models], dtype=np.int64))
 
-    def take(self, runs: np.ndarray) -> _Loops:
-        return _Loops(**{name: None if value is None else value[runs] for name, value in vars(self).items()})
+    def take(self, runs: np.ndarray) -> StackedLoops:
+        return StackedLoops(**{name: None if value is None else value[runs] for name, value in vars(self).items()})
 
 
 class _AugmentedModel:
@@ -133,7 +133,7 @@ class _AugmentedModel:
     block-shift dynamics, for a stack of runs' loops; the prediction step exploits the shift (O(size^2) per
     run instead of size^3)."""
 
-    def __init__(self, loops: _Loops, depth: int) -> None:
+    def __init__(self, loops: StackedLoops, depth: int) -> None:
         self.loops, self.depth = loops, depth
         n_x, n_y = loops.A.shape[1], loops.C.shape[1]
         self.n_x, self.n_y = n_x, n_y
@@ -182,7 +182,7 @@ def oracle_delays(model: LoopModel | list[LoopModel], u: np.ndarray, y: np.ndarr
     runs = np.flatnonzero(attacked)
     if runs.size == 0:
         return out
-    loops = _Loops.stack([model] * n if isinstance(model, LoopModel) else list(model)).take(runs)
+    loops = StackedLoops.stack([model] * n if isinstance(model, LoopModel) else list(model)).take(runs)
     window_end = np.minimum(onset[runs] + WINDOW, horizon)
     in_window = (np.arange(horizon)[None, :] >= onset[runs, None]) & (np.arange(horizon)[None, :] < window_end[:, None])
     largest = np.where(in_window, delay[runs], 0).max(axis=1)

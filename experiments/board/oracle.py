@@ -31,7 +31,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from experiments.board.bound import DEPTH_CAP, NO_INFORMATION, LoopModel
+from experiments.board.bound import DEPTH_CAP, NO_INFORMATION, LoopModel, StackedLoops
 
 #: Candidate onsets kept at most per run, and the steps between two candidate onsets. Measured on population
 #: table1 / closed-loop (300 runs, 600 calibration runs): ADD 0.90 / 0.85 s with 4, 8, 16 or 32 candidates
@@ -50,16 +50,11 @@ def _stack(models: list[LoopModel]) -> dict[str, np.ndarray]:
         if m.driver_gain is None:
             raise ValueError("the oracle needs the operator's gain (a loop whose input carries information)")
 
-    def column(get) -> np.ndarray:
-        return np.array([float(get(m)) for m in models])
-
-    closed = np.array([-1 if m.closed_loop_from is None else m.closed_loop_from for m in models], dtype=np.int64)
-    return {"a": column(lambda m: m.A[0, 0]), "b": column(lambda m: m.B[0, 0]), "c": column(lambda m: m.C[0, 0]),
-            "q": column(lambda m: m.Q[0, 0]), "r": column(lambda m: m.R[0, 0]),
-            "k": column(lambda m: m.driver_gain[0, 0]), "lag": np.array([m.driver_lag for m in models]),
-            "se2": column(lambda m: m.perception_std[0] ** 2), "sb2": column(lambda m: m.perception_bias_std[0] ** 2),
-            "rho": column(lambda m: m.perception_bias_corr), "ref": column(lambda m: m.ref[0]),
-            "u_max": column(lambda m: m.u_max), "closed": closed}
+    loops = StackedLoops.stack(models)  # the asymptotic reference's stacking: (n, ...) arrays, here 1 x 1 per run
+    return {"a": loops.A[:, 0, 0], "b": loops.B[:, 0, 0], "c": loops.C[:, 0, 0], "q": loops.Q[:, 0, 0],
+            "r": loops.R[:, 0, 0], "k": loops.gain[:, 0, 0], "lag": loops.lag, "se2": loops.perception_std[:, 0] ** 2,
+            "sb2": loops.bias_std[:, 0] ** 2, "rho": loops.bias_corr, "ref": loops.ref[:, 0], "u_max": loops.u_max,
+            "closed": loops.closed_from}  # never closing: a step past every horizon
 
 
 def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: np.ndarray,
@@ -126,7 +121,7 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
         u_t, y_t = np.repeat(u[:, t], n_f), np.repeat(y[:, t], n_f)
         d = np.concatenate([np.zeros((n, 1), dtype=np.int64), path[np.arange(n)[:, None],
                                                                    np.minimum(since, horizon - 1)]], axis=1).ravel()
-        informative = (np.abs(u_t) < q["u_max"]) & ((q["closed"] < 0) | (t < q["closed"]))
+        informative = (np.abs(u_t) < q["u_max"]) & (t < q["closed"])
         r_u = np.where(informative, k**2 * q["se2"], NO_INFORMATION)
         o_t = k * q["ref"] - u_t
         ph1 = c[:, None] * cov[rows, :, d]
@@ -268,7 +263,7 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
                     covs[1 + slot, :run_size, :run_size] = covs[0, :run_size, :run_size]
                     llr[slot], since[slot] = 0.0, 0
             u_t = u[i, t]
-            informative = abs(u_t) < u_max[i] and (closed[i] < 0 or t < closed[i])
+            informative = abs(u_t) < u_max[i] and t < closed[i]
             r_u = k[i] ** 2 * se2[i] if informative else NO_INFORMATION
             o_t = k[i] * ref[i] - u_t
             nominal = _filter_step(means[0], covs[0], 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i], q[i],
