@@ -141,6 +141,13 @@ def test_a_detector_whose_held_out_false_alarms_exceed_the_budget_is_flagged(tmp
     assert "**0.150 [0.110, 0.190] above the budget**" in page and page.count("above the budget") == 1
     if plot_summary([at, {**off, "detector": "e"}], tmp_path / "summary.png", "t") is not None:
         assert (tmp_path / "summary.png").stat().st_size > 0
+    from experiments.board.report import attach_adaptive
+
+    rows = [{"detector": name, "family": "realistic", "plant": "car", "detector_kwargs": "{}", "status": "ok",
+             "variant": "calibrated"} for name in ("d", "e")]
+    attach_adaptive(rows, {("d", "realistic"): at, ("e", "realistic"): {**off, "detector": "e"}})
+    assert rows[0]["adaptive_attacker"] == "constant"
+    assert rows[1]["adaptive_attacker"] == "constant; 15.0 % false alarms without attack, above the budget"
 
 
 def test_leaderboard_merges_fresh_results_only(tmp_path):

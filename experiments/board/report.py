@@ -385,8 +385,11 @@ def attach_adaptive(rows: list[dict], found: dict) -> None:
         s = found.get((r["detector"], r["family"])) if r.get("plant") in (None, "car") else None  # the car's
         default_kwargs = r["detector_kwargs"] in ("{}", None)
         if s is not None and r["status"] == "ok" and r["variant"] == "calibrated" and default_kwargs:
+            attacker = s["strongest"]
+            if s.get("above_budget"):  # its false alarms ended attacks: not at the common operating point
+                attacker += f"; {100 * s['no_attack_alarm_rate']:.1f} % false alarms without attack, above the budget"
             r.update(adaptive_stealth_s2=s["stealth"], adaptive_stealth_se_s2=s["stealth_se"],
-                     adaptive_attacker=s["strongest"])
+                     adaptive_attacker=attacker)
 
 
 def summary_lines(meta: dict) -> list[str]:
