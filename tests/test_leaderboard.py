@@ -17,7 +17,7 @@ import pytest
 from delay_env import NoAttack, RampDelay, StepDelay
 from detectors import Detector
 from experiments.board import calibration
-from experiments.board.cache import CacheWarning, ResultCache
+from experiments.board.cache import CacheWarning, ResultCache, canonical, checksum
 from experiments.board.report import ROW_FIELDS, merge
 from experiments.board.suite import Scenario
 from experiments.board.work import Task, probe_on, run_task
@@ -152,6 +152,7 @@ def test_cache_rejects_corrupt_edited_and_foreign_entries(tmp_path):
     assert cache.get(task) == result
     path = cache.path(task)
     text = path.read_text()
+    assert text == canonical({"key": task.key(), "result": result, "checksum": checksum(task.key(), result)})
     path.write_text(text[: len(text) // 2])  # truncated
     with pytest.warns(CacheWarning, match=str(path.name)):
         assert cache.get(task) is None
@@ -160,6 +161,11 @@ def test_cache_rejects_corrupt_edited_and_foreign_entries(tmp_path):
     path.write_text(json.dumps(stored))
     with pytest.warns(CacheWarning, match="checksum"):
         assert cache.get(task) is None
+    path.write_text(text.replace('"status":"ok"', '"status":"OK"'))  # an edit in the layout put writes
+    with pytest.warns(CacheWarning, match="checksum"):
+        assert cache.get(task) is None
+    path.write_text(json.dumps(json.loads(text), indent=1))  # the same entry in another layout
+    assert cache.get(task) == result
     cache.put(other, run_task(other))
     cache.path(other).replace(path)  # a valid entry under the wrong name
     with pytest.warns(CacheWarning, match="another task"):
@@ -167,6 +173,33 @@ def test_cache_rejects_corrupt_edited_and_foreign_entries(tmp_path):
     path.unlink()
     cache.put(task, {"status": "failed", "error": "transient"})
     assert not path.exists()  # failures are never cached
+
+
+def test_window_maxima_and_first_passages_read_the_records_as_defined():
+    """The vectorised readers against their definitions written out: the last record before a window's end,
+    the first record at or above a level; runs without records, windows of length 0 and beyond the end."""
+    rng = np.random.default_rng(7)
+    records = []
+    for _ in range(300):
+        steps = np.sort(rng.choice(500, size=rng.integers(0, 12), replace=False))
+        records.append([[int(t), float(v)] for t, v in zip(steps, np.sort(rng.normal(size=steps.size)), strict=True)])
+
+    def last_before(run, end):
+        return max((v for t, v in run if t < end), default=-np.inf)
+
+    def first_at(run, level, horizon):
+        return next((t for t, v in run if v >= level), horizon)
+
+    ends = rng.integers(0, 600, len(records))
+    expected = [last_before(r, e) for r, e in zip(records, ends, strict=True)]
+    assert np.array_equal(calibration.window_maxima(records, ends), expected)
+    assert np.array_equal(calibration.window_maxima(records, 0), np.full(len(records), -np.inf))
+    flat = calibration.flatten(records)
+    for level in (-3.0, 0.0, 0.5, 9.0):
+        expected = [first_at(r, level, 500) for r in records]
+        assert np.array_equal(calibration.first_passages(records, level, 500), expected)
+        assert np.array_equal(calibration.first_passages(flat, level, 500), expected)
+    assert sum(not r for r in records) > 10 and (calibration.first_passages(records, 0.0, 500) < 500).sum() > 100
 
 
 def test_calibration_certifies_the_budget_out_of_sample():

@@ -36,6 +36,19 @@ def checksum(key: dict, result: dict) -> str:
     return digest([key, result])
 
 
+def stored_checksum(text: str, key) -> str | None:
+    """:func:`checksum` of an entry as :meth:`ResultCache.put` writes it, from its text (``key`` its parsed
+    key): the result's canonical text is a slice of the entry's, so only the (small) key is encoded again.
+    None for a text not in that layout (an edited entry is then checked by encoding its result)."""
+    start, key_text = '{"checksum":"', canonical(key)
+    middle = '","key":' + key_text + ',"result":'
+    at = len(start) + 64  # after the checksum's hex digits
+    if not (text.startswith(start) and text.startswith(middle, at) and text.endswith("}")):
+        return None
+    result_text = text[at + len(middle):-1]
+    return hashlib.sha256(f"[{key_text},{result_text}]".encode()).hexdigest()
+
+
 class ResultCache:
     """Task results under ``root``; :meth:`get` returns None for a task not done yet (or not usable)."""
 
@@ -53,8 +66,10 @@ class ResultCache:
             return None
         key = task.key()
         try:
-            stored = json.loads(path.read_text())
-            ok = isinstance(stored, dict) and stored.get("checksum") == checksum(stored["key"], stored["result"])
+            text = path.read_text()
+            stored = json.loads(text)
+            ok = isinstance(stored, dict) and (stored.get("checksum") == stored_checksum(text, stored["key"])
+                                               or stored.get("checksum") == checksum(stored["key"], stored["result"]))
         except (OSError, ValueError, KeyError, TypeError) as err:
             return self._reject(path, f"unreadable ({type(err).__name__}: {err})")
         if not ok:
@@ -67,8 +82,10 @@ class ResultCache:
         """Store a successful result atomically (failures are not cached)."""
         if result.get("status") != "ok":
             return
-        key = task.key()
-        text = canonical({"key": key, "result": result, "checksum": checksum(key, result)})
+        key_text, result_text = canonical(task.key()), canonical(result)
+        check = hashlib.sha256(f"[{key_text},{result_text}]".encode()).hexdigest()  # checksum(key, result)
+        # canonical({"checksum": ..., "key": ..., "result": ...}), with the result encoded once
+        text = f'{{"checksum":"{check}","key":{key_text},"result":{result_text}}}'
         fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f".tmp-{os.getpid()}-", suffix=".json")
         try:
             with os.fdopen(fd, "w") as f:

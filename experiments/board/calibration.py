@@ -15,6 +15,7 @@ flagged infeasible.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.stats
@@ -27,28 +28,49 @@ CONFIDENCE = 0.95
 SWEEP_EXCEEDANCE = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002)
 
 
-def window_maxima(records: list, ends) -> np.ndarray:
+class Records(NamedTuple):
+    """Many runs' records of the running maximum (:func:`experiments.board.work.reduce`), flattened: run
+    ``r``'s are ``steps[bounds[r]:bounds[r + 1]]`` (increasing) with their scores ``values`` (increasing)."""
+
+    bounds: np.ndarray
+    steps: np.ndarray
+    values: np.ndarray
+
+
+def flatten(records) -> Records:
+    """:class:`Records` of per-run lists of ``[step, score]`` records (a :class:`Records` passes through)."""
+    if isinstance(records, Records):
+        return records
+    counts = np.fromiter((len(run) for run in records), dtype=np.int64, count=len(records))
+    pairs = np.array([pair for run in records for pair in run], dtype=float).reshape(-1, 2)
+    return Records(np.concatenate([[0], np.cumsum(counts)]), pairs[:, 0].astype(np.int64), pairs[:, 1])
+
+
+def window_maxima(records, ends) -> np.ndarray:
     """Largest score per run over ``[0, end)``: the last record before ``end`` (-inf for an empty window).
 
-    ``records`` holds per run a list of ``[step, score]`` records of the running maximum (increasing)."""
-    ends = np.broadcast_to(np.asarray(ends), (len(records),))
-    out = np.full(len(records), -np.inf)
-    for r, (run, end) in enumerate(zip(records, ends, strict=True)):
-        for step, value in run:
-            if step >= end:
-                break
-            out[r] = value
-    return out
+    ``records``: per run a list of ``[step, score]`` records of the running maximum, or their :class:`Records`."""
+    r = flatten(records)
+    n = r.bounds.size - 1
+    ends = np.broadcast_to(np.asarray(ends, dtype=np.int64), (n,))
+    if r.steps.size == 0:
+        return np.full(n, -np.inf)
+    span = max(int(r.steps.max()) + 1, int(ends.max()))  # (run, step) as one increasing number
+    keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(r.bounds)) * span + r.steps
+    last = np.searchsorted(keys, np.arange(n, dtype=np.int64) * span + ends) - 1  # the last with step < end
+    return np.where(last >= r.bounds[:-1], r.values[np.maximum(last, 0)], -np.inf)
 
 
-def first_passages(records: list, level: float, horizon: int) -> np.ndarray:
-    """First step at which each run's score reaches ``level`` (``horizon`` if never), from its records."""
-    out = np.full(len(records), horizon, dtype=np.int64)
-    for r, run in enumerate(records):
-        for step, value in run:
-            if value >= level:
-                out[r] = step
-                break
+def first_passages(records, level: float, horizon: int) -> np.ndarray:
+    """First step at which each run's score reaches ``level`` (``horizon`` if never), from its records (a
+    list per run or :class:`Records`)."""
+    r = flatten(records)
+    hits = np.flatnonzero(r.values >= level)
+    out = np.full(r.bounds.size - 1, horizon, dtype=np.int64)
+    if hits.size:
+        first = hits[np.minimum(np.searchsorted(hits, r.bounds[:-1]), hits.size - 1)]  # at or after the run's start
+        found = (first >= r.bounds[:-1]) & (first < r.bounds[1:])
+        out[found] = r.steps[first[found]]
     return out
 
 

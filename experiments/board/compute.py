@@ -88,6 +88,9 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
     done = execute(run_task, [t for ts in phase1.values() for t in ts], cache, submit, progress, "calibration",
                    fail_fast)
     calibrated: dict = {}  # (d, scenario) -> Calibration
+    # each scenario's onset law on its calibration runs, the same for every detector
+    calibration_onsets = {s: s.onsets(0, n_cal, seed=c.seed) for s, c in calibration_of.items()
+                          if c is not None and s.schedule is not None}
     sweeps: dict = {}  # (d, calibration scenario) -> (levels, ARL points)
     calibration_errors: dict = {}
     for (d, c), tasks in phase1.items():
@@ -95,11 +98,11 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
         if merged["status"] != "ok":
             calibration_errors[(d, c)] = merged["error"]
             continue
-        records, horizon = merged["pre_records"], merged["n_steps"]
+        records, horizon = cal.flatten(merged["pre_records"]), merged["n_steps"]
         for s in scenarios:
             if calibration_of[s] == c:
                 # a learned attacker's onsets are known only by running it: calibrate on whole episodes
-                onsets = s.onsets(0, n_cal, seed=c.seed) if s.schedule is not None else horizon
+                onsets = calibration_onsets[s] if s.schedule is not None else horizon
                 ends = np.minimum(onsets, min(horizon, s.n_steps))
                 calibrated[(d, s)] = cal.calibrate(cal.window_maxima(records, ends), fa_budget)
         full = cal.window_maxima(records, horizon)
@@ -128,6 +131,7 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
     curves: dict[str, dict] = {}
     reference_done = set()
     deployment: dict = {}  # (d, population scenario) -> its calibrated row
+    drawn_values: dict = {}  # population scenario -> its runs' drawn loop parameters
     shifted: dict = {}  # (d, population scenario) -> the PFA fields of its shifted twin at its threshold
     for (d, s), tasks in phase2.items():
         result = merge([done[t] for t in tasks])
@@ -152,7 +156,9 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
                            + ("" if c.feasible else f"; INFEASIBLE: {c.runs} runs cannot certify the budget"))
             rows.append(row)
             if s.population is not None and not s.attacked:
-                row.update(binned_pfa(s, result, fa_budget))
+                if s not in drawn_values:  # the runs' loops, the same for every detector
+                    drawn_values[s] = s.drawn_loops(0, len(result["onset"]))[1]  # type: ignore[index]
+                row.update(binned_pfa(s, result, fa_budget, drawn_values[s]))
                 deployment[(d, s)] = row
             if (d, twin.get(s)) in calibrated:
                 pfa = outcome_metrics(np.asarray(result["tau"][-1]), np.asarray(result["onset"]), result["n_steps"], dt)
@@ -189,17 +195,15 @@ def leaderboard(detectors: list[DetectorSpec], suite: list[Scenario], *, runs: i
 BINS = 3
 
 
-def binned_pfa(scenario: Scenario, result: dict, fa_budget: float) -> dict:
-    """The deployment false-alarm fields of a population's calibrated no-attack row (``result``'s threshold 1):
-    the PFA in thirds of every drawn parameter's range (:func:`detectors.metrics.binned_rates`) with
+def binned_pfa(scenario: Scenario, result: dict, fa_budget: float, values: dict[str, np.ndarray]) -> dict:
+    """The deployment false-alarm fields of a population's calibrated no-attack row (``result``'s threshold 1,
+    ``values`` the runs' drawn parameters, :meth:`Scenario.drawn_loops`): the PFA in thirds of every drawn
+    parameter's range (:func:`detectors.metrics.binned_rates`) with
     simultaneous 95 % intervals over the bins (Bonferroni: the worst of many bins is the largest of noisy
     rates, so a per-bin interval would flag a detector at the budget by chance), the worst bin and whether
     its lower bound exceeds ``fa_budget``."""
     assert scenario.population is not None
     onset = np.asarray(result["onset"])
-    drawn = scenario.drawn_loops(0, len(onset))
-    assert drawn is not None
-    values = drawn[1]
     events = m.false_alarms(np.asarray(result["tau"][1]), onset, result["n_steps"])
     ranges = scenario.population.ranges()
     bins = m.binned_rates(events, values, ranges, bins=BINS, confidence=1 - 0.05 / (BINS * len(ranges)))

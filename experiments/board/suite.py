@@ -23,6 +23,7 @@ Every scenario has its own seed; run ``r`` of a scenario is the same whatever th
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -178,16 +179,9 @@ class Scenario:
     def definition(self) -> str:
         """Everything that defines the scenario's numbers, as text: every field (a learned model by the
         hash of its files, not its path), its family's version and the loop that :meth:`loop` builds."""
-        fields = {k: v for k, v in self.__dict__.items() if k != "learned_model"}
-        fields["family_version"] = FAMILY_VERSIONS[self.family]
-        if self.plant_name != "car":  # the car's definition predates the vector physics' version
-            fields["physics"] = physics_versions(self.plant())
-        if self.population is not None:
-            fields["population"] = repr(self.population)
-        if self.learned_model is not None:
+        fields = dict(_declared_fields(self))
+        if self.learned_model is not None:  # hashed every time: the file may change under the same path
             fields["learned_model"] = learned_model_hash(self.learned_model)
-        plant, controller, noise_after_channel = self.loop()
-        fields["loop"] = (repr(plant), repr(controller), noise_after_channel)
         return repr(sorted(fields.items()))
 
     def simulate(self, first_run: int, n_runs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -226,6 +220,21 @@ class Scenario:
         seed = self.seed if seed is None else seed
         rngs = run_generators(seed, n_runs, first_run=first_run, stream="attack")
         return np.asarray(self.schedule.process(rngs, self.n_steps).onset, dtype=np.int64)
+
+
+@functools.lru_cache(maxsize=256)
+def _declared_fields(scenario: Scenario) -> tuple:
+    """:meth:`Scenario.definition`'s fields but a learned model's hash (building the loop's text takes about
+    a millisecond, and every task's cache key asks for it)."""
+    fields = {k: v for k, v in scenario.__dict__.items() if k != "learned_model"}
+    fields["family_version"] = FAMILY_VERSIONS[scenario.family]
+    if scenario.plant_name != "car":  # the car's definition predates the vector physics' version
+        fields["physics"] = physics_versions(scenario.plant())
+    if scenario.population is not None:
+        fields["population"] = repr(scenario.population)
+    plant, controller, noise_after_channel = scenario.loop()
+    fields["loop"] = (repr(plant), repr(controller), noise_after_channel)
+    return tuple(fields.items())
 
 
 def learned_model_hash(path: str) -> str:
