@@ -443,13 +443,75 @@ def _scratch(n_features, max_delay):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _residuals(o, z, n_features, heads, hypotheses, m, r0, r1):  # pragma: no cover - compiled
+    """``r_c[j] = o_c - sum_f z_f heads[h_j, f, c]``, each sum in the order of the features (as the reference);
+    four hypotheses at a time, their eight sums in registers."""
+    j = 0
+    while j + 4 <= m:
+        h0, h1, h2, h3 = hypotheses[j], hypotheses[j + 1], hypotheses[j + 2], hypotheses[j + 3]
+        a0 = b0 = c0 = d0 = o[0]
+        a1 = b1 = c1 = d1 = o[1]
+        for f in range(n_features):
+            zf = z[f]
+            a0 -= zf * heads[h0, f, 0]
+            a1 -= zf * heads[h0, f, 1]
+            b0 -= zf * heads[h1, f, 0]
+            b1 -= zf * heads[h1, f, 1]
+            c0 -= zf * heads[h2, f, 0]
+            c1 -= zf * heads[h2, f, 1]
+            d0 -= zf * heads[h3, f, 0]
+            d1 -= zf * heads[h3, f, 1]
+        r0[j], r1[j], r0[j + 1], r1[j + 1] = a0, a1, b0, b1
+        r0[j + 2], r1[j + 2], r0[j + 3], r1[j + 3] = c0, c1, d0, d1
+        j += 4
+    for k in range(j, m):
+        h, a0, a1 = hypotheses[k], o[0], o[1]
+        for f in range(n_features):
+            a0 -= z[f] * heads[h, f, 0]
+            a1 -= z[f] * heads[h, f, 1]
+        r0[k], r1[k] = a0, a1
+
+
+@numba.njit(cache=True)
+def _closed_means(o, z, n_x, closed_heads, hypotheses, m, mean):  # pragma: no cover - compiled
+    """The closed loop's mean per hypothesis, ``heads[h_j, n_x] o_1 + sum_f z_f heads[h_j, f]`` in the
+    reference's order; eight hypotheses at a time."""
+    j = 0
+    while j + 8 <= m:
+        h = hypotheses[j:j + 8]
+        s0, s1, s2, s3 = (closed_heads[h[0], n_x] * o[1], closed_heads[h[1], n_x] * o[1],
+                          closed_heads[h[2], n_x] * o[1], closed_heads[h[3], n_x] * o[1])
+        s4, s5, s6, s7 = (closed_heads[h[4], n_x] * o[1], closed_heads[h[5], n_x] * o[1],
+                          closed_heads[h[6], n_x] * o[1], closed_heads[h[7], n_x] * o[1])
+        for f in range(n_x):
+            zf = z[f]
+            s0 += zf * closed_heads[h[0], f]
+            s1 += zf * closed_heads[h[1], f]
+            s2 += zf * closed_heads[h[2], f]
+            s3 += zf * closed_heads[h[3], f]
+            s4 += zf * closed_heads[h[4], f]
+            s5 += zf * closed_heads[h[5], f]
+            s6 += zf * closed_heads[h[6], f]
+            s7 += zf * closed_heads[h[7], f]
+        mean[j], mean[j + 1], mean[j + 2], mean[j + 3] = s0, s1, s2, s3
+        mean[j + 4], mean[j + 5], mean[j + 6], mean[j + 7] = s4, s5, s6, s7
+        j += 8
+    for k in range(j, m):
+        h0 = hypotheses[k]
+        s0 = closed_heads[h0, n_x] * o[1]
+        for f in range(n_x):
+            s0 += z[f] * closed_heads[h0, f]
+        mean[k] = s0
+
+
+@numba.njit(cache=True)
 def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, decay, uses_phi, w0, b0, w1, b1, w2,
                b2, heads, inverse, logdet, closed_heads, closed_variances, input_head, input_variance, input_lo,
                input_hi, log_open, log_closed, half_logs, max_delay, ages):  # pragma: no cover - compiled
     """One run's step: the regressors, the MLP (if the heads use it), the mixture densities of the hypotheses
     in use (no attack; per delay the older onset and, while younger, its current age) and Page's recursions.
-    The residual sums run over the features in the outer loop so that the hypotheses' sums, each in the
-    order of the reference, are independent of one another."""
+    Every hypothesis' sums run over the features in the reference's order (:func:`_residuals`,
+    :func:`_closed_means`), a few hypotheses at a time so that their sums proceed together."""
     window, n_taus = history.shape[0], decay.shape[0]
     n_x = 2 * window + 2 * n_taus + 1
     for k in range(window):
@@ -476,19 +538,9 @@ def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, d
             m += 1
     r0, r1, mean = scratch[0], scratch[1], scratch[2]
     closed = log_closed != -np.inf
-    for j in range(m):
-        r0[j], r1[j] = o[0], o[1]
-        mean[j] = closed_heads[hypotheses[j], n_x] * o[1]
-    for f in range(n_features):
-        zf = z[f]
-        for j in range(m):
-            r0[j] -= zf * heads[hypotheses[j], f, 0]
-            r1[j] -= zf * heads[hypotheses[j], f, 1]
+    _residuals(o, z, n_features, heads, hypotheses, m, r0, r1)
     if closed:
-        for f in range(n_x):
-            zf = z[f]
-            for j in range(m):
-                mean[j] += zf * closed_heads[hypotheses[j], f]
+        _closed_means(o, z, n_x, closed_heads, hypotheses, m, mean)
     closed_input = 0.0  # the closed loop's input density, one for every hypothesis
     if closed:
         predicted = min(max(input_head @ z[:n_x], input_lo), input_hi)
