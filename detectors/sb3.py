@@ -6,8 +6,10 @@ pairs ``(u_{t-1}, y_t - ref)``, newest first, zeros before the start, as float32
 policy's probability of the alarm action; the alarm fires when it reaches the threshold (``alarm_on_low``
 False), so the detector is calibrated like any other (the greedy policy is the threshold 0.5).
 
-The policy network is evaluated in numpy (float64 copies of its layers, ``einsum``), so a run's numbers do
-not depend on how many runs share the batch; the test suite checks it against the torch policy.
+The policy network is evaluated by a compiled kernel (float64 copies of its layers, every unit's sum over
+its inputs in order, :func:`policy_probabilities`), so a run's numbers do not depend on how many runs share
+the batch or on the BLAS; the test suite checks it against :func:`reference_probabilities` (numpy) and the
+torch policy.
 """
 
 from __future__ import annotations
@@ -15,12 +17,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numba
 import numpy as np
 from scipy.special import expit
 
 from delay_env.plant import PAPER_SPEED, LinearPlant, cruise_control
 from delay_env.validation import finite_float
-from detectors.base import Detector, check_n_runs, check_threshold
+from detectors.base import DetectionResult, Detector, as_batch, check_n_runs, check_threshold, shift_inputs
 from detectors.buffer import step_inputs
 from detectors.neural import check_training_plant
 
@@ -61,6 +64,107 @@ def load_policy(path: Path):
     return layers, config
 
 
+def reference_probabilities(layers, observation: np.ndarray) -> np.ndarray:
+    """The policy's probability of action 1 (alarm) for observations (n, n_obs), in numpy: the readable
+    reference of :func:`policy_probabilities`."""
+    x = np.asarray(observation, dtype=np.float64)
+    for weight, bias, activation in layers:
+        x = np.einsum("bi,ji->bj", x, weight) + bias
+        if activation is not None:
+            x = activation(x)
+    return expit(x[:, 1] - x[:, 0])
+
+
+def kernel_layers(layers) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], bool]:
+    """:func:`policy_probabilities`' arguments: the weights transposed (inputs x units, contiguous), the
+    biases and whether the hidden activation is ReLU (else tanh)."""
+    activations = {activation for _, _, activation in layers[:-1]}
+    if len(activations) > 1:
+        raise ValueError(f"the policy's hidden layers mix activations {activations}")
+    relu = bool(activations) and activations.pop() is ACTIVATIONS["ReLU"]
+    return (tuple(np.ascontiguousarray(w.T) for w, _, _ in layers), tuple(np.array(b) for _, b, _ in layers), relu)
+
+
+@numba.njit(cache=True)
+def _tanh(v):  # pragma: no cover - compiled
+    """``tanh(v)`` from one exponential (a third of libm's tanh here), within 3e-16 of it: ``(1 - e) / (1 + e)``
+    with ``e = exp(-2 |v|)``, the sign of ``v``."""
+    e = np.exp(-2.0 * abs(v))
+    t = (1.0 - e) / (1.0 + e)
+    return t if v >= 0.0 else -t
+
+
+@numba.njit(cache=True)
+def _probability(obs, weights, biases, relu, x, h):  # pragma: no cover - compiled
+    """One observation's alarm probability: each unit's input sum in the order of its inputs, then its bias
+    and activation (hidden layers: tanh, or ReLU); the last layer's logits give ``1 / (1 + exp(l0 - l1))``.
+    ``x``, ``h``: work arrays as long as the widest layer."""
+    n_in = obs.shape[0]
+    x[:n_in] = obs
+    last = len(weights) - 1
+    for k, w in enumerate(weights):
+        n_out = w.shape[1]
+        h[:n_out] = 0.0
+        for i in range(n_in):
+            xi = x[i]
+            for j in range(n_out):
+                h[j] += xi * w[i, j]
+        b = biases[k]
+        for j in range(n_out):
+            v = h[j] + b[j]
+            if k < last:
+                v = (v if v > 0.0 else 0.0) if relu else _tanh(v)
+            x[j] = v
+        n_in = n_out
+    return 1.0 / (1.0 + np.exp(x[0] - x[1]))
+
+
+@numba.njit(cache=True)
+def _widest(n_obs, weights):  # pragma: no cover - compiled
+    width = n_obs
+    for w in weights:
+        width = max(width, w.shape[1])
+    return width
+
+
+@numba.njit(cache=True)
+def policy_probabilities(observation, weights, biases, relu):  # pragma: no cover - compiled
+    """The alarm probability for observations (n, n_obs) float64, row by row (:func:`_probability`)."""
+    width = _widest(observation.shape[1], weights)
+    x, h = np.empty(width), np.empty(width)
+    out = np.empty(observation.shape[0])
+    for r in range(observation.shape[0]):
+        out[r] = _probability(observation[r], weights, biases, relu, x, h)
+    return out
+
+
+@numba.njit(cache=True)
+def policy_run(u_prev, y, ref, window, weights, biases, relu):  # pragma: no cover - compiled
+    """The statistic (n, T) of whole runs, ``u_prev`` (n, T, n_u) the inputs before each ``y`` (n, T, n_y),
+    each run's observation window (n, history, n_u + n_y) float32 updated in place as ``update`` does: the
+    newest pair ``(u_{t-1}, y_t - ref)`` first, the input 0 at t = 0."""
+    n, T, n_u = u_prev.shape
+    history, width = window.shape[1], window.shape[2]
+    obs = np.empty(history * width)
+    size = _widest(obs.shape[0], weights)
+    x, h = np.empty(size), np.empty(size)
+    out = np.empty((n, T))
+    for r in range(n):
+        win = window[r]
+        for t in range(T):
+            for k in range(history - 1, 0, -1):
+                win[k] = win[k - 1]
+            for c in range(n_u):
+                win[0, c] = u_prev[r, t, c] if t > 0 else 0.0
+            for c in range(width - n_u):
+                win[0, n_u + c] = y[r, t, c] - ref
+            for k in range(history):
+                for c in range(width):
+                    obs[k * width + c] = win[k, c]
+            out[r, t] = _probability(obs, weights, biases, relu, x, h)
+    return out
+
+
 class SB3PolicyDetector(Detector):
     """The alarm probability of a trained ``DelayDetect-v0`` policy as a detector statistic.
 
@@ -72,7 +176,8 @@ class SB3PolicyDetector(Detector):
     ref : the reference subtracted from ``y_t`` in the observation (default the car's 60 km/h).
     """
 
-    version = 1
+    #: 2: the policy in a compiled kernel (sums in order; rounding-level changes from numpy's einsum).
+    version = 2
     alarm_on_low = False
     initial_statistic = 0.0
 
@@ -88,6 +193,7 @@ class SB3PolicyDetector(Detector):
             raise ValueError(f"SB3 model {str(self.model_path)!r} observes {n_obs} values, not a multiple of the "
                              f"plant's n_u + n_y = {width}")
         self.history = n_obs // width
+        self._kernel_layers = kernel_layers(self.layers)
         self.threshold = check_threshold(threshold, unit_interval=True)
         self.ref = finite_float("ref", ref)
         self._n_runs = 0
@@ -115,14 +221,16 @@ class SB3PolicyDetector(Detector):
         statistic = self.probability(self._window.reshape(self._n_runs, -1))
         return statistic, self.alarm_from(statistic)
 
+    def run(self, u, y, x0=None) -> DetectionResult:
+        u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
+        self.reset(y.shape[0], x0)
+        statistic = policy_run(shift_inputs(u), y, self.ref, self._window, *self._kernel_layers)
+        self._time[:] = y.shape[1]
+        return DetectionResult(statistic, self.alarm_from(statistic))
+
     def probability(self, observation: np.ndarray) -> np.ndarray:
         """The policy's probability of action 1 (alarm) for observations (n, n_obs)."""
-        x = np.asarray(observation, dtype=np.float64)
-        for weight, bias, activation in self.layers:
-            x = np.einsum("bi,ji->bj", x, weight) + bias  # einsum, not BLAS: batch-size independent
-            if activation is not None:
-                x = activation(x)
-        return expit(x[:, 1] - x[:, 0])
+        return policy_probabilities(np.asarray(observation, dtype=np.float64), *self._kernel_layers)
 
     def __repr__(self) -> str:
         return f"SB3PolicyDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
@@ -139,7 +247,7 @@ class ShippedPPODetector(SB3PolicyDetector):
     ref : the reference subtracted from ``y_t`` (default 60 km/h).
     """
 
-    version = 1
+    version = 2  # 2: the compiled policy (SB3PolicyDetector's version 2)
     shipped_models = (SHIPPED_POLICY.parent,)
 
     def __init__(self, plant: LinearPlant | None = None, threshold: float = 0.5, ref: float = PAPER_SPEED) -> None:

@@ -339,6 +339,27 @@ def test_sb3_detector_sees_the_env_observation_and_gives_the_policy_probability(
     assert np.array_equal(detector.run(np.zeros((1, 30)), np.full((1, 30), 58.0)).statistic, rows[:1])
 
 
+@pytest.mark.parametrize("spec", ["sb3", "ppo-detector-population"])
+def test_the_compiled_policy_is_its_numpy_reference_and_run_is_update(spec, sb3_model):
+    from detectors.base import Detector
+    from detectors.sb3 import ACTIVATIONS, kernel_layers, policy_probabilities, reference_probabilities
+
+    detector = load_detector(f"sb3:{sb3_model[1]}" if spec == "sb3" else spec)
+    rng = np.random.default_rng(3)
+    obs = rng.normal(scale=3.0, size=(50, detector.layers[0][0].shape[1]))
+    expected = reference_probabilities(detector.layers, obs)
+    np.testing.assert_allclose(detector.probability(obs), expected, rtol=1e-12, atol=1e-15)
+    assert 0.01 < expected.std()  # not a saturated policy
+    relu = [(w, b, ACTIVATIONS["ReLU"] if a is not None else None) for w, b, a in detector.layers]
+    np.testing.assert_allclose(policy_probabilities(obs, *kernel_layers(relu)), reference_probabilities(relu, obs),
+                               rtol=1e-12, atol=1e-15)
+    u, y = rng.normal(size=(4, 80)), 60 + 3 * rng.normal(size=(4, 80))
+    batch = detector.run(u, y).statistic
+    assert np.array_equal(batch, Detector.run(detector, u, y).statistic)  # the update path, step by step
+    detector.run(u[:, :50], y[:, :50])  # the runs go on where run() left them
+    assert np.array_equal(detector.step_many(u[:, 49:79], y[:, 50:80]), batch[:, 50:80])
+
+
 def test_sb3_detector_refuses_a_value_based_model(tmp_path):
     pytest.importorskip("stable_baselines3")
     from stable_baselines3 import DQN
