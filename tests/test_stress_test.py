@@ -11,6 +11,7 @@ import pytest
 from agents.policies import ScriptedAttacker
 from delay_env import StepDelay
 from experiments.board.report import ROW_FIELDS, attach_adaptive, table_cells
+from experiments.board.work import probe
 from experiments.stress.attackers import GreedyWhiteBox, PiecewiseSchedule
 from experiments.stress.report import adaptive_stealth, markdown, plot_summary, summarise
 from experiments.stress.setting import Setting
@@ -166,11 +167,12 @@ def test_leaderboard_merges_fresh_results_only(tmp_path):
     # a detector edited since the run is dropped (and named), the others' results stay
     other = [{**s, "detector": "e"} for s in summary]
     mixed = tmp_path / "mixed.json"
-    versions = {"d": stress_identity("d"), "e": {**stress_identity("e"), "stress": -1}}
+    identity = stress_identity("e")
+    versions = {"d": stress_identity("d"), "e": {**identity, "stress": {**identity["stress"], "damage": -1}}}
     mixed.write_text(json.dumps({"meta": {**meta, "versions": versions},
                                  "summary": summary + other}))
     partly, notes = adaptive_stealth([mixed], {"realistic": 0.01})
-    assert set(partly) == {("d", "realistic")} and any("e stale (stress -1 -> 1)" in n for n in notes)
+    assert set(partly) == {("d", "realistic")} and any("e stale (stress.damage -1 -> 2)" in n for n in notes)
     malformed = tmp_path / "malformed.json"
     malformed.write_text(json.dumps({"meta": meta, "summary": [{"stealth": 1.0}]}))  # a row without its detector
     nothing, notes = adaptive_stealth([malformed], {"realistic": 0.01})
@@ -248,12 +250,33 @@ def test_repeated_policy_holds_each_decision():
 
 def test_each_objective_is_calibrated_on_its_own_loop():
     from experiments.stress.setting import CLOSING, HORIZON
-    from experiments.stress.tasks import calibration_setting_scenario
+    from experiments.stress.tasks import CALIBRATION_SEED, calibration_setting_scenario
 
-    delay, damage = (calibration_setting_scenario("realistic", o) for o in ("delay", "damage"))
+    delay = calibration_setting_scenario("realistic")
     assert delay.closed_loop_from is None and not delay.attacked and delay.n_steps >= HORIZON
-    # damage: the loop closes at the setting's earliest closing step (the most closed-loop exposure)
-    assert damage.closed_loop_from == CLOSING[0] and not damage.attacked and damage.n_steps >= HORIZON
+    # damage: the setting's own no-attack episodes, closing at random steps like the attacked ones
+    env = Setting("population", "damage").make_env(None, None, 64)
+    closes_at = env.reset(seed=list(range(CALIBRATION_SEED, CALIBRATION_SEED + 64)))[1]["closes_at"]
+    assert CLOSING[0] <= closes_at.min() < closes_at.max() <= CLOSING[1] and np.unique(closes_at).size > 32
+
+
+@pytest.mark.parametrize(("detector", "never"), [("cusum", 1e9), ("imm", 1e-300)])
+def test_clean_maxima_are_the_environment_s_own_statistic(detector, never):
+    """The damage calibration's scores equal the statistic the episodes' detector computes (at a threshold
+    it never reaches), for a detector alarming high and one alarming low."""
+    from experiments.stress.stealth import clean_maxima
+
+    setting, seeds = Setting("population", "damage", horizon=200), list(range(40, 48))
+    low = probe((detector, "{}"))["alarm_on_low"]
+    maxima = clean_maxima(setting, detector, seeds, alarm_on_low=low)
+    env = setting.make_env(detector, never, len(seeds))
+    env.reset(seed=seeds)
+    best = np.full(len(seeds), -np.inf)
+    for _ in range(setting.horizon):
+        _, _, terminated, _, info = env.step(np.zeros(len(seeds), dtype=np.int64))
+        assert not terminated.any()
+        best = np.maximum(best, -info["statistic"] if low else info["statistic"])
+    assert np.array_equal(maxima, best) and np.unique(maxima).size == len(seeds)
 
 
 def test_learned_attacker_training_is_deterministic_for_a_seed():

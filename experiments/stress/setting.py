@@ -69,9 +69,9 @@ class Setting:
         return {"family": self.family, "horizon": self.horizon, "max_delay": self.max_attack_delay,
                 "reward": self.objective, "closed_loop_from": CLOSING if self.objective == "damage" else None}
 
-    def make_env(self, detector: str, threshold: float | None, n_envs: int, *, observe_statistic: bool = False,
-                 autoreset_mode: str = "next_step") -> DelayAttackVectorEnv:
-        """The native vector env with ``detector`` at ``threshold`` (None: its default)."""
+    def make_env(self, detector: str | None, threshold: float | None, n_envs: int, *,
+                 observe_statistic: bool = False, autoreset_mode: str = "next_step") -> DelayAttackVectorEnv:
+        """The native vector env with ``detector`` (None: none) at ``threshold`` (None: its default)."""
         kwargs = {} if threshold is None else {"threshold": float(threshold)}
         return DelayAttackVectorEnv(num_envs=n_envs, detector=detector, detector_kwargs=kwargs,
                                     alarm_penalty=ALARM_PENALTY, observe_statistic=observe_statistic,

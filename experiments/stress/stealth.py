@@ -77,6 +77,31 @@ def rollout(policy, setting: Setting, detector: str, threshold: float | None, se
     return Rollout(alarm, delay, error, closes_at)
 
 
+def clean_maxima(setting: Setting, detector: str, seeds, *, alarm_on_low: bool) -> np.ndarray:
+    """Each no-attack episode's largest alarm score over the horizon (the statistic, negated when the
+    detector alarms low): the episodes of :func:`rollout` with the same seeds (the setting's loop and closing
+    law), the detector fed what the environment's would be fed, step by step, but outside it, so that no
+    alarm ends an episode."""
+    from detectors.protocol import check_update
+    from detectors.registry import load_detector
+
+    seeds = [int(s) for s in seeds]
+    n = len(seeds)
+    env = setting.make_env(None, None, n)
+    env.reset(seed=seeds)
+    logic = env.logic
+    det = load_detector(detector, plant=logic.plant)
+    det.reset(n, logic.core.x.copy())
+    best = np.full(n, -np.inf)
+    no_attack = np.zeros(n, dtype=np.int64)
+    for _ in range(setting.horizon):
+        env.step(no_attack)
+        statistic, _ = check_update(det.update(logic.u_before_delivery, logic.core.delivered), n, detector=det)
+        np.maximum(best, -statistic if alarm_on_low else statistic, out=best)
+    env.close()
+    return best
+
+
 @dataclass(frozen=True)
 class Stealth:
     """An attacker's evaluation (means over episodes with standard errors, Wilson 95 % intervals).

@@ -1,11 +1,13 @@
 """Units of stress-test work (cached, run on isolated worker processes like the board's chunks).
 
 - :class:`CalibrationTask`: a detector's calibrated threshold for a stress episode of one family and
-  objective: the board's calibration scenario of the loop (no attack, its own seed; for the damage
-  objective the closed loop's, whose controller closes at the earliest closing step of
-  :data:`experiments.stress.setting.CLOSING`, the most closed-loop exposure), each run's largest alarm score
-  over the first ``horizon`` steps, the most permissive level whose false-alarm probability per episode is
-  within the budget with 95 % confidence (:mod:`experiments.board.calibration`).
+  objective, from each no-attack run's largest alarm score over the first ``horizon`` steps: the most
+  permissive level whose false-alarm probability per episode is within the budget with 95 % confidence
+  (:mod:`experiments.board.calibration`). The runs: for the delay objective the board's calibration scenario
+  of the loop (open loop, its own seed); for the damage objective no-attack episodes of the setting itself
+  (seeds from :data:`CALIBRATION_SEED`), whose controller takes over at a step drawn from
+  :data:`experiments.stress.setting.CLOSING` like the attacked episodes' (stress version 1 used the board's
+  closed-loop calibration runs, closing at 10 s, and left three detectors above the budget in the episodes).
 - :class:`AttackTask`: one member of the attacker suite against a detector at that threshold: scripted
   schedules (with the random floor and the white-box greedy attacker), CMA-ES search, or a learned attacker
   for one seed; each scored on selection episodes (to choose among snapshots and attackers) and on disjoint
@@ -23,15 +25,17 @@ from dataclasses import asdict, dataclass
 from delay_env.plant import FAMILIES
 from delay_env.population import POPULATIONS
 from experiments.board import calibration as cal
-from experiments.board.suite import CALIBRATION, CLOSED_CALIBRATION, FAMILY_VERSIONS, Scenario, family_suite
+from experiments.board.suite import CALIBRATION, FAMILY_VERSIONS, Scenario, family_suite
 from experiments.board.work import detector_identity, failure, numbers_identity, probe, run_task
-from experiments.stress.setting import CLOSING, Setting
+from experiments.stress.setting import Setting
+from experiments.stress.stealth import NoAttack, clean_maxima, episode_scores, rollout, summarise
 
 #: Bump when the layout of a cached result changes.
 RESULT_FORMAT = 1
 #: First seeds of the episode sets (disjoint from each other and from every training seed, which are below
-#: 10 000 000): evaluation (reported), selection (choosing snapshots and the strongest attacker), search.
-EVAL_SEED, SELECTION_SEED, SEARCH_SEED = 10_000_000, 20_000_000, 30_000_000
+#: 10 000 000): evaluation (reported), selection (choosing snapshots and the strongest attacker), search,
+#: calibration (the damage objective's no-attack episodes).
+EVAL_SEED, SELECTION_SEED, SEARCH_SEED, CALIBRATION_SEED = 10_000_000, 20_000_000, 30_000_000, 40_000_000
 #: Steps the second white-box greedy attacker checks ahead (1 is myopic; 5 measured best of 1, 5, 20
 #: against the IMM; 20 is too cautious).
 LOOKAHEAD = 5
@@ -41,23 +45,25 @@ SUITE = ("scripted", "cma-es", "ppo", "recurrent-ppo", "ppo-whitebox")
 WHITE_BOX = {"ppo-whitebox": True, "white-box greedy": True}
 
 
-#: Version of the stress test's numbers: its attackers, episodes, scoring and training (``experiments/stress/``,
-#: ``agents/policies.py``); bump it when they change.
-STRESS_VERSION = 1
+#: Version of the stress test's numbers per objective: its attackers, episodes, calibration, scoring and
+#: training (``experiments/stress/``, ``agents/policies.py``); bump an objective's when its numbers change.
+#: Damage 2: calibrated on the setting's own no-attack episodes (their closing law), not on closing at 10 s.
+STRESS_VERSIONS = {"delay": 1, "damage": 2}
 
 
 @functools.cache
-def stress_identity(detector: str, family: str = "realistic") -> dict:
-    """Everything besides a task's own fields that decides a detector's stress numbers, declared: the stress,
-    board, suite, families' and physics' versions, the installed numerical packages and the detector's
-    :func:`~experiments.board.work.detector_identity`. It keys every task and is recorded per detector in
+def stress_identity(detector: str, family: str = "realistic", objective: str | None = None) -> dict:
+    """Everything besides a task's own fields that decides a detector's stress numbers, declared: the stress
+    version (of ``objective``; every objective's when None), board, suite, families' and physics' versions,
+    the installed numerical packages and the detector's :func:`~experiments.board.work.detector_identity`.
+    An objective's keys every task of it; the all-objectives one is recorded per detector in
     ``stress_test.json`` (its ``meta.versions``), whose rows are fresh while it is unchanged. An attacked
     population (``family``) adds its own version to the loop families'."""
     families = {family: FAMILY_VERSIONS[family] for family in FAMILIES}  # the loop families it attacks
     if family in POPULATIONS:
         families[family] = FAMILY_VERSIONS[family]
-    return {"stress": STRESS_VERSION, **numbers_identity(), "families": families,
-            "detector": detector_identity(detector)}
+    stress = dict(STRESS_VERSIONS) if objective is None else STRESS_VERSIONS[objective]
+    return {"stress": stress, **numbers_identity(), "families": families, "detector": detector_identity(detector)}
 
 
 @dataclass(frozen=True)
@@ -70,7 +76,8 @@ class CalibrationTask:
     runs: int
 
     def key(self) -> dict:
-        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector, self.family), **asdict(self)}
+        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector, self.family, self.objective),
+                **asdict(self)}
 
     @property
     def cache_name(self) -> str:
@@ -88,32 +95,34 @@ def run_calibration(task: CalibrationTask) -> dict:
     probed = probe((task.detector, "{}"))
     if probed["status"] != "ok":
         return probed
-    scenario = calibration_setting_scenario(task.family, task.objective)
-    if task.horizon > scenario.n_steps:
-        return failure(f"horizon {task.horizon} exceeds the calibration runs' {scenario.n_steps} steps")
-    records = []
-    for first in range(0, task.runs, 500):
-        done = run_task(Task(task.detector, "{}", scenario, first, min(500, task.runs - first),
-                             (probed["threshold"],), probed["source"]))
-        if done["status"] != "ok":
-            return done
-        records += done["pre_records"]
-    c = cal.calibrate(cal.window_maxima(records, task.horizon), task.fa_budget)
     low = probed["alarm_on_low"]
+    if task.objective == "damage":
+        try:
+            maxima = clean_maxima(Setting(task.family, "damage", horizon=task.horizon), task.detector,
+                                  range(CALIBRATION_SEED, CALIBRATION_SEED + task.runs), alarm_on_low=low)
+        except Exception as err:  # noqa: BLE001 - a broken detector is reported, the others go on
+            return failure(err)
+    else:
+        scenario = calibration_setting_scenario(task.family)
+        if task.horizon > scenario.n_steps:
+            return failure(f"horizon {task.horizon} exceeds the calibration runs' {scenario.n_steps} steps")
+        records = []
+        for first in range(0, task.runs, 500):
+            done = run_task(Task(task.detector, "{}", scenario, first, min(500, task.runs - first),
+                                 (probed["threshold"],), probed["source"]))
+            if done["status"] != "ok":
+                return done
+            records += done["pre_records"]
+        maxima = cal.window_maxima(records, task.horizon)
+    c = cal.calibrate(maxima, task.fa_budget)
     return {"status": "ok", "error": None, "threshold": -c.level if low else c.level, "alarm_on_low": low,
             "default_threshold": probed["threshold"], "allowed": c.allowed, "runs": c.runs, "upper": c.upper,
             "feasible": c.feasible}
 
 
-def calibration_setting_scenario(family: str, objective: str) -> Scenario:
-    """The board's calibration scenario for a stress setting: the open loop's for "delay", the closed loop's
-    for "damage" (checked to close at the setting's earliest closing step)."""
-    name = CLOSED_CALIBRATION if objective == "damage" else CALIBRATION
-    scenario = next(s for s in family_suite(family) if s.name == name)
-    if objective == "damage" and scenario.closed_loop_from != CLOSING[0]:
-        raise ValueError(f"the closed-loop calibration of family {family!r} closes at {scenario.closed_loop_from}, "
-                         f"not at the damage setting's earliest closing step {CLOSING[0]}")
-    return scenario
+def calibration_setting_scenario(family: str) -> Scenario:
+    """The board's open-loop calibration scenario of ``family``: the delay objective's calibration runs."""
+    return next(s for s in family_suite(family) if s.name == CALIBRATION)
 
 
 @dataclass(frozen=True)
@@ -135,7 +144,8 @@ class AttackTask:
     def key(self) -> dict:
         fields = asdict(self)
         fields["setting"] = asdict(self.setting)
-        return {"format": RESULT_FORMAT, "identity": stress_identity(self.detector, self.setting.family), **fields}
+        identity = stress_identity(self.detector, self.setting.family, self.setting.objective)
+        return {"format": RESULT_FORMAT, "identity": identity, **fields}
 
     @property
     def cache_name(self) -> str:
@@ -151,16 +161,12 @@ class _Scorer:
     """Scores attackers of a task on its selection and evaluation episodes (no-attack arms computed once)."""
 
     def __init__(self, task: AttackTask) -> None:
-        from experiments.stress.stealth import NoAttack, rollout
-
         self.task = task
         self.clean = {name: rollout(NoAttack(), task.setting, task.detector, task.threshold,
                                     range(first, first + task.episodes))
                       for name, first in (("selection", SELECTION_SEED), ("evaluation", EVAL_SEED))}
 
     def score(self, policy, *, white_box_obs: bool = False) -> dict:
-        from experiments.stress.stealth import episode_scores, rollout, summarise
-
         t = self.task
         out = {}
         for name, first in (("selection", SELECTION_SEED), ("evaluation", EVAL_SEED)):
