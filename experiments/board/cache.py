@@ -33,7 +33,13 @@ def digest(value) -> str:
 
 
 def checksum(key: dict, result: dict) -> str:
-    return digest([key, result])
+    """SHA-256 of the canonical text of ``[key, result]``."""
+    return _checksum_of(canonical(key), canonical(result))
+
+
+def _checksum_of(key_text: str, result_text: str) -> str:
+    """:func:`checksum` from the canonical texts of the key and the result."""
+    return hashlib.sha256(f"[{key_text},{result_text}]".encode()).hexdigest()
 
 
 def stored_checksum(text: str, key) -> str | None:
@@ -45,8 +51,7 @@ def stored_checksum(text: str, key) -> str | None:
     at = len(start) + 64  # after the checksum's hex digits
     if not (text.startswith(start) and text.startswith(middle, at) and text.endswith("}")):
         return None
-    result_text = text[at + len(middle):-1]
-    return hashlib.sha256(f"[{key_text},{result_text}]".encode()).hexdigest()
+    return _checksum_of(key_text, text[at + len(middle):-1])
 
 
 class ResultCache:
@@ -83,9 +88,8 @@ class ResultCache:
         if result.get("status") != "ok":
             return
         key_text, result_text = canonical(task.key()), canonical(result)
-        check = hashlib.sha256(f"[{key_text},{result_text}]".encode()).hexdigest()  # checksum(key, result)
-        # canonical({"checksum": ..., "key": ..., "result": ...}), with the result encoded once
-        text = f'{{"checksum":"{check}","key":{key_text},"result":{result_text}}}'
+        # canonical({"checksum": ..., "key": ..., "result": ...}), the result encoded once
+        text = f'{{"checksum":"{_checksum_of(key_text, result_text)}","key":{key_text},"result":{result_text}}}'
         fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f".tmp-{os.getpid()}-", suffix=".json")
         try:
             with os.fdopen(fd, "w") as f:
