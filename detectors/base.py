@@ -12,7 +12,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -34,6 +34,50 @@ class DetectionResult:
     alarm: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class Stop:
+    """Where a reader of :meth:`Detector.run` stops reading: each run at its first step ``t >= after[run]``
+    whose statistic reaches ``level`` (``>= level``; the detectors that stop early alarm high). A detector
+    with ``stops_early`` may end the run there; its statistic after that step holds the step's value, so
+    every first passage of a level up to ``level`` after ``after`` and everything before ``after`` are the
+    full run's, bit for bit.
+
+    Attributes
+    ----------
+    level : the highest level read (finite).
+    after : (n_runs,) the first step of each run at which it may stop (the attack's onset on the board).
+    """
+
+    level: float
+    after: np.ndarray
+
+    def steps(self, statistic: np.ndarray) -> np.ndarray:
+        """Steps of each run up to and including its stop (``T`` for a run that never stops)."""
+        n_runs, n_steps = statistic.shape
+        hit = (np.arange(n_steps)[None, :] >= np.asarray(self.after)[:, None]) & (statistic >= self.level)
+        return np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, n_steps)
+
+
+class StopsEarly(Protocol):
+    """A detector with ``stops_early``: its ``run`` takes a :class:`Stop`."""
+
+    def run(self, u, y, x0=None, stop: Stop | None = None) -> DetectionResult: ...
+
+
+def stop_arguments(stop: Stop | None, n_runs: int, n_steps: int) -> tuple[float, np.ndarray]:
+    """``(level, after)`` of ``stop`` checked for ``n_runs`` runs of ``n_steps``, as the compiled kernels take
+    them; no stop is an infinite level (never reached by a finite statistic)."""
+    if stop is None:
+        return np.inf, np.zeros(n_runs, dtype=np.int64)
+    level = finite_float("stop.level", stop.level)
+    after = np.asarray(stop.after)
+    if after.shape != (n_runs,) or not np.issubdtype(after.dtype, np.integer):
+        raise ValueError(f"stop.after must be {n_runs} integers (one per run), got {after.dtype} {after.shape}")
+    if n_runs and (after.min() < 0 or after.max() > n_steps):
+        raise ValueError(f"stop.after must lie in [0, {n_steps}], got {after.min()} ... {after.max()}")
+    return level, after.astype(np.int64)
+
+
 class Detector(ABC):
     """Base class: subclasses set ``threshold`` and ``alarm_on_low`` and implement ``reset``/``update``."""
 
@@ -48,6 +92,9 @@ class Detector(ABC):
     version: ClassVar[int] = 0
     #: Files or folders of ``detectors/models`` the defaults read (keyed by their content).
     shipped_models: ClassVar[tuple[Path, ...]] = ()
+    #: True if ``run(u, y, x0, stop=Stop(...))`` ends each run where its reader stops (:class:`Stop`,
+    #: :class:`StopsEarly`).
+    stops_early: bool = False
 
     @abstractmethod
     def reset(self, n_runs: int, x0=None) -> None:

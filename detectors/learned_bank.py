@@ -47,7 +47,16 @@ import numba
 import numpy as np
 
 from delay_env.plant import PAPER_SPEED, LinearPlant
-from detectors.base import DetectionResult, Detector, as_batch, as_step, check_n_runs, check_threshold
+from detectors.base import (
+    DetectionResult,
+    Detector,
+    Stop,
+    as_batch,
+    as_step,
+    check_n_runs,
+    check_threshold,
+    stop_arguments,
+)
 from detectors.neural import check_training_plant
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "learned_bank.npz"
@@ -309,6 +318,7 @@ class LearnedBankDetector(Detector):
     shipped_models = (SHIPPED_MODEL,)
 
     alarm_on_low = False
+    stops_early = True
 
     def __init__(self, model: str | Path | None = None, threshold: float = 15.0,
                  plant: LinearPlant | None = None) -> None:
@@ -351,10 +361,11 @@ class LearnedBankDetector(Detector):
         self._started[:] = True
         return statistic, self.alarm_from(statistic)
 
-    def run(self, u, y, x0=None) -> DetectionResult:
+    def run(self, u, y, x0=None, stop: Stop | None = None) -> DetectionResult:
+        """Whole runs in the compiled kernel; with ``stop``, each run ends where its reader stops."""
         u, y = as_batch(u, y, n_u=1, n_y=1)
         obs = observations(y[..., 0], u[..., 0], self.model.config)
-        statistic = bank_kernel(obs, *self._kernel_arguments)
+        statistic = bank_kernel(obs, *stop_arguments(stop, *y.shape[:2]), *self._kernel_arguments)
         self.reset(y.shape[0])  # a later update() starts fresh runs
         return DetectionResult(statistic, self.alarm_from(statistic))
 
@@ -411,10 +422,12 @@ def bank_update(obs, history, averages, sums, age, decay, uses_phi, w0, b0, w1, 
 
 
 @numba.njit(cache=True)
-def bank_kernel(obs, decay, uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads, closed_variances,
-                input_head, input_variance, input_lo, input_hi, log_open, log_closed, half_logs, max_delay,
-                ages):  # pragma: no cover - compiled
-    """The statistic (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`)."""
+def bank_kernel(obs, stop_level, stop_after, decay, uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet,
+                closed_heads, closed_variances, input_head, input_variance, input_lo, input_hi, log_open, log_closed,
+                half_logs, max_delay, ages):  # pragma: no cover - compiled
+    """The statistic (n, T) for scaled observations (n, T, 2), run by run (the step of :func:`bank_update`);
+    run ``i`` ends at its first step ``t >= stop_after[i]`` whose statistic reaches ``stop_level``, the
+    later values that one (:class:`detectors.base.Stop`)."""
     n, T, _ = obs.shape
     window = (w0.shape[1] - 2 * decay.shape[0] - 1) // 2
     z, scratch, hypotheses, slots = _scratch(heads.shape[1], max_delay)
@@ -430,6 +443,9 @@ def bank_kernel(obs, decay, uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, lo
                                    uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads,
                                    closed_variances, input_head, input_variance, input_lo, input_hi, log_open,
                                    log_closed, half_logs, max_delay, ages)
+            if t >= stop_after[i] and out[i, t] >= stop_level:
+                out[i, t + 1:] = out[i, t]
+                break
     return out
 
 

@@ -37,7 +37,7 @@ from scipy.special import expit
 
 from delay_env.plant import PAPER_SPEED, HumanDriver, LinearPlant, cruise_control
 from delay_env.validation import finite_float
-from detectors.base import DetectionResult, as_batch, check_threshold, shift_inputs
+from detectors.base import DetectionResult, Stop, as_batch, check_threshold, shift_inputs, stop_arguments
 from detectors.baselines import BACKENDS, NominalInnovations, _PlantDetector
 from detectors.loop_bank import LoopBank
 from detectors.neural_numba import gru_steps
@@ -207,6 +207,8 @@ class NeuralDelayDetector(_PlantDetector):
         check_training_plant(self.model.config, plant, self.model_path)
         #: "cusum" models give per-step evidence (a log likelihood ratio), summed by Page's CUSUM
         self.cusum = self.model.config.get("statistic", "posterior") == "cusum"
+        #: the compiled GRU stops on the probability, which is the statistic of a posterior model only
+        self.stops_early = backend != "numpy" and not self.cusum
         self.threshold = check_threshold(threshold, unit_interval=not self.cusum)
         self.ref = finite_float("ref", self.model.config.get("ref", PAPER_SPEED) if ref is None else ref)
         self._bank = loop_bank(plant, self.ref, self.model.loop_bank)
@@ -271,15 +273,18 @@ class NeuralDelayDetector(_PlantDetector):
         self._sum = total
         return statistic
 
-    def _compiled(self, lagged: np.ndarray, current: np.ndarray) -> np.ndarray:
+    def _compiled(self, lagged: np.ndarray, current: np.ndarray, stop: Stop | None = None) -> np.ndarray:
         probability = np.empty(current.shape[:2])
         gru_steps(self._h, np.ascontiguousarray(lagged), np.ascontiguousarray(current), *self._kernel_weights,
-                  probability)
+                  probability, *stop_arguments(stop, *current.shape[:2]))
         return probability
 
-    def run(self, u, y, x0=None) -> DetectionResult:
+    def run(self, u, y, x0=None, stop: Stop | None = None) -> DetectionResult:
         """Whole horizons at once (the compiled GRU runs over all steps in one call); the same numbers as
-        streaming :meth:`update`."""
+        streaming :meth:`update`. With ``stop`` (a posterior model), each run ends where its reader stops (its
+        state then stays at the stop: call ``reset`` before streaming on)."""
+        if not self.stops_early:
+            stop = None
         if self.gru_backend == "numpy":
             return super().run(u, y, x0)
         m = self.model
@@ -291,7 +296,7 @@ class NeuralDelayDetector(_PlantDetector):
         before = _y_before(y, m.lag_differences)
         self._y_recent = before[:, before.shape[1] - m.lag_differences:][:, ::-1].copy()
         self._time = self._time + y.shape[1]
-        statistic = self._accumulate(self._compiled(lagged, features[:, :, m.windowed:]))
+        statistic = self._accumulate(self._compiled(lagged, features[:, :, m.windowed:], stop))
         return DetectionResult(statistic, self.alarm_from(statistic))
 
     def __repr__(self) -> str:

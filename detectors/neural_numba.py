@@ -20,9 +20,11 @@ def _sigmoid(x):
 
 
 @numba.njit(cache=True)
-def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, head_weight, head_bias, probability):
+def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, head_weight, head_bias, probability,
+              stop_level, stop_after):
     """Advance every run over T steps from its hidden state ``h`` (n_runs, H), in place; write
-    ``sigmoid(logit)`` to ``probability`` (n_runs, T).
+    ``sigmoid(logit)`` to ``probability`` (n_runs, T). Run ``r`` ends at its first step ``t >= stop_after[r]``
+    whose probability reaches ``stop_level``, the later values that one (:class:`detectors.base.Stop`).
 
     The input of step t is the window of ``lagged`` (n_runs, T + window - 1, Fw) ending at step t, newest
     first, then ``current[:, t]`` (n_runs, T, Fc): :func:`detectors.neural.gru_inputs`' order, read in place
@@ -62,3 +64,6 @@ def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, he
                 h[r, j] = (1.0 - update) * new + update * h[r, j]
                 logit += head_weight[j] * h[r, j]
             probability[r, t] = _sigmoid(logit)
+            if t >= stop_after[r] and probability[r, t] >= stop_level:
+                probability[r, t + 1:] = probability[r, t]
+                break

@@ -23,7 +23,16 @@ from scipy.special import expit
 
 from delay_env.plant import PAPER_SPEED, LinearPlant, cruise_control
 from delay_env.validation import finite_float
-from detectors.base import DetectionResult, Detector, as_batch, check_n_runs, check_threshold, shift_inputs
+from detectors.base import (
+    DetectionResult,
+    Detector,
+    Stop,
+    as_batch,
+    check_n_runs,
+    check_threshold,
+    shift_inputs,
+    stop_arguments,
+)
 from detectors.buffer import step_inputs
 from detectors.neural import check_training_plant
 
@@ -139,10 +148,12 @@ def policy_probabilities(observation, weights, biases, relu):  # pragma: no cove
 
 
 @numba.njit(cache=True)
-def policy_run(u_prev, y, ref, window, weights, biases, relu):  # pragma: no cover - compiled
+def policy_run(u_prev, y, ref, window, stop_level, stop_after, weights, biases, relu):  # pragma: no cover - compiled
     """The statistic (n, T) of whole runs, ``u_prev`` (n, T, n_u) the inputs before each ``y`` (n, T, n_y),
     each run's observation window (n, history, n_u + n_y) float32 updated in place as ``update`` does: the
-    newest pair ``(u_{t-1}, y_t - ref)`` first, the input 0 at t = 0."""
+    newest pair ``(u_{t-1}, y_t - ref)`` first, the input 0 at t = 0. Run ``r`` ends at its first step
+    ``t >= stop_after[r]`` whose statistic reaches ``stop_level``, the later values that one
+    (:class:`detectors.base.Stop`)."""
     n, T, n_u = u_prev.shape
     history, width = window.shape[1], window.shape[2]
     obs = np.empty(history * width)
@@ -162,6 +173,9 @@ def policy_run(u_prev, y, ref, window, weights, biases, relu):  # pragma: no cov
                 for c in range(width):
                     obs[k * width + c] = win[k, c]
             out[r, t] = _probability(obs, weights, biases, relu, x, h)
+            if t >= stop_after[r] and out[r, t] >= stop_level:
+                out[r, t + 1:] = out[r, t]
+                break
     return out
 
 
@@ -180,6 +194,7 @@ class SB3PolicyDetector(Detector):
     version = 2
     alarm_on_low = False
     initial_statistic = 0.0
+    stops_early = True
 
     def __init__(self, model: str | Path, plant: LinearPlant | None = None, threshold: float = 0.5,
                  ref: float = PAPER_SPEED) -> None:
@@ -221,10 +236,13 @@ class SB3PolicyDetector(Detector):
         statistic = self.probability(self._window.reshape(self._n_runs, -1))
         return statistic, self.alarm_from(statistic)
 
-    def run(self, u, y, x0=None) -> DetectionResult:
+    def run(self, u, y, x0=None, stop: Stop | None = None) -> DetectionResult:
+        """Whole runs in the compiled kernel; with ``stop``, each run ends where its reader stops (its window
+        then stays at the stop: call ``reset`` before streaming on)."""
         u, y = as_batch(u, y, n_u=self.plant.n_u, n_y=self.plant.n_y)
         self.reset(y.shape[0], x0)
-        statistic = policy_run(shift_inputs(u), y, self.ref, self._window, *self._kernel_layers)
+        statistic = policy_run(shift_inputs(u), y, self.ref, self._window, *stop_arguments(stop, *y.shape[:2]),
+                               *self._kernel_layers)
         self._time[:] = y.shape[1]
         return DetectionResult(statistic, self.alarm_from(statistic))
 

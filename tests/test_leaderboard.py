@@ -580,3 +580,58 @@ def test_the_command_runs_on_a_plant_of_the_zoo(tmp_path):
     assert {r["plant"] for r in board["rows"]} == {"quadruple_tank"} and rows
     assert all(r["status"] == "ok" and r["scenario"] == "ramp" for r in rows)
     assert "quadruple_tank/realistic" in done.stdout and (tmp_path / "add_bars_quadruple_tank-realistic.png").is_file()
+
+
+@pytest.mark.parametrize("spec", ["learned-bank-population", "neural-population", "ppo-detector-population"])
+def test_a_detector_that_stops_early_gives_the_board_the_numbers_of_its_full_runs(spec):
+    """Each run ends at the first passage of the highest threshold after the onset: what ``reduce`` reads
+    is the full run's, bit for bit, everything before the stop too, and the later steps were not computed."""
+    from detectors.base import Stop
+    from detectors.registry import load_detector
+    from experiments.board.suite import default_suite
+    from experiments.board.work import reduce
+
+    s = next(s for s in default_suite(families=("population",)) if s.name == "ramp")
+    u, y, onset, x0 = s.simulate(0, 24)
+    u, y = u[:, :900], y[:, :900]
+    onset = np.minimum(onset, 900)
+    det = load_detector(spec, plant=s.plant())
+    assert det.stops_early
+    full = det.run(u, y, x0=x0).statistic
+    thresholds = (det.threshold, *np.quantile(full[:, 600:], [0.2, 0.5]))
+    stop = Stop(max(thresholds), onset)
+    stopped = det.run(u, y, x0=x0, stop=stop).statistic
+    assert reduce(stopped, onset, thresholds, False) == reduce(full, onset, thresholds, False)
+    steps = stop.steps(stopped)
+    assert steps.sum() < 0.95 * full.size  # not vacuous: runs did stop
+    for run, n in enumerate(steps):
+        np.testing.assert_array_equal(stopped[run, :n], full[run, :n])
+        assert (stopped[run, n:] == full[run, n - 1]).all()
+
+
+def test_a_bad_stop_is_refused_naming_the_field():
+    from detectors.base import Stop
+    from detectors.registry import load_detector
+
+    det = load_detector("ppo-detector-population")
+    u, y = np.zeros((2, 10)), np.full((2, 10), 60.0)
+    for stop, field in [(Stop(np.nan, np.zeros(2, dtype=int)), "stop.level"),
+                        (Stop(0.5, np.zeros(3, dtype=int)), "stop.after"),
+                        (Stop(0.5, np.array([0.0, 1.0])), "stop.after"),
+                        (Stop(0.5, np.array([0, 11])), "stop.after")]:
+        with pytest.raises(ValueError, match=field):
+            det.run(u, y, stop=stop)
+
+
+def test_a_board_task_is_the_same_whether_its_detector_stops_early_or_not(monkeypatch):
+    from detectors.sb3 import SB3PolicyDetector
+    from experiments.board.suite import default_suite
+
+    s = next(s for s in default_suite(families=("population",)) if s.name == "ramp")
+    task = Task("ppo-detector-population", "{}", s, 0, 8, (0.5, 0.3, 0.9))
+    stopped = run_task(task)
+    monkeypatch.setattr(SB3PolicyDetector, "stops_early", False)
+    full = run_task(task)
+    assert stopped.pop("us_per_step") > 0 and full.pop("us_per_step") > 0
+    assert stopped == full
+    assert min(full["tau"][2]) < full["n_steps"]  # some runs pass the highest level: they end early

@@ -85,8 +85,8 @@ def test_step_without_the_mlp_equals_the_step_with_it_when_the_heads_do_not_use_
     arguments = kernel_arguments(model)
     assert not arguments[1]
     obs = observations(y, u, model.config)
-    skipped = bank_kernel(obs, *arguments)
-    full = bank_kernel(obs, arguments[0], True, *arguments[2:])
+    skipped = bank_kernel(obs, np.inf, np.zeros(len(obs), dtype=np.int64), *arguments)
+    full = bank_kernel(obs, np.inf, np.zeros(len(obs), dtype=np.int64), arguments[0], True, *arguments[2:])
     np.testing.assert_array_equal(skipped, full)
     np.testing.assert_allclose(skipped, reference_statistic(model, u, y), rtol=1e-10, atol=1e-10)
     assert skipped.max() > 0  # not vacuous

@@ -16,12 +16,14 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
 from delay_env import PLANTS
 from delay_env.core import PHYSICS_VERSION
 from delay_env.versions import file_digest, package_versions
+from detectors.base import Stop, StopsEarly
 from detectors.protocol import check_statistics
 from detectors.registry import BUILTIN, MODEL_CLASSES, load_detector, model_file
 from detectors.sb3 import CONFIG_NAME
@@ -158,15 +160,19 @@ def run_task(task: Task) -> dict:
     u, y, onset, x0 = simulated_chunk(task.scenario, task.first_run, task.n_runs)
     try:
         det = load_detector(task.detector, plant=task.scenario.plant(), **json.loads(task.detector_kwargs))
+        low = bool(getattr(det, "alarm_on_low", True))
+        # a detector that stops early ends each run where reduce() stops reading it: at the first passage,
+        # after the onset, of the highest threshold
+        stop = Stop(max(task.thresholds), onset) if det.stops_early and task.thresholds and not low else None
         start = time.perf_counter()
-        result = det.run(u, y, x0=x0)
+        result = det.run(u, y, x0=x0) if stop is None else cast(StopsEarly, det).run(u, y, x0=x0, stop=stop)
         seconds = time.perf_counter() - start
         statistic = check_statistics(result.statistic, y.shape[:2], detector=det)
-        low = bool(getattr(det, "alarm_on_low", True))
     except Exception as err:  # noqa: BLE001 - any detector failure is reported, not raised
         return failure(err)
+    computed = statistic.size if stop is None else int(stop.steps(statistic).sum())
     return {"status": "ok", "error": None, "onset": onset.tolist(), "n_steps": int(y.shape[1]),
-            "alarm_on_low": low, "us_per_step": 1e6 * seconds / statistic.size,
+            "alarm_on_low": low, "us_per_step": 1e6 * seconds / max(computed, 1),
             **reduce(statistic, onset, task.thresholds, low)}
 
 
