@@ -177,18 +177,21 @@ def _predict(mean, cov, u, a, b, q, rho, q_bias, depth):
 
 
 @numba.njit(cache=True)
-def _filter_step(m, P, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, depth, ph1, ph2, fresh):
+def _filter_step(m, P, head, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, depth, ph1, ph2):
     """One filter's update with ``y_t`` read at delay ``d`` and the operator's channel, then its prediction,
-    in place; returns the step's log predictive density."""
+    in place; returns the step's log predictive density. The lags are a ring: ``x_{t-l}`` sits at entry
+    ``(head - l) % depth`` (the bias at ``depth``), so the prediction writes the newest lag over the oldest
+    instead of shifting the whole covariance; every number is the shifted layout's."""
     size, bias = depth + 1, depth
+    at_d, at_lag = (head - d) % depth, (head - L) % depth
     for j in range(size):
-        ph1[j] = c * P[j, d]
-        ph2[j] = k * (c * P[j, L] + P[j, bias])
-    s11 = c * ph1[d] + r
-    s12 = k * (c * ph1[L] + ph1[bias])
-    s22 = k * (c * ph2[L] + ph2[bias]) + r_u
-    e1 = y_t - c * m[d]
-    e2 = o_t - k * (c * m[L] + m[bias])
+        ph1[j] = c * P[j, at_d]
+        ph2[j] = k * (c * P[j, at_lag] + P[j, bias])
+    s11 = c * ph1[at_d] + r
+    s12 = k * (c * ph1[at_lag] + ph1[bias])
+    s22 = k * (c * ph2[at_lag] + ph2[bias]) + r_u
+    e1 = y_t - c * m[at_d]
+    e2 = o_t - k * (c * m[at_lag] + m[bias])
     det = s11 * s22 - s12**2
     loglik = -0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det + np.log((2 * np.pi) ** 2 * det))
     for j in range(size):
@@ -197,26 +200,19 @@ def _filter_step(m, P, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, 
         m[j] += k1 * e1 + k2 * e2
         for col in range(size):
             P[j, col] -= k1 * ph1[col] + k2 * ph2[col]
-    # predict: x_{t+1} = a x_t + b u_t + w, the lags shift, b decays
-    x_next = a * m[0] + b * u_t
-    for j in range(depth - 1, 0, -1):
-        m[j] = m[j - 1]
-    m[0] = x_next
+    # predict: x_{t+1} = a x_t + b u_t + w into the oldest lag's entry, b decays
+    new = (head + 1) % depth
+    m[new] = a * m[head] + b * u_t
     m[bias] = rho * m[bias]
-    for j in range(depth - 1, 0, -1):  # the lagged block shifts down and right
-        for col in range(depth - 1, 0, -1):
-            P[j, col] = P[j - 1, col - 1]
-    for col in range(depth - 1, 0, -1):
-        fresh[col] = a * P[0, col - 1]
-    corner = rho * a * P[bias, 0]
-    for col in range(depth - 1, 0, -1):
-        P[bias, col] = rho * P[bias, col - 1]
-        P[col, bias] = P[bias, col]
-    P[0, 0] = a**2 * P[0, 0] + q
-    for col in range(1, depth):
-        P[0, col] = fresh[col]
-        P[col, 0] = fresh[col]
-    P[bias, 0], P[0, bias] = corner, corner
+    corner = rho * a * P[bias, head]
+    for col in range(depth):
+        if col != new:
+            P[new, col] = a * P[head, col]
+            P[col, new] = P[new, col]
+            P[bias, col] = rho * P[bias, col]
+            P[col, bias] = P[bias, col]
+    P[new, new] = a**2 * P[head, head] + q
+    P[bias, new], P[new, bias] = corner, corner
     P[bias, bias] = rho**2 * P[bias, bias] + q_bias
     return loglik
 
@@ -237,7 +233,6 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
     since = np.zeros(candidates, dtype=np.int64)
     ph1 = np.empty(size)
     ph2 = np.empty(size)
-    fresh = np.empty(size)
     for i in range(n):
         steps = stop[i]
         run_depth = lag[i]
@@ -266,15 +261,16 @@ def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_
             informative = abs(u_t) < u_max[i] and t < closed[i]
             r_u = k[i] ** 2 * se2[i] if informative else NO_INFORMATION
             o_t = k[i] * ref[i] - u_t
-            nominal = _filter_step(means[0], covs[0], 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i], q[i],
-                                   r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2, fresh)
+            head = t % run_depth  # the ring entry of x_t, the same in every filter
+            nominal = _filter_step(means[0], covs[0], head, 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i],
+                                   q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2)
             best = 0.0
             for j in range(candidates):
                 if llr[j] == -np.inf:
                     continue
                 d = path[i, min(since[j], horizon - 1)]
-                alternative = _filter_step(means[1 + j], covs[1 + j], d, lag[i], u_t, y[i, t], o_t, r_u, a[i],
-                                           b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2, fresh)
+                alternative = _filter_step(means[1 + j], covs[1 + j], head, d, lag[i], u_t, y[i, t], o_t, r_u,
+                                           a[i], b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2)
                 llr[j] += alternative - nominal
                 since[j] += 1
                 best = max(best, llr[j])
