@@ -1,8 +1,9 @@
 """Learned detectors fitted on a population of loops: the learned bank
 (:class:`~detectors.learned_bank.LearnedBankDetector` on :data:`SHIPPED_MODEL`, trained by
-:data:`TRAINING_COMMAND`), the GRU (:class:`~detectors.neural.NeuralDelayDetector` on :data:`SHIPPED_GRU`,
-trained by :data:`GRU_TRAINING_COMMAND`), the two together (:class:`~detectors.neural_bank.NeuralBankDetector`
-with the offset of :data:`OFFSET_COMMAND`), the bank with MLP predictors trained from scratch
+:data:`TRAINING_COMMAND`), the GRU (:class:`~detectors.neural.NeuralDelayDetector` on :data:`SHIPPED_SMALL_GRU`,
+16 units, trained by :data:`SMALL_GRU_TRAINING_COMMAND`), the bank with the 64-unit GRU :data:`SHIPPED_GRU`
+(:data:`GRU_TRAINING_COMMAND`) together (:class:`~detectors.neural_bank.NeuralBankDetector` with the offset of
+:data:`OFFSET_COMMAND`), the bank with MLP predictors trained from scratch
 (:data:`SHIPPED_MLP_BANK`, :data:`MLP_BANK_TRAINING_COMMAND`) and the PPO policy
 (:class:`~detectors.sb3.ShippedPPODetector` on :data:`SHIPPED_PPO`, trained by :data:`PPO_TRAINING_COMMAND`).
 
@@ -28,6 +29,10 @@ TRAINING_COMMAND = ("python -m agents.train_learned_bank --population population
 SHIPPED_GRU = Path(__file__).with_name("models") / "neural_gru_population.npz"
 GRU_TRAINING_COMMAND = ("python -m agents.train_detector --population population "
                         "--out detectors/models/neural_gru_population.npz")
+#: ``neural-population``'s GRU: 16 units, a quarter of the 64-unit one's cost per step (1.7 against 6.6 us)
+SHIPPED_SMALL_GRU = Path(__file__).with_name("models") / "neural_gru16_population.npz"
+SMALL_GRU_TRAINING_COMMAND = ("python -m agents.train_detector --population population --hidden 16 "
+                              "--out detectors/models/neural_gru16_population.npz")
 SHIPPED_OFFSETS = Path(__file__).with_name("models") / "neural_bank_population.npz"
 OFFSET_COMMAND = "python -m experiments.fit_neural_bank --population population"
 SHIPPED_MLP_BANK = Path(__file__).with_name("models") / "mlp_bank_population.npz"
@@ -50,11 +55,11 @@ class PopulationBankDetector(LearnedBankDetector):
 
 class PopulationNeuralDetector(NeuralDelayDetector):
     """``neural``'s detector on the population fit (module docstring); the parameters are
-    :class:`~detectors.neural.NeuralDelayDetector`'s, ``model`` defaulting to :data:`SHIPPED_GRU` (its
+    :class:`~detectors.neural.NeuralDelayDetector`'s, ``model`` defaulting to :data:`SHIPPED_SMALL_GRU` (its
     ``shipped_models``)."""
 
-    version = 1
-    shipped_models = (SHIPPED_GRU,)
+    version = 2  # 2: the 16-unit GRU (1: the 64-unit one, :data:`SHIPPED_GRU`)
+    shipped_models = (SHIPPED_SMALL_GRU,)
 
 
 class PopulationPPODetector(ShippedPPODetector):

@@ -230,6 +230,7 @@ def test_the_shipped_population_models_were_fitted_on_the_population_s_train_see
     from detectors import load_detector
     from detectors.neural import GRUModel
     from detectors.neural_bank import load_offsets, offset_key
+    from detectors.population_bank import SHIPPED_GRU, SHIPPED_SMALL_GRU
     from experiments.seeds import check_disjoint
 
     gru = GRUModel.load(load_detector("neural-population").model_path).config
@@ -245,8 +246,10 @@ def test_the_shipped_population_models_were_fitted_on_the_population_s_train_see
     assert mlp["population"] == "population" and mlp["predictors"] == "mlp"
     assert mlp["data_seeds"] and all(s in TRAIN_SEEDS for s in mlp["data_seeds"])
     pair = load_detector("neural-bank-population")
-    assert (pair.gru.model_path, pair.bank.model_path) == (load_detector("neural-population").model_path,
-                                                            load_detector("learned-bank-population").model_path)
+    bank = load_detector("learned-bank-population").model_path
+    assert (pair.gru.model_path, pair.bank.model_path) == (SHIPPED_GRU, bank)
+    assert GRUModel.load(SHIPPED_GRU).config["data_seeds"] == gru["data_seeds"]  # the 64-unit GRU: the same data
+    assert (GRUModel.load(SHIPPED_GRU).hidden, GRUModel.load(SHIPPED_SMALL_GRU).hidden) == (64, 16)
     fitted = load_offsets(pair.shipped_models[2])["offsets"][offset_key(pair.gru.model_path, pair.bank.model_path)]
     assert fitted["family"] == "population" and fitted["data_seed"] in TRAIN_SEEDS and pair.offset == fitted["offset"]
     check_disjoint([fitted["data_seed"]])
