@@ -40,7 +40,7 @@ from delay_env.validation import finite_float
 from detectors.base import DetectionResult, Stop, as_batch, check_threshold, shift_inputs, stop_arguments
 from detectors.baselines import BACKENDS, NominalInnovations, _PlantDetector
 from detectors.loop_bank import LoopBank
-from detectors.neural_numba import gru_steps
+from detectors.neural_numba import gru_steps, scalar_innovations
 
 #: The trained model that ships with the package (``load_detector("neural")``).
 SHIPPED_MODEL = Path(__file__).with_name("models") / "neural_gru.npz"
@@ -360,8 +360,20 @@ def _features_over(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray
     u_prev = shift_inputs(u)
     n_runs, n_steps = y.shape[:2]
     features = np.empty((n_runs, n_steps, 2 * y.shape[2] + u.shape[2]))
-    for k in range(n_steps):
-        features[:, k] = _step_features(innovations, u_prev[:, k] if k else None, y[:, k], np.full(n_runs, k), ref)
+    p = innovations.plant
+    if (p.n_x, p.n_y, p.n_u) != (1, 1, 1) or n_steps == 0:
+        for k in range(n_steps):
+            features[:, k] = _step_features(innovations, u_prev[:, k] if k else None, y[:, k], np.full(n_runs, k),
+                                            ref)
+        return features
+    # a scalar plant: step 0 here, the filter's recursion compiled (the same operations, the same numbers)
+    features[:, 0] = _step_features(innovations, None, y[:, 0], np.zeros(n_runs, dtype=np.int64), ref)
+    e = np.zeros((n_runs, n_steps))
+    scalar_innovations(u_prev[:, :, 0], y[:, :, 0], innovations.x[:, 0], float(p.A[0, 0]), float(p.B[0, 0]),
+                       float(p.C[0, 0]), float(innovations.kf.K[0, 0]), e)
+    features[:, 1:, 0] = e[:, 1:]
+    features[:, 1:, 1] = y[:, 1:, 0] - ref
+    features[:, 1:, 2] = u_prev[:, 1:, 0]
     return features
 
 
