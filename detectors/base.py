@@ -38,7 +38,7 @@ class DetectionResult:
 class Stop:
     """Where a reader of :meth:`Detector.run` stops reading: each run at its first step ``t >= after[run]``
     whose statistic reaches ``level`` (``>= level``; the detectors that stop early alarm high). A detector
-    with ``stops_early`` may end the run there; its statistic after that step holds the step's value, so
+    with ``stops_early`` ends the run there; its statistic after that step holds the step's value, so
     every first passage of a level up to ``level`` after ``after`` and everything before ``after`` are the
     full run's, bit for bit.
 
