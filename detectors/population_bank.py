@@ -66,7 +66,7 @@ class PopulationPPODetector(ShippedPPODetector):
     """``ppo-detector``'s policy trained on the population (module docstring); the parameters are
     :class:`~detectors.sb3.ShippedPPODetector`'s, the policy :data:`SHIPPED_PPO` (its ``shipped_models``)."""
 
-    version = 2  # 2: the compiled policy (SB3PolicyDetector's version 2)
+    version = 3  # 3: the policy in float32 (SB3PolicyDetector's version 3)
     shipped_models = (SHIPPED_PPO,)
 
 

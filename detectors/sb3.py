@@ -6,10 +6,10 @@ pairs ``(u_{t-1}, y_t - ref)``, newest first, zeros before the start, as float32
 policy's probability of the alarm action; the alarm fires when it reaches the threshold (``alarm_on_low``
 False), so the detector is calibrated like any other (the greedy policy is the threshold 0.5).
 
-The policy network is evaluated by a compiled kernel (float64 copies of its layers, every unit's sum over
-its inputs in order, :func:`policy_probabilities`), so a run's numbers do not depend on how many runs share
-the batch or on the BLAS; the test suite checks it against :func:`reference_probabilities` (numpy) and the
-torch policy.
+The policy network is evaluated by a compiled kernel in float32, the precision torch trained and evaluates it
+in (every unit's sum over its inputs in order, :func:`policy_probabilities`), so a run's numbers do not depend
+on how many runs share the batch or on the BLAS; the test suite checks it against
+:func:`reference_probabilities` (numpy, float64) and the torch policy.
 """
 
 from __future__ import annotations
@@ -85,35 +85,37 @@ def reference_probabilities(layers, observation: np.ndarray) -> np.ndarray:
 
 
 def kernel_layers(layers) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], bool]:
-    """:func:`policy_probabilities`' arguments: the weights transposed (inputs x units, contiguous), the
-    biases and whether the hidden activation is ReLU (else tanh)."""
+    """:func:`policy_probabilities`' arguments: the weights transposed (inputs x units, contiguous) and the
+    biases, float32 as the policy's, and whether the hidden activation is ReLU (else tanh)."""
     activations = {activation for _, _, activation in layers[:-1]}
     if len(activations) > 1:
         raise ValueError(f"the policy's hidden layers mix activations {activations}")
     relu = bool(activations) and activations.pop() is ACTIVATIONS["ReLU"]
-    return (tuple(np.ascontiguousarray(w.T) for w, _, _ in layers), tuple(np.array(b) for _, b, _ in layers), relu)
+    return (tuple(np.ascontiguousarray(w.T, dtype=np.float32) for w, _, _ in layers),
+            tuple(np.array(b, dtype=np.float32) for _, b, _ in layers), relu)
 
 
 @numba.njit(cache=True)
 def _tanh(v):  # pragma: no cover - compiled
-    """``tanh(v)`` from one exponential (a third of libm's tanh here), within 3e-16 of it: ``(1 - e) / (1 + e)``
-    with ``e = exp(-2 |v|)``, the sign of ``v``."""
-    e = np.exp(-2.0 * abs(v))
-    t = (1.0 - e) / (1.0 + e)
-    return t if v >= 0.0 else -t
+    """``tanh(v)`` of a float32 from one exponential, ``(1 - e) / (1 + e)`` with ``e = exp(-2 |v|)``, the
+    sign of ``v``, in float32 (within 2.4e-7 of float64's tanh)."""
+    e = np.exp(np.float32(-2.0) * abs(v))
+    t = (np.float32(1.0) - e) / (np.float32(1.0) + e)
+    return t if v >= 0 else -t
 
 
 @numba.njit(cache=True)
 def _probability(obs, weights, biases, relu, x, h):  # pragma: no cover - compiled
     """One observation's alarm probability: each unit's input sum in the order of its inputs, then its bias
-    and activation (hidden layers: tanh, or ReLU); the last layer's logits give ``1 / (1 + exp(l0 - l1))``.
-    ``x``, ``h``: work arrays as long as the widest layer."""
+    and activation (hidden layers: tanh, or ReLU), all in float32; the last layer's logits give
+    ``1 / (1 + exp(l0 - l1))`` (the difference in float32, the rest in float64). ``x``, ``h``: float32 work
+    arrays as long as the widest layer."""
     n_in = obs.shape[0]
     x[:n_in] = obs
     last = len(weights) - 1
     for k, w in enumerate(weights):
         n_out = w.shape[1]
-        h[:n_out] = 0.0
+        h[:n_out] = 0
         for i in range(n_in):
             xi = x[i]
             for j in range(n_out):
@@ -122,10 +124,10 @@ def _probability(obs, weights, biases, relu, x, h):  # pragma: no cover - compil
         for j in range(n_out):
             v = h[j] + b[j]
             if k < last:
-                v = (v if v > 0.0 else 0.0) if relu else _tanh(v)
+                v = (v if v > 0 else np.float32(0.0)) if relu else _tanh(v)
             x[j] = v
         n_in = n_out
-    return 1.0 / (1.0 + np.exp(x[0] - x[1]))
+    return 1.0 / (1.0 + np.exp(np.float64(x[0] - x[1])))
 
 
 @numba.njit(cache=True)
@@ -138,9 +140,9 @@ def _widest(n_obs, weights):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def policy_probabilities(observation, weights, biases, relu):  # pragma: no cover - compiled
-    """The alarm probability for observations (n, n_obs) float64, row by row (:func:`_probability`)."""
+    """The alarm probability for observations (n, n_obs) float32, row by row (:func:`_probability`)."""
     width = _widest(observation.shape[1], weights)
-    x, h = np.empty(width), np.empty(width)
+    x, h = np.empty(width, dtype=np.float32), np.empty(width, dtype=np.float32)
     out = np.empty(observation.shape[0])
     for r in range(observation.shape[0]):
         out[r] = _probability(observation[r], weights, biases, relu, x, h)
@@ -156,9 +158,9 @@ def policy_run(u_prev, y, ref, window, stop_level, stop_after, weights, biases, 
     (:class:`detectors.base.Stop`)."""
     n, T, n_u = u_prev.shape
     history, width = window.shape[1], window.shape[2]
-    obs = np.empty(history * width)
+    obs = np.empty(history * width, dtype=np.float32)
     size = _widest(obs.shape[0], weights)
-    x, h = np.empty(size), np.empty(size)
+    x, h = np.empty(size, dtype=np.float32), np.empty(size, dtype=np.float32)
     out = np.empty((n, T))
     for r in range(n):
         win = window[r]
@@ -190,8 +192,8 @@ class SB3PolicyDetector(Detector):
     ref : the reference subtracted from ``y_t`` in the observation (default the car's 60 km/h).
     """
 
-    #: 2: the policy in a compiled kernel (sums in order; rounding-level changes from numpy's einsum).
-    version = 2
+    #: 3: the policy in float32, its training precision (2: a float64 kernel, 1: numpy einsum layers).
+    version = 3
     alarm_on_low = False
     initial_statistic = 0.0
     stops_early = True
@@ -247,8 +249,9 @@ class SB3PolicyDetector(Detector):
         return DetectionResult(statistic, self.alarm_from(statistic))
 
     def probability(self, observation: np.ndarray) -> np.ndarray:
-        """The policy's probability of action 1 (alarm) for observations (n, n_obs)."""
-        return policy_probabilities(np.asarray(observation, dtype=np.float64), *self._kernel_layers)
+        """The policy's probability of action 1 (alarm) for observations (n, n_obs), read as float32 (the
+        policy's input, as the environment gives it)."""
+        return policy_probabilities(np.asarray(observation, dtype=np.float32), *self._kernel_layers)
 
     def __repr__(self) -> str:
         return f"SB3PolicyDetector(model={str(self.model_path)!r}, threshold={self.threshold})"
@@ -265,7 +268,7 @@ class ShippedPPODetector(SB3PolicyDetector):
     ref : the reference subtracted from ``y_t`` (default 60 km/h).
     """
 
-    version = 2  # 2: the compiled policy (SB3PolicyDetector's version 2)
+    version = 3  # 3: the policy in float32 (SB3PolicyDetector's version 3)
     shipped_models = (SHIPPED_POLICY.parent,)
 
     def __init__(self, plant: LinearPlant | None = None, threshold: float = 0.5, ref: float = PAPER_SPEED) -> None:

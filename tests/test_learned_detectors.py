@@ -347,12 +347,13 @@ def test_the_compiled_policy_is_its_numpy_reference_and_run_is_update(spec, sb3_
     detector = load_detector(f"sb3:{sb3_model[1]}" if spec == "sb3" else spec)
     rng = np.random.default_rng(3)
     obs = rng.normal(scale=3.0, size=(50, detector.layers[0][0].shape[1]))
-    expected = reference_probabilities(detector.layers, obs)
-    np.testing.assert_allclose(detector.probability(obs), expected, rtol=1e-12, atol=1e-15)
+    obs = obs.astype(np.float32)  # the policy's input precision
+    expected = reference_probabilities(detector.layers, obs)  # float64
+    np.testing.assert_allclose(detector.probability(obs), expected, rtol=0, atol=2e-6)  # the kernel: float32
     assert 0.01 < expected.std()  # not a saturated policy
     relu = [(w, b, ACTIVATIONS["ReLU"] if a is not None else None) for w, b, a in detector.layers]
     np.testing.assert_allclose(policy_probabilities(obs, *kernel_layers(relu)), reference_probabilities(relu, obs),
-                               rtol=1e-12, atol=1e-15)
+                               rtol=0, atol=2e-6)
     u, y = rng.normal(size=(4, 80)), 60 + 3 * rng.normal(size=(4, 80))
     batch = detector.run(u, y).statistic
     assert np.array_equal(batch, Detector.run(detector, u, y).statistic)  # the update path, step by step
