@@ -96,6 +96,8 @@ class LinearPlant:
 
 
 def _psd_sqrt(name: str, matrix: np.ndarray, *, definite: bool) -> np.ndarray:
+    if matrix.shape == (1, 1):  # a scalar plant's (every run of a population draws one): eigh's answer, cheaply
+        return _scalar_sqrt(name, float(matrix[0, 0]), definite=definite)
     if not np.allclose(matrix, matrix.T, rtol=1e-10, atol=1e-12):
         raise ValueError(f"{name} must be symmetric, got {matrix.tolist()}")
     eigval, eigvec = np.linalg.eigh(matrix)
@@ -105,6 +107,19 @@ def _psd_sqrt(name: str, matrix: np.ndarray, *, definite: bool) -> np.ndarray:
     if eigval.min() < -tol:
         raise ValueError(f"{name} must be positive semi-definite, got eigenvalues {eigval.tolist()}")
     root = eigvec * np.sqrt(np.clip(eigval, 0.0, None))
+    root.setflags(write=False)
+    return root
+
+
+def _scalar_sqrt(name: str, value: float, *, definite: bool) -> np.ndarray:
+    """:func:`_psd_sqrt` of a 1 x 1 matrix (finite: :func:`as_matrix` checked it), the same checks and bits:
+    its eigenvalue is the entry and its eigenvector 1, so the root is ``sqrt(max(value, 0))``."""
+    tol = 1e-12 * max(1.0, abs(value))
+    if definite and value <= tol:
+        raise ValueError(f"{name} must be positive definite, got eigenvalues {[value]}")
+    if value < -tol:
+        raise ValueError(f"{name} must be positive semi-definite, got eigenvalues {[value]}")
+    root = np.array([[np.sqrt(max(value, 0.0))]])
     root.setflags(write=False)
     return root
 

@@ -143,3 +143,19 @@ def test_human_driver_defaults_and_shapes():
         HumanDriver(gain=np.eye(2), cruise_gain=np.ones((1, 2))).check_plant(two)
     u = HumanDriver(closed_loop_from=5).act(np.array([[50.0], [70.0]]), np.array([[59.0], [61.0]]), np.array([4, 5]))
     np.testing.assert_allclose(u, [[1.5], [-1.0]])  # run 0: the driver on his perception; run 1: the cruise
+
+
+def test_a_scalar_covariance_s_root_is_eigh_s_bit_for_bit_and_checked_alike():
+    """The 1 x 1 fast path of the noise roots gives numpy's eigh root, bit for bit, and refuses what it
+    refuses (every run of a population builds its own scalar plant)."""
+    from delay_env.plant import _psd_sqrt
+
+    rng = np.random.default_rng(0)
+    for value in [0.0, 1e-13, 1.0, *rng.uniform(0, 10, 500), *(10 ** rng.uniform(-12, 8, 500))]:
+        matrix = np.array([[value]])
+        eigval, eigvec = np.linalg.eigh(matrix)
+        assert _psd_sqrt("Q", matrix, definite=False).tobytes() == (eigvec * np.sqrt(eigval)).tobytes()
+    with pytest.raises(ValueError, match="R must be positive definite, got eigenvalues \\[0.0\\]"):
+        _psd_sqrt("R", np.array([[0.0]]), definite=True)
+    with pytest.raises(ValueError, match="Q must be positive semi-definite"):
+        _psd_sqrt("Q", np.array([[-1.0]]), definite=False)
