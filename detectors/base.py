@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Protocol
 
+import numba
 import numpy as np
 
 from delay_env.validation import check_finite, finite_float, integer
@@ -62,6 +63,16 @@ class StopsEarly(Protocol):
     """A detector with ``stops_early``: its ``run`` takes a :class:`Stop`."""
 
     def run(self, u, y, x0=None, stop: Stop | None = None) -> DetectionResult: ...
+
+
+@numba.njit(cache=True)
+def stops_at(row, t, after, level):  # pragma: no cover - compiled
+    """In a compiled kernel: whether a run whose statistic is ``row`` ends at step ``t`` (:class:`Stop`: ``t
+    >= after`` and ``row[t] >= level``); if so, its later values become ``row[t]``."""
+    if t >= after and row[t] >= level:
+        row[t + 1:] = row[t]
+        return True
+    return False
 
 
 def stop_arguments(stop: Stop | None, n_runs: int, n_steps: int) -> tuple[float, np.ndarray]:

@@ -70,15 +70,34 @@ def _x0(row, y, c):
 
 
 @njit(cache=True, inline="always")
+def _nominal_innovation(row, u, y, par):
+    """One step after t = 0 of the stationary nominal filter in ``row[0]``: its innovation of ``y``."""
+    pred = par[A] * row[0] + par[B] * u
+    e = y - par[C] * pred
+    row[0] = pred + par[K] * e
+    return e
+
+
+@njit(cache=True, inline="always")
 def _nominal_nis(row, t, u, y, par):
     """Stationary nominal filter in ``row[0]``; the NIS of ``y`` (0 at t = 0, where it initialises)."""
     if t == 0:
         row[0] = _x0(row, y, par[C])
         return 0.0
-    pred = par[A] * row[0] + par[B] * u
-    e = y - par[C] * pred
-    row[0] = pred + par[K] * e
+    e = _nominal_innovation(row, u, y, par)
     return e * e * par[S_INV]
+
+
+@njit(cache=True)
+def nominal_innovations(x, u_prev, y, par, out):  # pragma: no cover - compiled
+    """The nominal filter's innovations of whole runs (n, T) from step 1 on into ``out``, ``x`` (n,) each
+    run's estimate after step 0, updated in place (the GRU's features)."""
+    row = np.empty(1)
+    for r in range(y.shape[0]):
+        row[0] = x[r]
+        for k in range(1, y.shape[1]):
+            out[r, k] = _nominal_innovation(row, u_prev[r, k], y[r, k], par)
+        x[r] = row[0]
 
 
 @njit(cache=True, inline="always")

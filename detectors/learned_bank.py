@@ -56,6 +56,7 @@ from detectors.base import (
     check_n_runs,
     check_threshold,
     stop_arguments,
+    stops_at,
 )
 from detectors.neural import check_training_plant
 
@@ -443,8 +444,7 @@ def bank_kernel(obs, stop_level, stop_after, decay, uses_phi, w0, b0, w1, b1, w2
                                    uses_phi, w0, b0, w1, b1, w2, b2, heads, inverse, logdet, closed_heads,
                                    closed_variances, input_head, input_variance, input_lo, input_hi, log_open,
                                    log_closed, half_logs, max_delay, ages)
-            if t >= stop_after[i] and out[i, t] >= stop_level:
-                out[i, t + 1:] = out[i, t]
+            if stops_at(out[i], t, stop_after[i], stop_level):
                 break
     return out
 

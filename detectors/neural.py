@@ -39,8 +39,9 @@ from delay_env.plant import PAPER_SPEED, HumanDriver, LinearPlant, cruise_contro
 from delay_env.validation import finite_float
 from detectors.base import DetectionResult, Stop, as_batch, check_threshold, shift_inputs, stop_arguments
 from detectors.baselines import BACKENDS, NominalInnovations, _PlantDetector
+from detectors.baselines_numba import nominal_innovations, pack_params
 from detectors.loop_bank import LoopBank
-from detectors.neural_numba import gru_steps, scalar_innovations
+from detectors.neural_numba import gru_steps
 
 #: The trained model that ships with the package (``load_detector("neural")``).
 SHIPPED_MODEL = Path(__file__).with_name("models") / "neural_gru.npz"
@@ -369,8 +370,8 @@ def _features_over(innovations: NominalInnovations, u: np.ndarray, y: np.ndarray
     # a scalar plant: step 0 here, the filter's recursion compiled (the same operations, the same numbers)
     features[:, 0] = _step_features(innovations, None, y[:, 0], np.zeros(n_runs, dtype=np.int64), ref)
     e = np.zeros((n_runs, n_steps))
-    scalar_innovations(u_prev[:, :, 0], y[:, :, 0], innovations.x[:, 0], float(p.A[0, 0]), float(p.B[0, 0]),
-                       float(p.C[0, 0]), float(innovations.kf.K[0, 0]), e)
+    par = pack_params(a=float(p.A[0, 0]), b=float(p.B[0, 0]), c=float(p.C[0, 0]), k=float(innovations.kf.K[0, 0]))
+    nominal_innovations(innovations.x[:, 0], u_prev[:, :, 0], y[:, :, 0], par, e)
     features[:, 1:, 0] = e[:, 1:]
     features[:, 1:, 1] = y[:, 1:, 0] - ref
     features[:, 1:, 2] = u_prev[:, 1:, 0]

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from detectors.base import stops_at
+
 
 @numba.njit(cache=True)
 def _sigmoid(x):
@@ -64,22 +66,6 @@ def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, he
                 h[r, j] = (1.0 - update) * new + update * h[r, j]
                 logit += head_weight[j] * h[r, j]
             probability[r, t] = _sigmoid(logit)
-            if t >= stop_after[r] and probability[r, t] >= stop_level:
-                probability[r, t + 1:] = probability[r, t]
+            if stops_at(probability[r], t, stop_after[r], stop_level):
                 break
 
-
-@numba.njit(cache=True)
-def scalar_innovations(u_prev, y, x, a, b, c, gain, innovations):  # pragma: no cover - compiled
-    """The stationary Kalman filter of a scalar plant over steps 1 ... T-1: ``innovations[r, k] = y[r, k] - c
-    (a x + b u_prev[r, k])``, then ``x`` (n,) the runs' estimates after step 0, updated in place; the
-    operations of :class:`detectors.baselines.NominalInnovations`, in its order."""
-    n, n_steps = y.shape
-    for r in range(n):
-        estimate = x[r]
-        for k in range(1, n_steps):
-            predicted = a * estimate + b * u_prev[r, k]
-            e = y[r, k] - c * predicted
-            estimate = predicted + e * gain
-            innovations[r, k] = e
-        x[r] = estimate

@@ -32,6 +32,7 @@ from detectors.base import (
     check_threshold,
     shift_inputs,
     stop_arguments,
+    stops_at,
 )
 from detectors.buffer import step_inputs
 from detectors.neural import check_training_plant
@@ -175,8 +176,7 @@ def policy_run(u_prev, y, ref, window, stop_level, stop_after, weights, biases, 
                 for c in range(width):
                     obs[k * width + c] = win[k, c]
             out[r, t] = _probability(obs, weights, biases, relu, x, h)
-            if t >= stop_after[r] and out[r, t] >= stop_level:
-                out[r, t + 1:] = out[r, t]
+            if stops_at(out[r], t, stop_after[r], stop_level):
                 break
     return out
 
