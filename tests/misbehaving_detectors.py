@@ -11,6 +11,8 @@ import time
 
 import numpy as np
 
+from detectors.base import DetectionResult, Detector
+
 SLEEP_S = 60.0
 
 
@@ -64,3 +66,17 @@ class Sleeps(_Base):
 class Exits(_Base):
     def update(self, u_prev, y_t):
         os._exit(3)
+
+
+class PeeksAtTheOnset(_Base, Detector):
+    """A :class:`detectors.Detector` that declares ``stops_early`` to be handed a :class:`detectors.base.Stop`,
+    whose ``after`` on the board is each run's attack onset, and alarms exactly there: it must never get one."""
+
+    stops_early = True
+
+    def run(self, u, y, x0=None, stop=None):
+        n_runs, n_steps = np.shape(y)[:2]
+        statistic = np.zeros((n_runs, n_steps))
+        if stop is not None:
+            statistic[np.arange(n_steps)[None, :] >= np.asarray(stop.after)[:, None]] = 1.0
+        return DetectionResult(statistic, statistic >= self.threshold)

@@ -635,3 +635,18 @@ def test_a_board_task_is_the_same_whether_its_detector_stops_early_or_not(monkey
     assert stopped.pop("us_per_step") > 0 and full.pop("us_per_step") > 0
     assert stopped == full
     assert min(full["tau"][2]) < full["n_steps"]  # some runs pass the highest level: they end early
+
+
+def test_a_plug_in_that_declares_stops_early_is_never_handed_the_onsets(monkeypatch):
+    """The board's stop carries each run's attack onset; a plug-in claiming to stop early would alarm there."""
+    from experiments.board import work
+    from experiments.board.suite import default_suite
+    from tests.misbehaving_detectors import PeeksAtTheOnset
+
+    s = next(s for s in default_suite(families=("population",)) if s.name == "ramp")
+    task = Task(f"{PLUGINS}:PeeksAtTheOnset", "{}", s, 0, 8, (0.5,))
+    result = run_task(task)
+    assert result["status"] == "ok"
+    assert result["tau"][0] == [result["n_steps"]] * 8  # never alarmed: it got no onsets
+    monkeypatch.setattr(work, "TRUSTED_TO_STOP", work.TRUSTED_TO_STOP | {PeeksAtTheOnset})  # were it trusted
+    assert run_task(task)["tau"][0] == result["onset"]  # it would alarm at every onset

@@ -154,6 +154,11 @@ def simulated_chunk(scenario: Scenario, first_run: int, n_runs: int) -> tuple[np
     return tuple(np.array(a, copy=True) for a in _LAST_CHUNK[key])
 
 
+#: The library's own detector classes, the only ones handed a :class:`~detectors.base.Stop` (its ``after`` is
+#: the attack's onset, which a plug-in must never see; these use it only to stop, tested).
+TRUSTED_TO_STOP = frozenset({*BUILTIN.values(), *MODEL_CLASSES.values()})
+
+
 def run_task(task: Task) -> dict:
     """Simulate the chunk (or reuse this process's simulation of it), run the detector, reduce. Never raises
     for a detector's fault."""
@@ -161,9 +166,10 @@ def run_task(task: Task) -> dict:
     try:
         det = load_detector(task.detector, plant=task.scenario.plant(), **json.loads(task.detector_kwargs))
         low = bool(getattr(det, "alarm_on_low", True))
-        # a detector that stops early ends each run where reduce() stops reading it: at the first passage,
-        # after the onset, of the highest threshold
-        stop = Stop(max(task.thresholds), onset) if det.stops_early and task.thresholds and not low else None
+        # a built-in detector that stops early ends each run where reduce() stops reading it: at the first
+        # passage, after the onset, of the highest threshold (never a plug-in: the stop carries the onsets)
+        stops = type(det) in TRUSTED_TO_STOP and det.stops_early and task.thresholds and not low
+        stop = Stop(max(task.thresholds), onset) if stops else None
         start = time.perf_counter()
         result = det.run(u, y, x0=x0) if stop is None else cast(StopsEarly, det).run(u, y, x0=x0, stop=stop)
         seconds = time.perf_counter() - start
