@@ -521,6 +521,14 @@ def _closed_means(o, z, n_x, closed_heads, hypotheses, m, mean):  # pragma: no c
 
 
 @numba.njit(cache=True)
+def _log_one_plus_exp(x):  # pragma: no cover - compiled
+    """``log(1 + exp(x))`` for ``x <= 0``: exactly 0 below -40, where ``exp(x) < 2^-57`` vanishes beside 1 and
+    the log of 1 is 0 (the bits of computing it, without the two calls; the mixture's modes mostly differ
+    that much)."""
+    return 0.0 if x < -40.0 else np.log(1.0 + np.exp(x))
+
+
+@numba.njit(cache=True)
 def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, decay, uses_phi, w0, b0, w1, b1, w2,
                b2, heads, inverse, logdet, closed_heads, closed_variances, input_head, input_variance, input_lo,
                input_hi, log_open, log_closed, half_logs, max_delay, ages):  # pragma: no cover - compiled
@@ -570,9 +578,9 @@ def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, d
             residual = o[0] - mean[j]
             closed_loop = closed_input + (-0.5 * residual * residual / closed_variances[h] - half_logs[h])
             if closed_loop > open_loop:  # log(exp(a) + exp(b)) with one exp: exp(0) = 1
-                open_loop = closed_loop + np.log(np.exp(open_loop - closed_loop) + 1.0)
+                open_loop = closed_loop + _log_one_plus_exp(open_loop - closed_loop)
             else:
-                open_loop = open_loop + np.log(1.0 + np.exp(closed_loop - open_loop))
+                open_loop = open_loop + _log_one_plus_exp(closed_loop - open_loop)
         r0[j] = open_loop
     nominal = r0[0]
     best = 0.0

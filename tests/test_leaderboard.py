@@ -650,3 +650,23 @@ def test_a_plug_in_that_declares_stops_early_is_never_handed_the_onsets(monkeypa
     assert result["tau"][0] == [result["n_steps"]] * 8  # never alarmed: it got no onsets
     monkeypatch.setattr(work, "TRUSTED_TO_STOP", work.TRUSTED_TO_STOP | {PeeksAtTheOnset})  # were it trusted
     assert run_task(task)["tau"][0] == result["onset"]  # it would alarm at every onset
+
+
+@pytest.mark.parametrize("low", [False, True])
+def test_the_compiled_reduce_equals_its_numpy_reference(low):
+    """Ties, plateaus and steps of the running maximum, onsets at 0, inside and past the horizon, unsorted,
+    repeated and infinite levels, both alarm sides: the compiled pass gives the reference's lists exactly."""
+    from experiments.board.work import reduce, reduce_reference
+
+    rng = np.random.default_rng(3)
+    statistic = np.round(rng.normal(size=(40, 300)).cumsum(axis=1), 1)  # rounded: many ties
+    statistic[5] = 2.0  # a plateau: one record
+    statistic[6, 100:] = statistic[6, 99]
+    onset = rng.integers(0, 300, size=40)
+    onset[:3] = (0, 300, 1000)
+    levels = [3.0, -1.0, 3.0, np.inf, -np.inf, 0.5, float(statistic[7, 50])]
+    got, want = reduce(statistic, onset, levels, low), reduce_reference(statistic, onset, levels, low)
+    assert got == want
+    assert any(len(r) > 5 for r in want["pre_records"]) and want["pre_records"][1] != []  # not vacuous
+    assert reduce(statistic, onset, [], low) == reduce_reference(statistic, onset, [], low)
+    assert reduce(statistic, onset, [np.nan], low)["tau"] == reduce_reference(statistic, onset, [np.nan], low)["tau"]

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
 
+import numba
 import numpy as np
 
 from delay_env import PLANTS
@@ -191,8 +192,74 @@ def reduce(statistic: np.ndarray, onset: np.ndarray, thresholds, low: bool) -> d
     - per threshold: ``tau``, the first alarm step (``n_steps`` if none), and ``pre_alarms``, the number of
       alarm steps before the onset.
 
-    The score is the statistic, negated when the detector alarms low (larger = more alarming).
+    The score is the statistic, negated when the detector alarms low (larger = more alarming). One compiled
+    pass per run (:func:`_reduce_kernel`); :func:`reduce_reference` is the readable numpy twin (tested equal).
     """
+    score = -statistic if low else statistic
+    levels = np.array([-t if low else t for t in thresholds], dtype=float)
+    onset = np.asarray(onset, dtype=np.int64)
+    tau, pre_alarms, bounds, steps, values = _reduce_kernel(np.ascontiguousarray(score, dtype=float), onset, levels)
+    tau[np.isnan(levels)] = 0  # as numpy counts it: no step's running maximum is "< NaN"
+    steps_list, values_list = steps.tolist(), values.tolist()
+    records = [[[t, v] for t, v in zip(steps_list[a:b], values_list[a:b], strict=True)]
+               for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
+    n_steps = score.shape[1]
+    return {"pre_records": records, "pre_steps": np.clip(onset, 0, n_steps).tolist(), "tau": tau.tolist(),
+            "pre_alarms": pre_alarms.tolist()}
+
+
+@numba.njit(cache=True)
+def _reduce_kernel(score, onset, levels):  # pragma: no cover - compiled
+    """Per run: the first step whose running maximum reaches each level (``n_steps`` if none), the steps
+    before the onset whose score reaches it, and the records of the running maximum before the onset
+    (``bounds`` (n + 1,) into ``steps``, ``values``). Levels are visited in increasing order: O(T log K)."""
+    n, n_steps = score.shape
+    k = levels.shape[0]
+    order = np.argsort(levels, kind="mergesort")
+    ordered = levels[order]
+    tau = np.empty((k, n), dtype=np.int64)
+    pre_alarms = np.zeros((k, n), dtype=np.int64)
+    bounds = np.zeros(n + 1, dtype=np.int64)
+    steps = np.empty(n * n_steps, dtype=np.int64)
+    values = np.empty(n * n_steps)
+    above = np.zeros(k + 1, dtype=np.int64)  # pre-onset steps whose score reaches exactly the j lowest levels
+    m = 0
+    for i in range(n):
+        end = min(max(onset[i], 0), n_steps)
+        passed = 0  # levels the running maximum has reached
+        running = -np.inf
+        above[:] = 0
+        for t in range(n_steps):
+            v = score[i, t]
+            if t == 0 or v > running:
+                running = v
+                if t < end:
+                    steps[m], values[m] = t, v
+                    m += 1
+                while passed < k and running >= ordered[passed]:
+                    tau[order[passed], i] = t
+                    passed += 1
+            if t < end and k and v >= ordered[0]:  # most steps reach no level
+                lo, hi = 1, k  # the levels reached: ordered[:lo] <= v, found by bisection
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if ordered[mid] <= v:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                above[lo] += 1
+        for j in range(passed, k):
+            tau[order[j], i] = n_steps
+        count = 0
+        for j in range(k - 1, -1, -1):  # steps reaching level j: those reaching it or any higher one
+            count += above[j + 1]
+            pre_alarms[order[j], i] = count
+        bounds[i + 1] = m
+    return tau, pre_alarms, bounds, steps[:m], values[:m]
+
+
+def reduce_reference(statistic: np.ndarray, onset: np.ndarray, thresholds, low: bool) -> dict:
+    """:func:`reduce` in numpy, the readable reference of its compiled pass."""
     score = -statistic if low else statistic
     n_runs, n_steps = statistic.shape
     before = np.arange(n_steps)[None, :] < onset[:, None]
