@@ -315,7 +315,7 @@ class LearnedBankDetector(Detector):
         bank learned its training plant's loop.
     """
 
-    version = 1
+    version = 2  # 2: no BLAS in the compiled step (the same numbers on every CPU)
     shipped_models = (SHIPPED_MODEL,)
 
     alarm_on_low = False
@@ -521,6 +521,25 @@ def _closed_means(o, z, n_x, closed_heads, hypotheses, m, mean):  # pragma: no c
 
 
 @numba.njit(cache=True)
+def _dot(a, x, n):  # pragma: no cover - compiled
+    """``a[:n] @ x[:n]`` summed in order: a plain loop, not numba's ``@`` (a BLAS call, whose summation order
+    is the CPU kernel's), so the numbers are the same on every machine."""
+    total = 0.0
+    for f in range(n):
+        total += a[f] * x[f]
+    return total
+
+
+@numba.njit(cache=True)
+def _affine(w, x, b, n):  # pragma: no cover - compiled
+    """``w[:, :n] @ x[:n] + b``, each row by :func:`_dot`."""
+    out = np.empty(w.shape[0])
+    for i in range(w.shape[0]):
+        out[i] = _dot(w[i], x, n) + b[i]
+    return out
+
+
+@numba.njit(cache=True)
 def _log_one_plus_exp(x):  # pragma: no cover - compiled
     """``log(1 + exp(x))`` for ``x <= 0``: exactly 0 below -40, where ``exp(x) < 2^-57`` vanishes beside 1 and
     the log of 1 is 0 (the bits of computing it, without the two calls; the mixture's modes mostly differ
@@ -545,9 +564,9 @@ def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, d
     z[n_x - 1] = 1.0
     n_features = n_x
     if uses_phi:
-        h0 = np.tanh(w0 @ z[:n_x] + b0)
-        h1 = np.tanh(w1 @ h0 + b1)
-        z[n_x:] = w2 @ h1 + b2
+        h0 = np.tanh(_affine(w0, z, b0, n_x))
+        h1 = np.tanh(_affine(w1, h0, b1, h0.shape[0]))
+        z[n_x:] = _affine(w2, h1, b2, h1.shape[0])
         n_features = z.shape[0]
     m = 1
     hypotheses[0] = 0
@@ -567,7 +586,7 @@ def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, d
         _closed_means(o, z, n_x, closed_heads, hypotheses, m, mean)
     closed_input = 0.0  # the closed loop's input density, one for every hypothesis
     if closed:
-        predicted = min(max(input_head @ z[:n_x], input_lo), input_hi)
+        predicted = min(max(_dot(input_head, z, n_x), input_lo), input_hi)
         residual = o[1] - predicted
         closed_input = log_closed + (-0.5 * residual * residual / input_variance - half_logs[-1])
     for j in range(m):  # r0 now holds the hypothesis' log density

@@ -24,5 +24,5 @@ class MLPBankDetector(LearnedBankDetector):
     :class:`~detectors.learned_bank.LearnedBankDetector`'s, ``model`` defaulting to :data:`SHIPPED_MODEL`
     (its ``shipped_models``)."""
 
-    version = 1
+    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
     shipped_models = (SHIPPED_MODEL,)

@@ -49,7 +49,7 @@ class PopulationBankDetector(LearnedBankDetector):
     :class:`~detectors.learned_bank.LearnedBankDetector`'s, ``model`` defaulting to :data:`SHIPPED_MODEL`
     (its ``shipped_models``)."""
 
-    version = 1
+    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
     shipped_models = (SHIPPED_MODEL,)
 
 
@@ -76,7 +76,7 @@ class PopulationNeuralBankDetector(NeuralBankDetector):
     file :data:`SHIPPED_OFFSETS`, so that ``neural-bank``'s shipped files stay as they were); the parameters
     are :class:`~detectors.neural_bank.NeuralBankDetector`'s."""
 
-    version = 1
+    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
     shipped_models = (SHIPPED_GRU, SHIPPED_MODEL, SHIPPED_OFFSETS)
 
     def __init__(self, plant=None, neural_model=None, bank_model=None, offset: float | None = None,
@@ -88,5 +88,5 @@ class PopulationMLPBankDetector(LearnedBankDetector):
     """``mlp-bank``'s detector on its population fit (:data:`SHIPPED_MLP_BANK`); the parameters are
     :class:`~detectors.learned_bank.LearnedBankDetector`'s."""
 
-    version = 1
+    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
     shipped_models = (SHIPPED_MLP_BANK,)

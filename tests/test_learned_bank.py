@@ -376,29 +376,33 @@ def test_a_delay_under_way_from_the_first_step_is_detected_in_closed_loop():
 #: OpenBLAS kernel the environment chooses).
 _BANK_DIGEST = """
 import hashlib
+import numpy as np
 from experiments.board.suite import default_suite
 from detectors.registry import load_detector
 s = next(s for s in default_suite(families=("population",)) if s.name == "closed-loop")
 u, y, onset, x0 = s.simulate(0, 8)
 stat = load_detector("learned-bank-population", plant=s.plant()).run(u[:, :800], y[:, :800], x0=x0).statistic
-print(hashlib.sha256(stat.tobytes()).hexdigest())
+blas = np.random.default_rng(0).normal(size=(2000, 53)) @ np.random.default_rng(1).normal(size=53)
+print(hashlib.sha256(blas.tobytes()).hexdigest(), hashlib.sha256(stat.tobytes()).hexdigest())
 """
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: the compiled bank's closed-loop input prediction is a numba `@` "
-                   "(a BLAS dot), whose summation order is the CPU kernel's; plain loops would fix it and change "
-                   "the numbers at rounding level (a version bump, board and stress rows rerun)")
 def test_the_bank_s_numbers_do_not_depend_on_the_blas_kernel():
+    """Two OpenBLAS kernels give a numpy product different bits (so the setting takes effect), and the bank's
+    closed-loop statistic the same bits (its version 1, whose step called BLAS, did not: a strict xfail)."""
     import os
     import subprocess
     import sys
 
-    digests = set()
+    blas, bank = set(), set()
     for core in ("Haswell", "Prescott"):
         env = {**os.environ, "OPENBLAS_CORETYPE": core}
         done = subprocess.run([sys.executable, "-c", _BANK_DIGEST], env=env, capture_output=True, text=True,
                               timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
-        digests.add(done.stdout.strip().splitlines()[-1])
-    assert len(digests) == 1, digests
+        product, statistic = done.stdout.strip().splitlines()[-1].split()
+        blas.add(product)
+        bank.add(statistic)
+    assert len(blas) == 2, "the two BLAS kernels agree here: the test would prove nothing"
+    assert len(bank) == 1, bank

@@ -84,7 +84,8 @@ def test_shipped_offsets_belong_to_the_shipped_files_and_a_stale_pair_is_refused
         NeuralBankDetector(threshold=float("inf"))
     with pytest.raises(ValueError, match="plant"):
         NeuralBankDetector(plant=LinearPlant(A=[[0.9]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[0.01]], dt=0.1))
-    monkeypatch.setattr(neural_bank.LearnedBankDetector, "version", 2)  # a changed statistic: the offset is stale
+    monkeypatch.setattr(neural_bank.LearnedBankDetector, "version", neural_bank.LearnedBankDetector.version + 1)
+    # a changed statistic: the offset is stale
     with pytest.raises(ValueError, match="no fitted offset"):
         NeuralBankDetector()
 
