@@ -375,10 +375,10 @@ class LearnedBankDetector(Detector):
 
 
 def kernel_arguments(model: LearnedBankModel) -> tuple:
-    """The model as the compiled step reads it: decay factors, the MLP and whether the heads use it, the
-    open-loop heads with inverse covariances and log determinants, the closed-loop part (zeros without one)
-    with its ``0.5 log(2 pi variance)`` terms, the log weights of the two modes (closed: -inf without that
-    part)."""
+    """The model as the compiled step reads it: decay factors, the MLP (weights transposed) and whether the
+    heads use it, the open-loop heads with inverse covariances and log determinants, the closed-loop part
+    (zeros without one) with its ``0.5 log(2 pi variance)`` terms, the log weights of the two modes (closed:
+    -inf without that part)."""
     decay = np.array([1.0 - 1.0 / tau for tau in model.taus])
     n_h = model.heads.shape[0]
     uses_phi = bool(np.any(model.heads[:, model.n_regressors:] != 0))
@@ -390,7 +390,8 @@ def kernel_arguments(model: LearnedBankModel) -> tuple:
         closed = (np.zeros((n_h, model.n_regressors + 1)), np.ones(n_h), np.zeros(model.n_regressors), 1.0, -1.0,
                   1.0, 0.0, -np.inf)
     half_logs = _half_log_2pi(np.append(closed[1], closed[3]))  # the variances' terms, then the input's
-    return (decay, uses_phi, model.w0, model.b0, model.w1, model.b1, model.w2, model.b2, model.heads,
+    w0, w1, w2 = (np.ascontiguousarray(w.T) for w in (model.w0, model.w1, model.w2))  # :func:`_affine`'s layout
+    return (decay, uses_phi, w0, model.b0, w1, model.b1, w2, model.b2, model.heads,
             np.linalg.inv(model.covariances), np.linalg.slogdet(model.covariances)[1], *closed, half_logs,
             model.max_delay, model.ages)
 
@@ -430,7 +431,7 @@ def bank_kernel(obs, stop_level, stop_after, decay, uses_phi, w0, b0, w1, b1, w2
     run ``i`` ends at its first step ``t >= stop_after[i]`` whose statistic reaches ``stop_level``, the
     later values that one (:class:`detectors.base.Stop`)."""
     n, T, _ = obs.shape
-    window = (w0.shape[1] - 2 * decay.shape[0] - 1) // 2
+    window = (w0.shape[0] - 2 * decay.shape[0] - 1) // 2  # w0 transposed: (regressors, hidden)
     z, scratch, hypotheses, slots = _scratch(heads.shape[1], max_delay)
     out = np.empty((n, T))
     for i in range(n):
@@ -531,11 +532,17 @@ def _dot(a, x, n):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _affine(w, x, b, n):  # pragma: no cover - compiled
-    """``w[:, :n] @ x[:n] + b``, each row by :func:`_dot`."""
-    out = np.empty(w.shape[0])
-    for i in range(w.shape[0]):
-        out[i] = _dot(w[i], x, n) + b[i]
+def _affine(w_t, x, b):  # pragma: no cover - compiled
+    """``x[:n] @ w_t + b`` for transposed weights ``w_t`` (n, m): every output's sum in the order of ``x``, as
+    :func:`_dot` would sum it, the outputs side by side (a loop the compiler vectorises)."""
+    n, m = w_t.shape
+    out = np.zeros(m)
+    for f in range(n):
+        xf = x[f]
+        for j in range(m):
+            out[j] += xf * w_t[f, j]
+    for j in range(m):
+        out[j] += b[j]
     return out
 
 
@@ -564,9 +571,9 @@ def _bank_step(o, history, averages, sums, age, z, scratch, hypotheses, slots, d
     z[n_x - 1] = 1.0
     n_features = n_x
     if uses_phi:
-        h0 = np.tanh(_affine(w0, z, b0, n_x))
-        h1 = np.tanh(_affine(w1, h0, b1, h0.shape[0]))
-        z[n_x:] = _affine(w2, h1, b2, h1.shape[0])
+        h0 = np.tanh(_affine(w0, z, b0))
+        h1 = np.tanh(_affine(w1, h0, b1))
+        z[n_x:] = _affine(w2, h1, b2)
         n_features = z.shape[0]
     m = 1
     hypotheses[0] = 0
