@@ -46,8 +46,13 @@ def make_model(algo: str, venv, hyperparams: dict, *, seed: int, tensorboard_log
     (:func:`agents.config.load_hyperparams`; ``n_envs`` and ``env_kwargs`` describe the env and are not
     passed): the one place where every attacker and the RL detector get their model."""
     kwargs = {k: v for k, v in hyperparams.items() if k not in ALGORITHM_KEYS}
-    return algorithm_class(algo)(hyperparams.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu",
-                                 tensorboard_log=tensorboard_log, verbose=0, **kwargs)
+    model = algorithm_class(algo)(hyperparams.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu",
+                                  tensorboard_log=tensorboard_log, verbose=0, **kwargs)
+    if tensorboard_log is None:  # SB3's default logger leaves an empty folder in /tmp at every learn()
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def build_model(config: TrainConfig, *, tensorboard_log: str | None = None):

@@ -219,9 +219,10 @@ class LoopCore:
         loops = self.loops
         assert loops is not None
         shared = (self.capacity, self.noise_after_channel, self.human)
-        if self.compiled_nd:
-            return (loops.A, loops.B, self.plant.C, loops.gain, loops.cruise_gain, loops.ref, loops.u_max, *shared,
-                    loops.lag, loops.rho, loops.innovation_std, loops.perception_std)
+        if self.compiled_nd:  # all C-contiguous, so that the kernel is compiled for one signature
+            arrays = (loops.A, loops.B, self.plant.C, loops.gain, loops.cruise_gain, loops.ref, loops.u_max)
+            return (*map(np.ascontiguousarray, arrays), *shared, loops.lag, loops.rho,
+                    *map(np.ascontiguousarray, (loops.innovation_std, loops.perception_std)))
         def scalar(array: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(array.reshape(self.n_runs, -1)[:, 0])
         return (scalar(loops.A), scalar(loops.B), float(self.plant.C[0, 0]), scalar(loops.ref), scalar(loops.gain),
@@ -371,14 +372,12 @@ class LoopCore:
         k_next = self._k_next
         k_next[:] = 0
         n = delay.shape[1]
-        n_y = self.plant.n_y
         while True:
             if self.compiled_nd:
                 result = core_numba_nd.step_runs(
                     delay, k_next, self._all if active is None else active, self.state, self.clock,
                     self.channel.buffer, self.channel.first, self._w, self._v, *self._loop_args, deliver_first, xs,
-                    ys_true, ys, us, self._clean, self._hist, self._bias, self.perceived, self._p[:, :, :n_y],
-                    self._p[:, :, n_y:])
+                    ys_true, ys, us, self._clean, self._hist, self._bias, self.perceived, self._p)
             else:
                 result = step_runs(
                     delay, k_next, self._all if active is None else active, self.state, self.clock, self._ring,

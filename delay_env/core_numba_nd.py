@@ -6,7 +6,8 @@ layout and step order this one follows with vectors:
 noise position, the run's closing step (-1: never); ``ring`` (n, capacity + 1, n_y) and ``first`` (n, n_y)
 the channel; ``w`` (n, block, n_x), ``v`` (n, block, n_y) the scaled noises; ``clean`` (n, n_y) the noise-free
 output C x_t; the human driver's ``hist`` (n, largest lag + 1, n_y), ``bias`` (n, n_y), ``perceived`` (n, n_y) and
-``pb``, ``pe`` (n, block, n_y), the standard normals of his estimation error and observation noise.
+``normals`` (n, block, 2 n_y), the standard normals of his estimation error (the first n_y) and observation
+noise (the last n_y).
 Each run's loop (:mod:`delay_env.run_loops`): ``A``, ``B``, ``gain``, ``cruise_gain``, ``ref``, ``u_max``,
 ``lag``, ``rho``, ``innovation_std``, ``perception_std`` are (n, ...) arrays, ``C`` is shared.
 Controller: ``u = clip(gain (ref - z), -u_max, u_max)`` with ``z`` the undelayed measurement (the paper's
@@ -31,7 +32,7 @@ def fits(n_x: int, n_y: int, n_u: int) -> bool:
 @njit(cache=True)
 def step_runs(delay, k_next, active, state, clock, ring, first, w, v, A, B, C, gain, cruise_gain, ref, u_max,
               capacity, noise_after, human, lag, rho, innovation_std, perception_std, deliver_first, xs, ys_true, ys,
-              us, clean, hist, bias, perceived, pb, pe):
+              us, clean, hist, bias, perceived, normals):
     """Advance every run ``r`` through steps ``k_next[r] ... n_steps - 1`` with delays ``delay[r, k]``: the
     contract of :func:`delay_env.core_numba.step_runs` (records ``xs``, ``ys_true``, ``ys``, ``us`` are
     (n_runs, n_steps, dim), or (n_runs, 0, dim) for none). Returns the number of runs stopped by their noise
@@ -127,10 +128,10 @@ def step_runs(delay, k_next, active, state, clock, ring, first, w, v, A, B, C, g
                             state[r, yt + b] = cx + v[r, pos, b]
                             if human:
                                 hist[r, t1 % hist_slots, b] = cx
-                                bias_b = rho_r * bias[r, b] + innovation_r[b] * pb[r, pos, b]
+                                bias_b = rho_r * bias[r, b] + innovation_r[b] * normals[r, pos, b]
                                 bias[r, b] = bias_b
                                 perceived[r, b] = (hist[r, seen % hist_slots, b] + bias_b
-                                                   + perception_r[b] * pe[r, pos, b])
+                                                   + perception_r[b] * normals[r, pos, n_y + b])
             if record:
                 for b in range(n_y):
                     ys[r, k, b] = state[r, yd + b]

@@ -158,7 +158,8 @@ def shift_inputs(u: np.ndarray, u_before: np.ndarray | None = None) -> np.ndarra
 
 
 def as_batch(u, y, *, n_u: int | None = None, n_y: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Validate batch inputs and return them as float arrays (n_runs, T, n_u) and (n_runs, T, n_y)."""
+    """Validate batch inputs and return them as C-contiguous float arrays (n_runs, T, n_u) and (n_runs, T, n_y)
+    (one layout, so each compiled kernel is compiled for one signature)."""
     u = _as_series("u", u, n_u)
     y = _as_series("y", y, n_y)
     if u.shape[:2] != y.shape[:2]:
@@ -176,7 +177,7 @@ def _as_series(name: str, value, dim: int | None) -> np.ndarray:
         raise ValueError(f"{name} must be shaped (n_runs, T) or (n_runs, T, dim), got {array.shape}")
     if dim is not None and array.shape[2] != dim:
         raise ValueError(f"{name} has dimension {array.shape[2]}, the plant expects {dim}")
-    return array
+    return np.ascontiguousarray(array)
 
 
 def as_step(name: str, value, n_runs: int, dim: int) -> np.ndarray:

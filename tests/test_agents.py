@@ -1,6 +1,7 @@
 """Attackers: a tiny training run beats the random floor on an easy configuration; save/load; evaluation."""
 
 import json
+import tempfile
 
 import numpy as np
 import pytest
@@ -27,14 +28,15 @@ def easy_config(timesteps: int, seed: int = 0) -> TrainConfig:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
+    """A model of a short training (its files and commands, not its skill, are what the tests below use)."""
     out = tmp_path_factory.mktemp("run")
-    path = train(easy_config(6000), out, progress_bar=False, eval_freq=3000, eval_episodes=4)
+    path = train(easy_config(1024), out, progress_bar=False, eval_freq=512, eval_episodes=2)
     return path, out
 
 
 @pytest.mark.slow
-def test_tiny_training_improves_over_the_random_policy(trained):
-    path, _ = trained
+def test_tiny_training_improves_over_the_random_policy(tmp_path):
+    path = train(easy_config(6000), tmp_path, progress_bar=False, eval_freq=3000, eval_episodes=4)
     model, config = load_model(path)
     venv = make_vector_env(config, n_envs=8, autoreset_mode="next_step")
     learned, _ = evaluate_attacker(model, venv, episodes=40, seed=123)
@@ -49,7 +51,7 @@ def test_tiny_training_improves_over_the_random_policy(trained):
 def test_save_load_round_trip_gives_the_same_actions(trained):
     path, out = trained
     model, config = load_model(path)
-    assert config.timesteps == 6000 and config.detector_kwargs == {"threshold": 1e-12}
+    assert config.timesteps == 1024 and config.detector_kwargs == {"threshold": 1e-12}
     assert (out / "config.yml").exists() and (out / "best" / "best_model.zip").exists()
     obs = np.random.default_rng(0).normal(size=(16, 5)).astype(np.float32)
     again, _ = load_model(path)
@@ -141,3 +143,17 @@ def test_every_ppo_user_builds_its_model_from_a_hyperparameters_file():
         assert model.n_steps == hp["n_steps"] and model.learning_rate == hp["learning_rate"], (algo, entry)
     assert type(make_model("recurrent-ppo", venv, load_hyperparams("recurrent-ppo", entry="stress-test"),
                            seed=0)).__name__ == "RecurrentPPO"
+
+
+def test_a_library_model_leaves_no_log_folder_in_the_temporary_directory(tmp_path, monkeypatch):
+    from stable_baselines3 import PPO
+
+    from agents.train import build_model
+
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    build_model(easy_config(64)).learn(64)
+    assert list(tmp_path.glob("SB3-*")) == []
+    # SB3's default logger does make one (what the library's model avoids)
+    PPO("MlpPolicy", build_model(easy_config(64)).get_env(), n_steps=64, batch_size=64, device="cpu").learn(64)
+    assert len(list(tmp_path.glob("SB3-*"))) == 1

@@ -361,3 +361,18 @@ def test_a_detector_fitted_to_the_nominal_loop_does_not_top_the_population():
     calibrated = {(r["detector"], r["scenario"]): r for r in rows if r["variant"] == "calibrated"}
     learned, model_based = calibrated[("learned-bank", "ramp")], calibrated[("shiryaev", "ramp")]
     assert calibrated[("learned-bank", "no-attack")]["deployment_flag"] or learned["add_s"] > model_based["add_s"]
+
+
+def test_the_vector_kernel_is_compiled_once_for_every_family_and_path():
+    """Every call passes C-contiguous arrays of fixed types, so numba compiles ``step_runs`` for one signature
+    (each more costs seconds in a fresh clone)."""
+    from delay_env import core_numba_nd
+
+    model = PLANTS["longitudinal_vehicle"]()
+    for population in (None, POPULATION, POPULATIONS["shifted"]):
+        run("longitudinal_vehicle", 3, 300, population=population)
+    simulate(model.plant, model.controller("paper", 100), SCHEDULE, 2, 300, seed=1, x0=model.x0)
+    for traj in simulate_stream(model.plant, model.controller("realistic", 100), SCHEDULE, 2, 300, seed=1,
+                                x0=model.x0, chunk_steps=120, noise_after_channel=True, population=POPULATION):
+        assert np.isfinite(traj.y).all()
+    assert len(core_numba_nd.step_runs.signatures) == 1, core_numba_nd.step_runs.signatures
