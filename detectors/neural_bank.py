@@ -75,7 +75,7 @@ class NeuralBankDetector(Detector):
     threshold : alarm when the statistic >= threshold (a log likelihood ratio's scale; calibrate it).
     """
 
-    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
+    version = 3  # 3: the GRU's gates vectorized (NeuralDelayDetector's version 2); 2: the bank without BLAS
     shipped_models = (SHIPPED_GRU, SHIPPED_BANK, SHIPPED_OFFSETS)
 
     alarm_on_low = False

@@ -1,8 +1,10 @@
 """Compiled GRU steps of :class:`detectors.neural.NeuralDelayDetector` (numba).
 
 Each run is computed on its own, in the same order of operations whatever the batch, so a run's numbers
-do not depend on the other runs; :func:`detectors.neural.gru_step` is the readable numpy reference (the
-test suite checks both against each other and against torch).
+do not depend on the other runs. The gates' sigmoids and tanh come from ``exp(-|x|)`` computed by
+:func:`detectors.vector_exp.exp_nonpositive` (vectorized, within 1 ulp of ``np.exp``), so
+:func:`detectors.neural.gru_step`, the readable numpy reference, agrees to ~1e-15 (the test suite checks both
+against each other and against torch).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import numba
 import numpy as np
 
 from detectors.base import stops_at
+from detectors.vector_exp import exp_nonpositive
 
 
 @numba.njit(cache=True)
@@ -38,6 +41,8 @@ def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, he
     n_gates = 3 * n_hidden
     gi = np.empty(n_gates)
     gh = np.empty(n_gates)
+    two = 2 * n_hidden  # the reset and update gates
+    pre, e, scale, gate = np.empty(two), np.empty(two), np.empty(two), np.empty(two)
     for r in range(n_runs):
         for t in range(n_steps):
             gi[:] = bias_ih
@@ -58,12 +63,24 @@ def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, he
                 w = weight_hh_t[k]
                 for j in range(n_gates):
                     gh[j] += w[j] * hk
+            # the gates, each nonlinearity from exp(-|x|) in one vectorized loop (detectors.vector_exp)
+            for j in range(two):
+                pre[j] = gi[j] + gh[j]
+                e[j] = -abs(pre[j])
+            exp_nonpositive(e, scale, two)
+            for j in range(two):  # sigmoid: 1 / (1 + e^-x) for x >= 0, e^x / (1 + e^x) below
+                gate[j] = (1.0 if pre[j] >= 0 else e[j]) / (1.0 + e[j])
+            for j in range(n_hidden):
+                pre[j] = gi[two + j] + gate[j] * gh[two + j]
+                e[j] = -2.0 * abs(pre[j])
+            exp_nonpositive(e, scale, n_hidden)
+            for j in range(n_hidden):  # tanh(x) = sign(x) (1 - e^-2|x|) / (1 + e^-2|x|)
+                new = (1.0 - e[j]) / (1.0 + e[j])
+                new = new if pre[j] >= 0 else -new
+                update = gate[n_hidden + j]
+                h[r, j] = (1.0 - update) * new + update * h[r, j]
             logit = head_bias
             for j in range(n_hidden):
-                reset = _sigmoid(gi[j] + gh[j])
-                update = _sigmoid(gi[n_hidden + j] + gh[n_hidden + j])
-                new = np.tanh(gi[2 * n_hidden + j] + reset * gh[2 * n_hidden + j])
-                h[r, j] = (1.0 - update) * new + update * h[r, j]
                 logit += head_weight[j] * h[r, j]
             probability[r, t] = _sigmoid(logit)
             if stops_at(probability[r], t, stop_after[r], stop_level):

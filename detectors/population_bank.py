@@ -58,7 +58,7 @@ class PopulationNeuralDetector(NeuralDelayDetector):
     :class:`~detectors.neural.NeuralDelayDetector`'s, ``model`` defaulting to :data:`SHIPPED_SMALL_GRU` (its
     ``shipped_models``)."""
 
-    version = 2  # 2: the 16-unit GRU (1: the 64-unit one, :data:`SHIPPED_GRU`)
+    version = 3  # 3: the gates vectorized (NeuralDelayDetector's 2); 2: the 16-unit GRU (1: 64 units)
     shipped_models = (SHIPPED_SMALL_GRU,)
 
 
@@ -76,7 +76,7 @@ class PopulationNeuralBankDetector(NeuralBankDetector):
     file :data:`SHIPPED_OFFSETS`, so that ``neural-bank``'s shipped files stay as they were); the parameters
     are :class:`~detectors.neural_bank.NeuralBankDetector`'s."""
 
-    version = 2  # 2: the bank's step without BLAS (LearnedBankDetector's version 2)
+    version = 3  # 3: the GRU's gates vectorized (NeuralDelayDetector's 2); 2: the bank without BLAS
     shipped_models = (SHIPPED_GRU, SHIPPED_MODEL, SHIPPED_OFFSETS)
 
     def __init__(self, plant=None, neural_model=None, bank_model=None, offset: float | None = None,
