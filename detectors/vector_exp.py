@@ -37,19 +37,8 @@ def exp_nonpositive(values, scale, n):  # pragma: no cover - compiled
         k = np.floor(x * LOG2E + 0.5)
         r = (x - k * LN2_HI) - k * LN2_LO
         p = _C[13]
-        p = p * r + _C[12]
-        p = p * r + _C[11]
-        p = p * r + _C[10]
-        p = p * r + _C[9]
-        p = p * r + _C[8]
-        p = p * r + _C[7]
-        p = p * r + _C[6]
-        p = p * r + _C[5]
-        p = p * r + _C[4]
-        p = p * r + _C[3]
-        p = p * r + _C[2]
-        p = p * r + _C[1]
-        p = p * r + _C[0]
+        for i in range(12, -1, -1):  # Horner, unrolled by the compiler
+            p = p * r + _C[i]
         values[j] = 0.0 if tiny else p
         scale[j] = k + BIASED
     bits = scale.view(np.int64)
