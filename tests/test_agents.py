@@ -135,7 +135,7 @@ def test_every_ppo_user_builds_its_model_from_a_hyperparameters_file():
     from agents.train import make_model
     from delay_env.envs.sb3 import SB3VecEnv
 
-    venv = VecMonitor(SB3VecEnv(make_vector_env(easy_config(64), n_envs=2)))
+    venv = VecMonitor(SB3VecEnv(make_vector_env(easy_config(64), n_envs=4)))
     for algo, entry in (("ppo", "DelayAttack-v0"), ("ppo", "stress-test"), ("recurrent-ppo", "stress-test"),
                         ("ppo", "DelayDetect-v0")):
         hp = load_hyperparams(algo, entry=entry)
