@@ -59,6 +59,7 @@ from detectors.base import (
     stops_at,
 )
 from detectors.neural import check_training_plant
+from detectors.vector_math import add_products
 
 SHIPPED_MODEL = Path(__file__).with_name("models") / "learned_bank.npz"
 ARRAY_NAMES = ("heads", "covariances", "w0", "b0", "w1", "b1", "w2", "b2")
@@ -535,13 +536,9 @@ def _dot(a, x, n):  # pragma: no cover - compiled
 def _affine(w_t, x, b):  # pragma: no cover - compiled
     """``x[:n] @ w_t + b`` for transposed weights ``w_t`` (n, m): every output's sum in the order of ``x``, as
     :func:`_dot` would sum it, the outputs side by side (a loop the compiler vectorises)."""
-    n, m = w_t.shape
-    out = np.zeros(m)
-    for f in range(n):
-        xf = x[f]
-        for j in range(m):
-            out[j] += xf * w_t[f, j]
-    for j in range(m):
+    out = np.zeros(w_t.shape[1])
+    add_products(out, x, w_t.shape[0], w_t)  # detectors.vector_math: four inputs per pass, each sum in order
+    for j in range(out.shape[0]):
         out[j] += b[j]
     return out
 

@@ -188,7 +188,7 @@ class NeuralDelayDetector(_PlantDetector):
         reference, :func:`gru_step`).
     """
 
-    version = 2  # 2: the compiled gates' exp vectorized (detectors.vector_exp; ~1e-15 apart)
+    version = 2  # 2: the compiled gates' exp vectorized (detectors.vector_math; ~1e-15 apart)
     shipped_models = (SHIPPED_MODEL,)
 
     alarm_on_low = False

@@ -2,7 +2,7 @@
 
 Each run is computed on its own, in the same order of operations whatever the batch, so a run's numbers
 do not depend on the other runs. The gates' sigmoids and tanh come from ``exp(-|x|)`` computed by
-:func:`detectors.vector_exp.exp_nonpositive` (vectorized, within 1 ulp of ``np.exp``), so
+:func:`detectors.vector_math.exp_nonpositive` (vectorized, within 1 ulp of ``np.exp``), so
 :func:`detectors.neural.gru_step`, the readable numpy reference, agrees to ~1e-15 (the test suite checks both
 against each other and against torch).
 """
@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from detectors.base import stops_at
-from detectors.vector_exp import exp_nonpositive
+from detectors.vector_math import add_products, exp_nonpositive
 
 
 @numba.njit(cache=True)
@@ -32,38 +32,29 @@ def gru_steps(h, lagged, current, weight_ih_t, weight_hh_t, bias_ih, bias_hh, he
     whose probability reaches ``stop_level``, the later values that one (:class:`detectors.base.Stop`).
 
     The input of step t is the window of ``lagged`` (n_runs, T + window - 1, Fw) ending at step t, newest
-    first, then ``current[:, t]`` (n_runs, T, Fc): :func:`detectors.neural.gru_inputs`' order, read in place
-    instead of stacked. Weights transposed: (window Fw + Fc, 3H) and (H, 3H)."""
+    first, then ``current[:, t]`` (n_runs, T, Fc): :func:`detectors.neural.gru_inputs`' order, gathered
+    step by step into one input vector. Weights transposed: (window Fw + Fc, 3H) and (H, 3H)."""
     n_runs, n_steps, n_current = current.shape
     n_windowed = lagged.shape[2]
     window = lagged.shape[1] - n_steps + 1
     n_hidden = h.shape[1]
     n_gates = 3 * n_hidden
-    gi = np.empty(n_gates)
-    gh = np.empty(n_gates)
+    n_inputs = window * n_windowed + n_current
+    inputs, gi, gh = np.empty(n_inputs), np.empty(n_gates), np.empty(n_gates)
     two = 2 * n_hidden  # the reset and update gates
     pre, e, scale, gate = np.empty(two), np.empty(two), np.empty(two), np.empty(two)
     for r in range(n_runs):
         for t in range(n_steps):
-            gi[:] = bias_ih
-            for lag in range(window):
+            for lag in range(window):  # the input, newest window step first, then the current features
                 for f in range(n_windowed):
-                    xk = lagged[r, t + window - 1 - lag, f]
-                    w = weight_ih_t[lag * n_windowed + f]
-                    for j in range(n_gates):
-                        gi[j] += w[j] * xk
+                    inputs[lag * n_windowed + f] = lagged[r, t + window - 1 - lag, f]
             for f in range(n_current):
-                xk = current[r, t, f]
-                w = weight_ih_t[window * n_windowed + f]
-                for j in range(n_gates):
-                    gi[j] += w[j] * xk
+                inputs[window * n_windowed + f] = current[r, t, f]
+            gi[:] = bias_ih
+            add_products(gi, inputs, n_inputs, weight_ih_t)
             gh[:] = bias_hh
-            for k in range(n_hidden):
-                hk = h[r, k]
-                w = weight_hh_t[k]
-                for j in range(n_gates):
-                    gh[j] += w[j] * hk
-            # the gates, each nonlinearity from exp(-|x|) in one vectorized loop (detectors.vector_exp)
+            add_products(gh, h[r], n_hidden, weight_hh_t)
+            # the gates, each nonlinearity from exp(-|x|) in one vectorized loop (detectors.vector_math)
             for j in range(two):
                 pre[j] = gi[j] + gh[j]
                 e[j] = -abs(pre[j])

@@ -36,6 +36,7 @@ from detectors.base import (
 )
 from detectors.buffer import step_inputs
 from detectors.neural import check_training_plant
+from detectors.vector_math import add_products
 
 #: The PPO detector that ships with the package (``load_detector("ppo-detector")``).
 SHIPPED_POLICY = Path(__file__).with_name("models") / "ppo_detector" / "model.zip"
@@ -117,10 +118,7 @@ def _probability(obs, weights, biases, relu, x, h):  # pragma: no cover - compil
     for k, w in enumerate(weights):
         n_out = w.shape[1]
         h[:n_out] = 0
-        for i in range(n_in):
-            xi = x[i]
-            for j in range(n_out):
-                h[j] += xi * w[i, j]
+        add_products(h, x, n_in, w)
         b = biases[k]
         for j in range(n_out):
             v = h[j] + b[j]
