@@ -219,10 +219,11 @@ class LoopCore:
         loops = self.loops
         assert loops is not None
         shared = (self.capacity, self.noise_after_channel, self.human)
-        if self.compiled_nd:  # all C-contiguous, so that the kernel is compiled for one signature
-            arrays = (loops.A, loops.B, self.plant.C, loops.gain, loops.cruise_gain, loops.ref, loops.u_max)
-            return (*map(np.ascontiguousarray, arrays), *shared, loops.lag, loops.rho,
-                    *map(np.ascontiguousarray, (loops.innovation_std, loops.perception_std)))
+        if self.compiled_nd:  # every array C-contiguous, so that the kernel is compiled for one signature
+            c = np.ascontiguousarray
+            return (c(loops.A), c(loops.B), c(self.plant.C), c(loops.gain), c(loops.cruise_gain), c(loops.ref),
+                    c(loops.u_max), *shared, c(loops.lag), c(loops.rho), c(loops.innovation_std),
+                    c(loops.perception_std))
         def scalar(array: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(array.reshape(self.n_runs, -1)[:, 0])
         return (scalar(loops.A), scalar(loops.B), float(self.plant.C[0, 0]), scalar(loops.ref), scalar(loops.gain),
