@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import inspect
 import time
+from functools import partial
 
 import numpy as np
 
@@ -128,29 +129,37 @@ def main(argv: list[str] | None = None, *, prog: str | None = None) -> None:
             print(f"  {name:<16} compiled {1e6 * t_c / work:7.3f}   numpy {1e6 * t_n / (ref_runs * ref_steps):7.3f}"
                   f"   streaming {1e6 * t_s / (stream_runs * stream_steps):7.3f}")
     if args.oracle:
-        bench_oracle(args.oracle)
+        bench_oracle(args.oracle, args.repeats)
     footer("bench_detector", argv, [])
 
 
-def bench_oracle(runs: int) -> None:
+def bench_oracle(runs: int, repeats: int) -> None:
     """Print the oracle kernel's microseconds per run-step on ``runs`` runs of each attacked scenario of the
-    ranking population (each run with its own loop and its attack's delay path)."""
+    ranking population (each run with its own loop and its attack's delay path), with its converged
+    covariances frozen (the default) and never frozen (every filter's own covariance, ``ORACLE_VERSION`` 3's
+    numbers), and the largest relative difference of the two statistics. Best of ``repeats``."""
     from experiments.board.oracle import oracle_inputs, oracle_statistic
     from experiments.board.suite import default_suite
 
     print(f"calibrated oracle, compiled kernel, {runs} runs per scenario of the population, us per run-step:")
-    total_s = total_steps = 0.0
+    print(f"  {'scenario':<20} {'frozen':>7} {'never':>7}  largest relative difference")
+    totals = np.zeros(3)
     for scenario in default_suite(families=("population",)):
         if not scenario.attacked or scenario.schedule is None:
             continue
         models, u, y, x0, path, _ = oracle_inputs(scenario, 0, runs)
-        oracle_statistic(models[:1], u[:1, :20], y[:1, :20], x0[:1], path[:1, :20])  # compile / load cache
-        start = time.perf_counter()
-        oracle_statistic(models, u, y, x0, path)
-        seconds = time.perf_counter() - start
-        total_s, total_steps = total_s + seconds, total_steps + y.size
-        print(f"  {scenario.name:<20} {1e6 * seconds / y.size:7.3f}")
-    print(f"  {'all':<20} {1e6 * total_s / total_steps:7.3f}")
+        inputs = (models, u, y, x0, path)
+        seconds, statistics = [], []
+        for tolerance in (None, -1.0):
+            oracle_statistic(models[:1], u[:1, :20], y[:1, :20], x0[:1], path[:1, :20],
+                             freeze_tolerance=tolerance)  # compile / load cache
+            seconds.append(best_time(partial(oracle_statistic, *inputs, freeze_tolerance=tolerance), repeats))
+            statistics.append(oracle_statistic(*inputs, freeze_tolerance=tolerance))
+        frozen, never = statistics
+        moved = float(np.max(np.abs(frozen - never) / np.maximum(np.abs(never), 1.0)))
+        totals += (*seconds, y.size)
+        print(f"  {scenario.name:<20} {1e6 * seconds[0] / y.size:7.3f} {1e6 * seconds[1] / y.size:7.3f}  {moved:.1e}")
+    print(f"  {'all':<20} {1e6 * totals[0] / totals[2]:7.3f} {1e6 * totals[1] / totals[2]:7.3f}")
 
 
 if __name__ == "__main__":

@@ -113,7 +113,41 @@ def test_a_run_that_ends_early_keeps_its_numbers_and_reads_as_the_truncated_full
 
 def test_an_alternative_without_delay_is_the_nominal_law_and_never_moves():
     models, u, y, x0, path = population_runs()
-    assert (oracle_statistic(models, u, y, x0, np.zeros_like(path)) == 0.0).all()
+    assert (oracle_statistic(models, u, y, x0, np.zeros_like(path), freeze_tolerance=-1) == 0.0).all()
+    # frozen, the nominal prior is the converged one and the candidates' table steps on from it: rounding
+    assert np.abs(oracle_statistic(models, u, y, x0, np.zeros_like(path))).max() < 1e-9
+
+
+def test_frozen_covariances_change_the_statistic_by_rounding_only_through_thaws_and_a_short_table(monkeypatch):
+    """The kernel freezes converged covariances (experiments/board/oracle_numba.py); never freezing is the
+    explicit filters. The runs close their loop at step 300: the operator channel's variance changes there, the
+    frozen filters thaw. A two-row table makes every tabled candidate take its own covariance at age 1: the
+    same numbers bit for bit, as the table's rows are the explicit filter's arithmetic."""
+    from experiments.board import oracle_numba
+
+    models, u, y, x0, path = population_runs()
+    exact = oracle_statistic(models, u, y, x0, path, freeze_tolerance=-1)
+    frozen = oracle_statistic(models, u, y, x0, path)
+    assert not np.array_equal(frozen[:, :300], exact[:, :300])  # frozen before the loop closes, so thawed at 300
+    np.testing.assert_allclose(frozen, exact, rtol=1e-11, atol=1e-9)
+    monkeypatch.setattr(oracle_numba, "TABLE_FLOATS", 1)
+    np.testing.assert_array_equal(oracle_statistic(models, u, y, x0, path), frozen)
+
+
+def test_frozen_covariances_follow_a_saturating_operator():
+    """An operator whose input saturates now and then (its channel switching off and on before the loop
+    closes): thaws and refreezes, the same statistic to rounding as never freezing and as the written-out
+    filters."""
+    models, u, y, x0, path = population_runs()
+    u = u.copy()
+    u[:, 230:300:7] = models[0].u_max  # every 7th step of 230-300 saturated: the channel's variance toggles
+    exact = oracle_statistic(models, u, y, x0, path, freeze_tolerance=-1)
+    frozen = oracle_statistic(models, u, y, x0, path)
+    assert not np.array_equal(frozen[:, :230], exact[:, :230])  # frozen before the first saturation
+    np.testing.assert_allclose(frozen, exact, rtol=1e-11, atol=1e-9)
+    for r, model in enumerate(models):
+        np.testing.assert_allclose(frozen[r], full_matrix_glr(model, u[r], y[r], x0[r], path[r], 8, 1),
+                                   rtol=1e-8, atol=1e-8)
 
 
 def test_relative_paths_start_at_each_onset_and_repeat_the_last_delay():
@@ -127,6 +161,8 @@ def test_bad_inputs_are_refused():
         oracle_statistic(models[:1], u, y, x0, path)
     with pytest.raises(ValueError, match="backend"):
         oracle_statistic(models, u, y, x0, path, backend="gpu")
+    with pytest.raises(ValueError, match="freeze_tolerance must be finite"):
+        oracle_statistic(models, u, y, x0, path, freeze_tolerance=float("nan"))
     from delay_env import PLANTS
 
     vehicle = PLANTS["longitudinal_vehicle"]()
@@ -181,6 +217,35 @@ def test_the_oracle_adds_runs_in_chunks_that_equal_one_batch_until_its_interval_
     assert doubled["tau"] == one_batch["tau"] and doubled["onset"] == one_batch["onset"]
     assert doubled["threshold"] == one_batch["threshold"]
     assert len(oracle(6, 1e9, 3)["tau"]) == 6
+
+
+def test_scenarios_sharing_a_calibration_scenario_are_calibrated_on_one_simulation_each_as_alone():
+    """One calibration task per calibration scenario, every scenario's threshold the same as calibrated alone;
+    a scenario that fails fails its row only, and a task with a failure is not cached (status failed)."""
+    import dataclasses
+
+    from experiments.board.oracle import OracleCalibration, calibrated_oracles, run_calibration
+    from experiments.board.suite import calibration_scenario, family_suite
+
+    suite = family_suite("population")
+    attacked = [s for s in suite if s.name in ("table1", "ramp", "closed-loop-stable")]
+    pairs = [(s, calibration_scenario(suite, s)) for s in attacked]
+    batches = []
+
+    def in_process(fn, tasks):
+        batches.append([len(t.scenarios) for t in tasks if isinstance(t, OracleCalibration)])
+        return {t: fn(t) for t in tasks}
+
+    together = calibrated_oracles(pairs, 4, 40, 0.2, in_process, half_width=1e9)
+    assert batches[0] == [2, 1]  # table1 and ramp share the open-loop calibration scenario
+    for s, c in pairs:
+        alone = calibrated_oracles([(s, c)], 4, 40, 0.2, in_process, half_width=1e9)[s]
+        assert together[s]["status"] == "ok" and together[s]["threshold"] == alone["threshold"]
+    broken = dataclasses.replace(attacked[1], schedule=None)  # ramp without its attack schedule
+    result = run_calibration(OracleCalibration((attacked[0], broken), pairs[0][1], 40, 0.2))
+    assert result["status"] == "failed" and "AttributeError" in result["error"]
+    assert [level["status"] for level in result["levels"]] == ["ok", "failed"]
+    assert result["levels"][0]["threshold"] == together[attacked[0]]["threshold"]
 
 
 def test_a_run_s_statistic_does_not_depend_on_the_depth_of_the_runs_beside_it():

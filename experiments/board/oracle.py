@@ -28,9 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numba
 import numpy as np
 
+from experiments.board import oracle_numba
 from experiments.board.bound import DEPTH_CAP, NO_INFORMATION, LoopModel, StackedLoops
 
 #: Candidate onsets kept at most per run, and the steps between two candidate onsets. Measured on population
@@ -60,13 +60,16 @@ def _stack(models: list[LoopModel]) -> dict[str, np.ndarray]:
 def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: np.ndarray,
                      path: np.ndarray, backend: str = "auto", candidates: int = CANDIDATES,
                      every: int = CANDIDATE_EVERY, operator_channel: bool = True, stop=None,
-                     level: float = np.inf) -> np.ndarray:
+                     level: float = np.inf, freeze_tolerance: float | None = None) -> np.ndarray:
     """``S_t`` (n, T) of every run: ``models`` one per run, ``u``, ``y`` (n, T), ``x0`` (n,) the known start,
     ``path`` (n, T) integers: the delay of the attack ``k`` steps after its onset (capped at
     :data:`~experiments.board.bound.DEPTH_CAP`); ``candidates`` onsets kept at most, one started every ``every``
     steps. ``operator_channel=False`` never reads ``k ref - u_t`` (an oracle of the sensor path alone, ``u``
-    an exogenous input). ``backend``: "auto" (the compiled kernel) or "numpy" (the readable reference, batched
-    over runs and candidates; equal to rounding).
+    an exogenous input). ``backend``: "auto" (the compiled kernel, :mod:`experiments.board.oracle_numba`) or
+    "numpy" (the readable reference, batched over runs and candidates, every covariance its own). The kernel
+    freezes a covariance that has converged to ``freeze_tolerance`` (relative; negative: never; None:
+    :data:`experiments.board.oracle_numba.FREEZE_TOLERANCE`), which moves the statistic by about 1e-13
+    relative; with ``freeze_tolerance=-1`` it equals the reference to rounding.
 
     Only what a caller reads need be computed (:func:`truncated`): ``stop`` (n,) steps per run (a
     calibration run's window ends at its onset), after which ``S_t`` reads 0, and ``level``: from a run's
@@ -93,11 +96,16 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
     level = float(level)
     if np.isnan(level):
         raise ValueError("level must not be NaN")
+    freeze_tolerance = oracle_numba.FREEZE_TOLERANCE if freeze_tolerance is None else float(freeze_tolerance)
+    if not np.isfinite(freeze_tolerance) or freeze_tolerance >= 1e-6:
+        raise ValueError(f"freeze_tolerance must be finite and below 1e-6 (negative: never freeze), got "
+                         f"{freeze_tolerance!r}")
     statistic = np.empty((n, horizon))
     if backend == "auto":
-        _oracle_kernel(u, y, x0, path, p["a"], p["b"], p["c"], p["q"], p["r"], p["k"], p["lag"], p["se2"],
-                       p["sb2"], p["rho"], p["ref"], p["u_max"], p["closed"], depth, int(candidates), int(every),
-                       stop, level, statistic)
+        oracle_numba.oracle_kernel(u, y, x0, path, p["a"], p["b"], p["c"], p["q"], p["r"], p["k"], p["lag"],
+                                   p["se2"], p["sb2"], p["rho"], p["ref"], p["u_max"], p["closed"], depth,
+                                   int(candidates), int(every), stop, level, freeze_tolerance,
+                                   oracle_numba.table_rows(depth, horizon), statistic)
         return statistic
     # the reference: filter rows (run, slot), slot 0 the nominal filter, slots 1 ... K the candidates
     n_f = 1 + int(candidates)
@@ -176,113 +184,8 @@ def _predict(mean, cov, u, a, b, q, rho, q_bias, depth):
     return new_mean, new
 
 
-@numba.njit(cache=True)
-def _filter_step(m, P, head, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_bias, depth, ph1, ph2):
-    """One filter's update with ``y_t`` read at delay ``d`` and the operator's channel, then its prediction,
-    in place; returns the step's log predictive density. The lags are a ring: ``x_{t-l}`` sits at entry
-    ``(head - l) % depth`` (the bias at ``depth``), so the prediction writes the newest lag over the oldest
-    instead of shifting the whole covariance; every number is the shifted layout's."""
-    size, bias = depth + 1, depth
-    at_d, at_lag = (head - d) % depth, (head - L) % depth
-    for j in range(size):
-        ph1[j] = c * P[j, at_d]
-        ph2[j] = k * (c * P[j, at_lag] + P[j, bias])
-    s11 = c * ph1[at_d] + r
-    s12 = k * (c * ph1[at_lag] + ph1[bias])
-    s22 = k * (c * ph2[at_lag] + ph2[bias]) + r_u
-    e1 = y_t - c * m[at_d]
-    e2 = o_t - k * (c * m[at_lag] + m[bias])
-    det = s11 * s22 - s12**2
-    loglik = -0.5 * ((s22 * e1**2 - 2 * s12 * e1 * e2 + s11 * e2**2) / det + np.log((2 * np.pi) ** 2 * det))
-    for j in range(size):
-        k1 = (ph1[j] * s22 - ph2[j] * s12) / det
-        k2 = (ph2[j] * s11 - ph1[j] * s12) / det
-        m[j] += k1 * e1 + k2 * e2
-        for col in range(size):
-            P[j, col] -= k1 * ph1[col] + k2 * ph2[col]
-    # predict: x_{t+1} = a x_t + b u_t + w into the oldest lag's entry, b decays
-    new = (head + 1) % depth
-    m[new] = a * m[head] + b * u_t
-    m[bias] = rho * m[bias]
-    corner = rho * a * P[bias, head]
-    for col in range(depth):
-        if col != new:
-            P[new, col] = a * P[head, col]
-            P[col, new] = P[new, col]
-            P[bias, col] = rho * P[bias, col]
-            P[col, bias] = P[bias, col]
-    P[new, new] = a**2 * P[head, head] + q
-    P[bias, new], P[new, bias] = corner, corner
-    P[bias, bias] = rho**2 * P[bias, bias] + q_bias
-    return loglik
-
-
-@numba.njit(cache=True)
-def _oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_max, closed, depth, candidates,
-                   every, stop, level, statistic):  # pragma: no cover - compiled
-    """:func:`oracle_statistic` one run after the other (the same formulas, in plain loops; empty slots
-    are skipped). Each run's filters keep only the lags that run reads (its own depth, at most ``depth``):
-    no entry of the state or covariance is a sum over other entries, so the lags it never reads change
-    none of its numbers, and a run with short delays costs a fraction of the longest one. A run ends at its
-    ``stop`` or its first value ``>= level``, the rest filled as :func:`truncated` says."""
-    n, horizon = y.shape
-    size = depth + 1
-    means = np.empty((1 + candidates, size))
-    covs = np.empty((1 + candidates, size, size))
-    llr = np.empty(candidates)
-    since = np.zeros(candidates, dtype=np.int64)
-    ph1 = np.empty(size)
-    ph2 = np.empty(size)
-    for i in range(n):
-        steps = stop[i]
-        run_depth = lag[i]
-        for t in range(steps):  # the delays read before the run ends
-            run_depth = max(run_depth, path[i, t])
-        run_depth += 1
-        bias, run_size = run_depth, run_depth + 1
-        q_bias = sb2[i] * (1.0 - rho[i] ** 2)
-        means[0, :run_depth] = x0[i]
-        means[0, bias] = 0.0
-        covs[0, :run_size, :run_size] = 0.0
-        covs[0, bias, bias] = sb2[i]
-        llr[:] = -np.inf
-        rest, end = 0.0, steps
-        for t in range(steps):
-            if t % every == 0:  # a candidate onset nu = t from the nominal prediction
-                slot = 0
-                for j in range(1, candidates):
-                    if llr[j] < llr[slot]:
-                        slot = j
-                if llr[slot] < 0.0:
-                    means[1 + slot, :run_size] = means[0, :run_size]
-                    covs[1 + slot, :run_size, :run_size] = covs[0, :run_size, :run_size]
-                    llr[slot], since[slot] = 0.0, 0
-            u_t = u[i, t]
-            informative = abs(u_t) < u_max[i] and t < closed[i]
-            r_u = k[i] ** 2 * se2[i] if informative else NO_INFORMATION
-            o_t = k[i] * ref[i] - u_t
-            head = t % run_depth  # the ring entry of x_t, the same in every filter
-            nominal = _filter_step(means[0], covs[0], head, 0, lag[i], u_t, y[i, t], o_t, r_u, a[i], b[i], c[i],
-                                   q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2)
-            best = 0.0
-            for j in range(candidates):
-                if llr[j] == -np.inf:
-                    continue
-                d = path[i, min(since[j], horizon - 1)]
-                alternative = _filter_step(means[1 + j], covs[1 + j], head, d, lag[i], u_t, y[i, t], o_t, r_u,
-                                           a[i], b[i], c[i], q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2)
-                llr[j] += alternative - nominal
-                since[j] += 1
-                best = max(best, llr[j])
-            statistic[i, t] = best
-            if best >= level:
-                rest, end = best, t + 1
-                break
-        statistic[i, end:] = rest
-
-
 #: Version of the oracle's numbers (:func:`oracle_statistic`, :func:`calibrated_oracles`); bump it when they change.
-ORACLE_VERSION = 3
+ORACLE_VERSION = 4
 #: The oracle's ADD interval the board aims at (95 %, relative to its ADD): its runs double, from the board's
 #: runs per scenario on, until the interval is this narrow or :data:`MAX_RUNS_FACTOR` times the board's runs
 #: are spent (``population/table1``: 9.2 % at 1000 runs, 4.6 % at 4000; ``shifted/random``: 5.3 % at 8000).
@@ -302,19 +205,21 @@ def relative_paths(delay: np.ndarray, onset: np.ndarray, length: int) -> np.ndar
 
 @dataclass(frozen=True)
 class OracleCalibration:
-    """The oracle's threshold for attacked ``scenario``: calibrated on ``calibration_runs`` runs of
-    ``calibration`` to ``budget``, each run with the path the scenario's schedule draws for it (cached like the
-    board's tasks). ``operator_channel=False``: the oracle of the sensor path alone (:func:`oracle_statistic`)."""
+    """The oracle's thresholds for the attacked ``scenarios``: each calibrated on the same ``calibration_runs``
+    runs of ``calibration`` to ``budget``, each run with the path that scenario's schedule draws for it (one
+    simulation for all of them; cached like the board's tasks). ``operator_channel=False``: the oracle of the
+    sensor path alone (:func:`oracle_statistic`)."""
 
-    scenario: object
+    scenarios: tuple
     calibration: object
     calibration_runs: int
     budget: float
     operator_channel: bool = True
 
     def key(self) -> dict:
-        return _key("oracle-calibration", self.scenario, budget=self.budget, calibration_runs=self.calibration_runs,
-                    operator_channel=self.operator_channel, calibration=self.calibration.definition())
+        return _key("oracle-calibration", *self.scenarios, budget=self.budget,
+                    calibration_runs=self.calibration_runs, operator_channel=self.operator_channel,
+                    calibration=self.calibration.definition())
 
 
 @dataclass(frozen=True)
@@ -333,12 +238,12 @@ class OracleRuns:
                     operator_channel=self.operator_channel)
 
 
-def _key(kind: str, scenario, **fields) -> dict:
+def _key(kind: str, *scenarios, **fields) -> dict:
     """A cache key of the oracle's tasks: what its numbers depend on, declared."""
     from experiments.board.work import numbers_identity
 
     return {**numbers_identity(), "kind": kind, "oracle": ORACLE_VERSION, **fields,
-            "scenario": scenario.definition()}
+            "scenarios": [s.definition() for s in scenarios]}
 
 
 def _models(scenario, first_run: int, n_runs: int) -> list[LoopModel]:
@@ -353,26 +258,41 @@ def _models(scenario, first_run: int, n_runs: int) -> list[LoopModel]:
 
 
 def run_calibration(task: OracleCalibration) -> dict:
-    """The oracle's calibrated level on the clean runs (JSON-able, never raises)."""
+    """The oracle's calibrated level on the clean runs for each of the task's scenarios, ``levels`` in their
+    order (JSON-able, never raises: a failure is that scenario's, or every one's; the task's status is
+    "failed", so not cached, if any one failed)."""
     from delay_env import run_generators
     from experiments.board import calibration as cal
     from experiments.board.work import reduce
 
-    s, c = task.scenario, task.calibration
-    try:
-        u, y, _, x0 = c.simulate(0, task.calibration_runs)
-        process = s.schedule.process(run_generators(c.seed, task.calibration_runs, stream="attack"), s.n_steps)
-        path = relative_paths(process.take(s.n_steps), np.asarray(process.onset), y.shape[1])
-        horizon = y.shape[1]
-        ends = np.minimum(s.onsets(0, task.calibration_runs, seed=c.seed), min(horizon, s.n_steps))
-        clean = oracle_statistic(_models(c, 0, task.calibration_runs), u, y, x0, path,
-                                 operator_channel=task.operator_channel, stop=ends)  # a run's window: [0, end)
-        records = reduce(clean, np.full(task.calibration_runs, horizon), (), False)["pre_records"]
-        level = cal.calibrate(cal.window_maxima(records, ends), task.budget)
-    except Exception as err:  # noqa: BLE001 - a failed oracle is reported as a failed row
+    def failed(err: Exception) -> dict:
         return {"status": "failed", "error": f"{type(err).__name__}: {err}"}
-    return {"status": "ok", "error": None, "threshold": float(level.level), "calibration_runs": level.runs,
-            "feasible": bool(level.feasible), "upper": float(level.upper)}
+
+    c, n = task.calibration, task.calibration_runs
+    try:
+        u, y, _, x0 = c.simulate(0, n)
+        models = _models(c, 0, n)
+    except Exception as err:  # noqa: BLE001 - a failed oracle is reported as a failed row
+        return {**failed(err), "levels": [failed(err)] * len(task.scenarios)}
+    levels = []
+    horizon = y.shape[1]
+    for s in task.scenarios:
+        try:
+            process = s.schedule.process(run_generators(c.seed, n, stream="attack"), s.n_steps)
+            path = relative_paths(process.take(s.n_steps), np.asarray(process.onset), horizon)
+            ends = np.minimum(s.onsets(0, n, seed=c.seed), min(horizon, s.n_steps))
+            clean = oracle_statistic(models, u, y, x0, path, operator_channel=task.operator_channel,
+                                     stop=ends)  # a run's window: [0, end)
+            records = reduce(clean, np.full(n, horizon), (), False)["pre_records"]
+            level = cal.calibrate(cal.window_maxima(records, ends), task.budget)
+        except Exception as err:  # noqa: BLE001
+            levels.append(failed(err))
+            continue
+        levels.append({"status": "ok", "error": None, "threshold": float(level.level),
+                       "calibration_runs": level.runs, "feasible": bool(level.feasible),
+                       "upper": float(level.upper)})
+    bad = next((level for level in levels if level["status"] != "ok"), None)
+    return {"status": "ok", "error": None, "levels": levels} if bad is None else {**bad, "levels": levels}
 
 
 def oracle_inputs(scenario, first_run: int, n_runs: int) -> tuple:
@@ -415,9 +335,17 @@ def calibrated_oracles(pairs: list[tuple], runs: int, calibration_runs: int, bud
     ``max_runs_factor`` times ``runs`` are spent. ``run_tasks(fn, tasks) -> {task: result}`` runs a batch
     (the board's cached, isolated :func:`~experiments.board.scheduling.execute`, or in process). Returns per
     scenario the first alarms and onsets with the calibration (JSON-able; failed with the cause)."""
-    calibrations = {s: OracleCalibration(s, c, calibration_runs, budget, operator_channel) for s, c in pairs}
-    levels = run_tasks(run_calibration, list(calibrations.values()))
-    out = {s: dict(levels[task]) for s, task in calibrations.items()}
+    sharing: dict = {}  # the scenarios calibrated on each calibration scenario's runs: one simulation
+    for s, c in pairs:
+        sharing.setdefault(c, []).append(s)
+    calibrations = [OracleCalibration(tuple(scenarios), c, calibration_runs, budget, operator_channel)
+                    for c, scenarios in sharing.items()]
+    levels = run_tasks(run_calibration, calibrations)
+    out = {}
+    for task in calibrations:  # a task that timed out or lost its worker has no levels: its error is each one's
+        result = levels[task]
+        found = result.get("levels") or [{"status": "failed", "error": result["error"]}] * len(task.scenarios)
+        out.update({s: dict(level) for s, level in zip(task.scenarios, found, strict=True)})
     for result in out.values():
         if result["status"] == "ok":
             result.update(tau=[], onset=[])
