@@ -67,6 +67,16 @@ def ordered_product(matrices: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return out
 
 
+def ordered_blocks(matrices: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """:func:`ordered_product` of every vector of ``blocks`` (n, B, k) with its row's matrix: ``out[r, b, i] =
+    sum_j matrices[..., i, j] blocks[r, b, j]`` in the same order; ``matrices`` (m, k) shared or (n, m, k)."""
+    rows = matrices[None, None] if matrices.ndim == 2 else matrices[:, None]  # (n or 1, 1, m, k)
+    out = np.zeros((*blocks.shape[:2], matrices.shape[-2]))
+    for j in range(blocks.shape[2]):
+        out += rows[..., j] * blocks[:, :, j, None]
+    return out
+
+
 class LoopCore:
     """State of ``n_runs`` closed loops; every run can be restarted on its own.
 
@@ -187,10 +197,12 @@ class LoopCore:
         """
         closes = self._check_closes_at(runs, closes_at)
         self._set_loops(runs, loops)
+        fresh = []
         for r, rng in zip(runs, rngs, strict=True):
             if rng is not self.rngs[r] or loops is not None:  # a new loop: a fresh block scaled by its noise
                 self.rngs[r] = rng
-                self._refill(r)
+                fresh.append(r)
+        self._refill(np.asarray(fresh, dtype=np.int64))
         self.x[runs] = x0
         self.t[runs] = 0
         self.closes_at[runs] = closes
@@ -257,17 +269,20 @@ class LoopCore:
         if self.compiled or self.compiled_nd:
             self._loop_args = self._kernel_loop_args()
 
-    def _refill(self, r: int) -> None:
-        rng, p = self.rngs[r], self.plant
-        rng_w, rng_v = rng if isinstance(rng, tuple) else (rng, rng)
-        rng_w.standard_normal((NOISE_BLOCK, p.n_x), out=self._w[r])
-        rng_v.standard_normal((NOISE_BLOCK, p.n_y), out=self._v[r])
-        if self.human:  # the perception block, after the measurement block of the same generator
-            rng_v.standard_normal((NOISE_BLOCK, 2 * p.n_y), out=self._p[r])
-        q, s = (p.Q_sqrt, p.R_sqrt) if self.loops is None else (self.loops.Q_sqrt[r], self.loops.R_sqrt[r])
-        self._w[r] = ordered_product(q, self._w[r])
-        self._v[r] = ordered_product(s, self._v[r])
-        self._pos[r] = 0
+    def _refill(self, runs) -> None:
+        """A fresh noise block for each of ``runs`` (indices) from its generator, scaled by its noise."""
+        p = self.plant
+        for r in runs:
+            rng = self.rngs[r]
+            rng_w, rng_v = rng if isinstance(rng, tuple) else (rng, rng)
+            rng_w.standard_normal((NOISE_BLOCK, p.n_x), out=self._w[r])
+            rng_v.standard_normal((NOISE_BLOCK, p.n_y), out=self._v[r])
+            if self.human:  # the perception block, after the measurement block of the same generator
+                rng_v.standard_normal((NOISE_BLOCK, 2 * p.n_y), out=self._p[r])
+        q, s = (p.Q_sqrt, p.R_sqrt) if self.loops is None else (self.loops.Q_sqrt[runs], self.loops.R_sqrt[runs])
+        self._w[runs] = ordered_blocks(q, self._w[runs])
+        self._v[runs] = ordered_blocks(s, self._v[runs])
+        self._pos[runs] = 0
 
     def _measure(self, runs) -> None:
         """y_true_t = C x_t + v_t of ``runs`` at their step t (and the human driver's perception z_t)."""
@@ -327,8 +342,7 @@ class LoopCore:
         self.x[:] = ordered_product(A, self.x) + ordered_product(B, self.u) + self._w[self._rows, self._pos]
         self.t += 1
         self._pos += 1 if active is None else active
-        for r in np.flatnonzero(self._pos == NOISE_BLOCK):
-            self._refill(int(r))
+        self._refill(np.flatnonzero(self._pos == NOISE_BLOCK))
         self._measure(self._rows)
 
     def step(self, delay: np.ndarray, active: np.ndarray | None = None) -> None:
@@ -391,9 +405,8 @@ class LoopCore:
             if result == 0:
                 return
             runs = np.flatnonzero(self._pos == NOISE_BLOCK)
-            for r in runs:  # noise ran out: refill, measure (and deliver, after a move) those runs
-                self._refill(int(r))
-                self._measure([r])
+            self._refill(runs)  # noise ran out: refill, measure (and deliver, after a move) those runs
+            self._measure(runs)
             if not deliver_first:
                 done = k_next[runs] - 1
                 self.deliver(delay[runs, done], runs=runs)
