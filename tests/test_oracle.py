@@ -219,12 +219,15 @@ def test_the_oracle_adds_runs_in_chunks_that_equal_one_batch_until_its_interval_
     assert len(oracle(6, 1e9, 3)["tau"]) == 6
 
 
-def test_scenarios_sharing_a_calibration_scenario_are_calibrated_on_one_simulation_each_as_alone():
+def test_scenarios_sharing_a_calibration_scenario_are_calibrated_on_one_simulation_each_as_alone(tmp_path):
     """One calibration task per calibration scenario, every scenario's threshold the same as calibrated alone;
     a scenario that fails fails its row only, and a task with a failure is not cached (status failed)."""
     import dataclasses
 
+    from experiments.board.cache import ResultCache
     from experiments.board.oracle import OracleCalibration, calibrated_oracles, run_calibration
+    from experiments.board.scheduling import execute
+    from experiments.board.scheduling import in_process as submit
     from experiments.board.suite import calibration_scenario, family_suite
 
     suite = family_suite("population")
@@ -238,6 +241,12 @@ def test_scenarios_sharing_a_calibration_scenario_are_calibrated_on_one_simulati
 
     together = calibrated_oracles(pairs, 4, 40, 0.2, in_process, half_width=1e9)
     assert batches[0] == [2, 1]  # table1 and ramp share the open-loop calibration scenario
+    cache = ResultCache(tmp_path)  # the board's cached execution: computed, then every task served again
+    for _ in range(2):
+        cached = calibrated_oracles(pairs, 4, 40, 0.2, lambda fn, tasks: execute(fn, tasks, cache, submit(), False,
+                                                                                 "oracle"), half_width=1e9)
+        assert cached == together
+    assert len(list(tmp_path.glob("oracle-calibration*.json"))) == 2  # one file per calibration scenario
     for s, c in pairs:
         alone = calibrated_oracles([(s, c)], 4, 40, 0.2, in_process, half_width=1e9)[s]
         assert together[s]["status"] == "ok" and together[s]["threshold"] == alone["threshold"]

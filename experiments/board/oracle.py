@@ -216,6 +216,11 @@ class OracleCalibration:
     budget: float
     operator_channel: bool = True
 
+    @property
+    def cache_name(self) -> str:
+        """The cache file's prefix (:class:`~experiments.board.cache.ResultCache`): the calibration's name."""
+        return f"oracle-{self.calibration.name}"
+
     def key(self) -> dict:
         return _key("oracle-calibration", *self.scenarios, budget=self.budget,
                     calibration_runs=self.calibration_runs, operator_channel=self.operator_channel,
