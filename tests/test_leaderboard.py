@@ -281,6 +281,26 @@ def test_pool_workers_share_the_cores_among_their_parallel_kernels():
         assert found == [max(1, cores // min(workers, 3))] * 3
 
 
+def started_at(_task) -> float:
+    import time
+
+    return time.monotonic()
+
+
+def test_a_pool_worker_gets_its_next_task_before_the_consumer_stores_its_result():
+    """A worker does not wait while the board writes the result it just returned to the cache."""
+    import time
+
+    from experiments.board.pool import IsolatedPool
+
+    results = IsolatedPool(1, timeout=60).map_unordered(started_at, range(2))
+    _, first = next(results)
+    time.sleep(1.0)  # the consumer storing the first result
+    resumed = time.monotonic()
+    _, second = next(results)
+    assert first < second < resumed - 0.5  # the second task started while the consumer was busy
+
+
 @pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results():
     distributed = pytest.importorskip("distributed")

@@ -178,10 +178,14 @@ class IsolatedPool:
                     if broken:
                         worker.stop(graceful=False)
                         worker = pool[k] = _Worker(self.context, threads)
-                    yield task, outcome
-                    task = next_task(worker)
-                    if task is not None:
-                        worker.give(fn, task)
+                    failed = isinstance(outcome, TaskFailure)
+                    if failed:  # the consumer hears of a failure first: it may make ``skip`` fail the next tasks
+                        yield task, outcome
+                    following = next_task(worker)
+                    if following is not None:
+                        worker.give(fn, following)
+                    if not failed:  # once the worker has its next task: it works while the consumer stores this
+                        yield task, outcome
         finally:  # also on Ctrl-C or when the consumer stops early: busy workers are killed at once
             for worker in pool:
                 worker.stop()
