@@ -150,6 +150,20 @@ def test_frozen_covariances_follow_a_saturating_operator():
                                    rtol=1e-8, atol=1e-8)
 
 
+def test_a_loop_of_one_lag_has_the_reference_numbers():
+    """A driver without reaction lag and an attack path of 0 and 1 step: filters of two lags and the bias, the
+    smallest the kernel builds."""
+    import dataclasses
+
+    models, u, y, x0, path = population_runs()
+    models = [dataclasses.replace(m, driver_lag=0) for m in models]
+    path = np.minimum(path, 1)
+    compiled = oracle_statistic(models, u, y, x0, path)
+    np.testing.assert_allclose(compiled, oracle_statistic(models, u, y, x0, path, backend="numpy"), rtol=1e-9,
+                               atol=1e-9)
+    assert compiled.max() > 20
+
+
 def test_relative_paths_start_at_each_onset_and_repeat_the_last_delay():
     delay = np.array([[0, 0, 3, 4, 5], [0, 1, 2, 2, 2]])
     np.testing.assert_array_equal(relative_paths(delay, np.array([2, 1]), 5), [[3, 4, 5, 5, 5], [1, 2, 2, 2, 2]])

@@ -80,17 +80,17 @@ def _filter_step(m, P, head, d, L, u_t, y_t, o_t, r_u, a, b, c, q, r, k, rho, q_
 
 
 @numba.njit(cache=True)
-def _gains(P, d, L, r_u, c, r, k, depth, g1, g2, ph1, ph2, consts):
-    """The update's gains ``g1, g2`` (size,) of prior ``P`` (shifted layout) reading ``y`` at delay ``d``, and
-    ``consts = [s11, s12, s22, det, log((2 pi)^2 det)]``; ``ph1, ph2`` keep ``P H'`` for :func:`_next_prior`.
-    The formulas of :func:`_filter_step`."""
-    size, bias = depth + 1, depth
+def _gains(P, at_d, at_lag, r_u, c, r, k, bias, g1, g2, ph1, ph2, consts):
+    """The update's gains ``g1, g2`` (by entry of ``P``) of prior ``P`` whose entry ``at_d`` is the lag ``y``
+    reads, ``at_lag`` the operator's and ``bias`` the bias, and ``consts = [s11, s12, s22, det, log((2 pi)^2
+    det)]``; ``ph1, ph2`` keep ``P H'`` for :func:`_next_prior`. The formulas of :func:`_filter_step`."""
+    size = bias + 1
     for j in range(size):
-        ph1[j] = c * P[j, d]
-        ph2[j] = k * (c * P[j, L] + P[j, bias])
-    s11 = c * ph1[d] + r
-    s12 = k * (c * ph1[L] + ph1[bias])
-    s22 = k * (c * ph2[L] + ph2[bias]) + r_u
+        ph1[j] = c * P[j, at_d]
+        ph2[j] = k * (c * P[j, at_lag] + P[j, bias])
+    s11 = c * ph1[at_d] + r
+    s12 = k * (c * ph1[at_lag] + ph1[bias])
+    s22 = k * (c * ph2[at_lag] + ph2[bias]) + r_u
     det = s11 * s22 - s12**2
     for j in range(size):
         g1[j] = (ph1[j] * s22 - ph2[j] * s12) / det
@@ -144,25 +144,15 @@ def _mean_step(m, head, d, L, u_t, y_t, o_t, a, b, c, k, rho, depth, g1, g2, con
 
 
 @numba.njit(cache=True)
-def _ring_gains(P, head, L, r_u, c, r, k, depth, out, ph1, ph2):
+def _ring_gains(P, head, L, r_u, c, r, k, depth, out, g1, g2, ph1, ph2):
     """:func:`_gains` of the nominal filter (``d = 0``) from its ring covariance ``P`` (lag 0 at entry ``head``)
     into ``out`` (3, size): ``g1`` and ``g2`` by lag, then the five constants."""
-    size, bias = depth + 1, depth
-    at_lag = (head - L) % depth
-    for j in range(size):
-        ph1[j] = c * P[j, head]
-        ph2[j] = k * (c * P[j, at_lag] + P[j, bias])
-    s11 = c * ph1[head] + r
-    s12 = k * (c * ph1[at_lag] + ph1[bias])
-    s22 = k * (c * ph2[at_lag] + ph2[bias]) + r_u
-    det = s11 * s22 - s12**2
+    _gains(P, head, (head - L) % depth, r_u, c, r, k, depth, g1, g2, ph1, ph2, out[2])
     at = head
-    for lag in range(size):
-        j = at if lag < depth else bias
-        out[0, lag] = (ph1[j] * s22 - ph2[j] * s12) / det
-        out[1, lag] = (ph2[j] * s11 - ph1[j] * s12) / det
+    for lag in range(depth):
+        out[0, lag], out[1, lag] = g1[at], g2[at]
         at = at - 1 if at > 0 else depth - 1
-    out[2, 0], out[2, 1], out[2, 2], out[2, 3], out[2, 4] = s11, s12, s22, det, np.log((2 * np.pi) ** 2 * det)
+    out[0, depth], out[1, depth] = g1[depth], g2[depth]
 
 
 @numba.njit(cache=True)
@@ -221,7 +211,8 @@ def oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_m
     table = np.empty((rows, size, size))  # a tabled candidate's prior covariance at each age
     table_g1, table_g2, table_consts = np.empty((rows, size)), np.empty((rows, size)), np.empty((rows, 5))
     nominal_g1, nominal_g2, nominal_consts = np.empty(size), np.empty(size), np.empty(5)
-    gains, last_gains = np.empty((3, size)), np.empty((3, size))  # g1, g2 and the consts by lag
+    width = max(size, 5)  # g1, g2 by lag and the five consts
+    gains, last_gains = np.empty((3, width)), np.empty((3, width))
     for i in range(n):
         steps = stop[i]
         run_depth = lag[i]
@@ -270,12 +261,12 @@ def oracle_kernel(u, y, x0, path, a, b, c, q, r, k, lag, se2, sb2, rho, ref, u_m
                                        q[i], r[i], k[i], rho[i], q_bias, run_depth, ph1, ph2)
                 if freeze_tolerance >= 0.0:  # the next step's gains, were its r_u the same
                     _ring_gains(covs[0], (head + 1) % run_depth, lag[i], r_u, c[i], r[i], k[i], run_depth, gains,
-                                ph1, ph2)
+                                nominal_g1, nominal_g2, ph1, ph2)
                     if r_u == last_r_u and _converged(gains, last_gains, run_size, freeze_tolerance):
                         frozen, frozen_r_u, built = True, r_u, 0
                         _ring_to_shifted(covs[0], (head + 1) % run_depth, run_depth, table[0])
                         _gains(table[0], 0, lag[i], r_u, c[i], r[i], k[i], run_depth, nominal_g1, nominal_g2,
-                               ph1, ph2, nominal_consts)
+                               ph1, ph2, nominal_consts)  # the shifted layout: lag l at entry l
                     gains, last_gains = last_gains, gains
             last_r_u = r_u
             best = 0.0
