@@ -5,13 +5,13 @@ data but through the operator channel's variance ``r_u`` (the input informs whil
 loop is open). Once the nominal filter's gains stop moving (a step changes none by more than
 :data:`FREEZE_TOLERANCE` of the largest, nor the innovation's covariance by more than that fraction, ``r_u``
 unchanged), its prior covariance is frozen, and so are its gains: the nominal filter then costs its mean's
-update. A candidate onset started while the nominal filter is frozen starts from
-the same covariance as every other such candidate and reads the same delays at the same age (the attack's
-path is relative to its onset), so their covariances at each age are one table, built once per run as the
-oldest of them ages: such a candidate too costs its mean's update. A change of ``r_u`` thaws the nominal
-filter and gives each tabled candidate its own covariance again (its table row), exactly where the explicit
-filter would have it but for the frozen prior. Covariances are kept in the shifted layout (lag ``l`` at entry
-``l``, the bias at ``depth``) in the table and as a ring in the explicit filters (:func:`_filter_step`).
+update. A candidate onset started while the nominal filter is frozen starts from the same covariance as every
+other such candidate and reads the same delays at the same age (the attack's path is relative to its onset),
+so their covariances at each age are one table, built once per run as the oldest of them ages: such a
+candidate too costs its mean's update. A change of ``r_u`` thaws the nominal filter and gives each tabled
+candidate its own covariance again (its table row), exactly where the explicit filter would have it but for
+the frozen prior. Covariances are kept in the shifted layout (lag ``l`` at entry ``l``, the bias at
+``depth``) in the table and as a ring in the explicit filters (:func:`_filter_step`).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from experiments.board.bound import NO_INFORMATION
 
 #: A nominal filter whose step moves no gain by more than this fraction of the largest gain (and no entry of the
 #: innovation's covariance by more than this fraction of itself) is frozen: the loop's Riccati recursion has
-#: converged (the population's open-loop runs within 150-200 steps). Measured against never freezing on 60-200
-#: runs of population table1, ramp, closed-loop and shifted random: the statistic moves by 3e-13 relative at most.
+#: converged (the population's open-loop runs within 150-200 steps). Against never freezing, on 60 runs of each
+#: attacked population scenario (``bench_detector --oracle 60``): the statistic moves by 8.8e-13 relative at most.
 FREEZE_TOLERANCE = 1e-14
 #: The candidates' covariance table holds at most this many floats (64 MB); older tabled candidates go on with
 #: their own covariance.
