@@ -61,15 +61,12 @@ def physics_versions(plant: LinearPlant) -> dict[str, int]:
 def ordered_product(matrices: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """``out[r, i] = sum_j matrices[..., i, j] vectors[r, j]``, summed in the order j = 0, 1, ... from 0.0 (the
     compiled kernels' order, the same on every CPU); ``matrices`` (m, k) shared or (n, m, k) one per row."""
-    out = np.zeros((vectors.shape[0], matrices.shape[-2]))
-    for j in range(vectors.shape[1]):
-        out += matrices[..., j] * vectors[:, j, None]
-    return out
+    return ordered_blocks(matrices, vectors[:, None])[:, 0]
 
 
 def ordered_blocks(matrices: np.ndarray, blocks: np.ndarray) -> np.ndarray:
     """:func:`ordered_product` of every vector of ``blocks`` (n, B, k) with its row's matrix: ``out[r, b, i] =
-    sum_j matrices[..., i, j] blocks[r, b, j]`` in the same order; ``matrices`` (m, k) shared or (n, m, k)."""
+    sum_j matrices[..., i, j] blocks[r, b, j]`` in that order; ``matrices`` (m, k) shared or (n, m, k)."""
     rows = matrices[None, None] if matrices.ndim == 2 else matrices[:, None]  # (n or 1, 1, m, k)
     out = np.zeros((*blocks.shape[:2], matrices.shape[-2]))
     for j in range(blocks.shape[2]):
