@@ -177,6 +177,12 @@ def test_bad_inputs_are_refused():
         oracle_statistic(models, u, y, x0, path, backend="gpu")
     with pytest.raises(ValueError, match="freeze_tolerance must be finite"):
         oracle_statistic(models, u, y, x0, path, freeze_tolerance=float("nan"))
+    broken = y.copy()
+    broken[1, 50] = np.nan
+    with pytest.raises(ValueError, match="y must be finite, got nan at run 1, step 50"):
+        oracle_statistic(models, u, broken, x0, path)
+    with pytest.raises(ValueError, match="x0 must be finite, got inf at run 0"):
+        oracle_statistic(models, u, y, np.array([np.inf, 0.0]), path)
     from delay_env import PLANTS
 
     vehicle = PLANTS["longitudinal_vehicle"]()

@@ -87,6 +87,11 @@ def oracle_statistic(models: list[LoopModel], u: np.ndarray, y: np.ndarray, x0: 
     if u.shape != y.shape or np.shape(x0) != (n,) or np.shape(path) != (n, horizon) or len(models) != n:
         raise ValueError(f"u, y, path must be (n, T), x0 (n,) and one model per run, got u {u.shape}, y {y.shape}, "
                          f"x0 {np.shape(x0)}, path {np.shape(path)}, {len(models)} models")
+    for name, values in (("u", u), ("y", y), ("x0", np.asarray(x0, dtype=float))):
+        if not np.isfinite(values).all():  # a NaN would vanish in the maximum over the candidates
+            run, *step = np.argwhere(~np.isfinite(values))[0]
+            where = f"run {run}" + (f", step {step[0]}" if step else "")
+            raise ValueError(f"{name} must be finite, got {values[tuple([run, *step])]} at {where}")
     path = np.ascontiguousarray(np.minimum(np.asarray(path, dtype=np.int64), DEPTH_CAP))
     depth = int(max(path.max(initial=0), p["lag"].max(initial=0))) + 1
     x0 = np.ascontiguousarray(x0, dtype=float)  # one layout: one compiled kernel
